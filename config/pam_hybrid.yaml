@@ -1,0 +1,85 @@
+# pam_hybrid parameters: the one home of every default.
+#
+# ROS 2 params-file format. The nodes read it with
+#   --ros-args --params-file config/pam_hybrid.yaml
+# and the offline tools (pam-hybrid plan/compare) read the same file.
+# Nested keys become dotted ROS parameter names (model.mass, ...).
+#
+# Units: SI, except pressures inside the model, which are in MPa (the unit the
+# paper's fitted force curves expect) and carry an `_mpa` suffix. Topics carry
+# pressure in Pa; the conversion happens once, in pam_hybrid_msgs_py.
+# Source column: Table/eq. of the paper, or [assumed]/[corrected] as in
+# shared/MODEL.md (see docs/model.md for the reasons).
+
+# Model parameters shared by the planner and the plant.
+/**:
+  ros__parameters:
+    model:
+      mass: 1.7                    # kg, arm mass (Table II)
+      com_length: 0.4              # m, centre-of-mass length (Table II)
+      inertia: 0.272               # kg m^2, joint inertia (Table II, = m l^2)
+      friction: 0.169              # N m s/rad, viscous joint friction (Table II)
+      gravity: 9.81                # m/s^2
+      gravity_sign: -1.0           # -1: theta = 0 hangs down and gravity restores it [corrected]
+      control_period: 0.004        # s, control and planning period, 250 Hz (Table II)
+      pressure_low_mpa: 0.7        # MPa, pressure of the fitted curve f_l (eq. 2)
+      pressure_high_mpa: 0.8       # MPa, pressure of the fitted curve f_u (eq. 2)
+      force_low_coeffs: [22142.0, -13431.0, 2031.0]   # N, [a_l, b_l, c_l] of f_l(alpha) (Table I)
+      force_high_coeffs: [5426.0, -32110.0, 9839.0]   # N, [a_u, b_u, c_u] of f_u(alpha) (Table I)
+      tau_fill: 0.08               # s, pressure time constant while filling (eq. 9)
+      tau_vent: 0.4                # s, pressure time constant while venting (eq. 9)
+      pulley_radius: 0.03          # m [assumed]: not given in the paper
+      pam_length: 0.25             # m, PAM natural length [assumed]
+      theta_natural: -0.6          # rad, angle at which alpha = 0 [assumed]: lower end of range
+      theta_lower: -0.6            # rad, movable range (Fig. 4 caption)
+      theta_upper: 1.6             # rad, movable range (Fig. 4 caption)
+      p_ref_max_mpa: 0.8           # MPa, valve command limit [assumed]: rated maximum
+      tau_motor_max: 2.0           # N m, |tau_m| limit [assumed]: a light motor (MODEL.md 6)
+      force_model: clamped         # clamped: F = max(0, F_lin) [corrected]; paper_affine: eq. (2) as printed
+
+pam_planner:
+  ros__parameters:
+    task:
+      mode: pressure               # pressure (proposed, eqs. 24-27) | torque (conventional, eqs. 20-23)
+      horizon: 3.0                 # s, T_f (Fig. 4)
+      via_time: 2.6                # s, T_th (Fig. 4)
+      via_theta: 0.35              # rad, target angle at T_th
+      via_theta_dot: 4.0           # rad/s, target velocity at T_th
+      final_theta: 0.31            # rad, target angle at T_f
+      final_theta_dot: -2.0        # rad/s, target velocity at T_f
+      initial_theta: 0.0           # rad, x_0
+      initial_theta_dot: 0.0       # rad/s, x_0
+      initial_pressure_mpa: 0.0    # MPa, x_0
+    cost:
+      pressure:                    # weights of J_P (Fig. 4 caption)
+        w_via_theta: 1.0e+5
+        w_via_theta_dot: 1.0e+4
+        w_final_theta: 1.0e+5
+        w_final_theta_dot: 1.0e+5
+        w_pam: 100.0               # on P^2 [MPa^-2 s^-1]
+        w_motor: 1.0               # on tau_m^2 [N^-2 m^-2 s^-1]
+      torque:                      # weights of J_tau (Fig. 4 caption)
+        w_via_theta: 1.0e+5
+        w_via_theta_dot: 1.0e+4
+        w_final_theta: 1.0e+5
+        w_final_theta_dot: 1.0e+5
+        w_pam: 10.0                # on tau_p^2 [N^-2 m^-2 s^-1]
+        w_motor: 1.0
+      w_range: 1.0e+5              # movable-range penalty, per rad^2 s
+    solver:
+      smoothing_force: 1.0         # N, eps_F: softplus width of the planner's force clamp
+      max_iterations: 300          # per continuation stage
+      tolerance: 1.0e-7            # relative cost change that ends a stage
+      gradient_tolerance: 1.0e-5   # ends a stage when the feed-forward step is this small
+    execution:
+      lead_time: 0.004             # s, commands are sent this far ahead of the time they apply at
+
+pam_plant:
+  ros__parameters:
+    substeps: 4                    # RK4 substeps per control period (1 ms)
+    command_timeout: 0.1           # s, no command this long during a throw -> safe state
+    extra_delay_ticks: 0           # deliberate input delay for experiments, whole periods
+
+pam_monitor:
+  ros__parameters:
+    record_dir: runs               # where each throw's record folder is written

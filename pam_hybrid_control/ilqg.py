@@ -1,0 +1,402 @@
+"""Box-constrained iterative LQG (control-limited DDP), independent of any robot.
+
+Follows Tassa, Mansard and Todorov, "Control-limited differential dynamic
+programming" (ICRA 2014):
+
+* backward pass: the Q-function's control block is minimised by a projected-
+  Newton box QP, so the feed-forward step respects the limits exactly and the
+  feedback rows of clamped controls are zero;
+* Levenberg-Marquardt regularisation ``Q_uu + mu I`` with the paper's
+  quadratic increase/decrease schedule;
+* backtracking line search on the closed-loop rollout, accepted when the actual
+  cost reduction is a fair fraction of the expected one;
+* stops on relative cost change, on a small feed-forward step (the gradient
+  test) or on the iteration limit, with a status and a reason.
+
+A problem supplies numba-compiled functions with the signatures
+
+* ``step(x, u, k, data) -> x_next``
+* ``step_jacobians(x, u, k, data) -> (x_next, A (n, n), B (n, m))``
+* ``running_cost(x, u, k, data) -> float``
+* ``running_cost_derivatives(x, u, k, data) -> (l, l_x, l_u, l_xx, l_uu, l_ux)``
+* ``final_cost(x, data) -> float``
+* ``final_cost_derivatives(x, data) -> (l, l_x, l_xx)``
+
+where ``data`` is any numba-typable value (a named tuple of constants).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+# --------------------------------------------------------------------------
+# Small dense linear algebra for the box QP (m is tiny; no LAPACK call needed)
+
+
+@njit(cache=True)
+def _cholesky(matrix: np.ndarray):
+    """Lower Cholesky factor of a symmetric matrix; ok=False if not positive definite."""
+    n = matrix.shape[0]
+    lower = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            s = matrix[i, j]
+            for p in range(j):
+                s -= lower[i, p] * lower[j, p]
+            if i == j:
+                if s <= 0.0:
+                    return lower, False
+                lower[i, i] = np.sqrt(s)
+            else:
+                lower[i, j] = s / lower[j, j]
+    return lower, True
+
+
+@njit(cache=True)
+def _cholesky_solve(lower: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve (L L^T) X = rhs for X; rhs of shape (n, k)."""
+    n, cols = rhs.shape
+    y = np.empty((n, cols))
+    for c in range(cols):
+        for i in range(n):
+            s = rhs[i, c]
+            for p in range(i):
+                s -= lower[i, p] * y[p, c]
+            y[i, c] = s / lower[i, i]
+        for i in range(n - 1, -1, -1):
+            s = y[i, c]
+            for p in range(i + 1, n):
+                s -= lower[p, i] * y[p, c]
+            y[i, c] = s / lower[i, i]
+    return y
+
+
+@njit(cache=True)
+def box_qp(hessian: np.ndarray, gradient: np.ndarray, lower: np.ndarray,
+           upper: np.ndarray, x_init: np.ndarray, max_iter: int = 100):
+    """Minimise 0.5 x'Hx + g'x subject to lower <= x <= upper (projected Newton).
+
+    Returns ``(x, free, chol_free, ok)``: the minimiser, a boolean mask of the
+    controls not held at a bound, the Cholesky factor of H restricted to them,
+    and ok=False if that block is not positive definite.
+    """
+    n = gradient.shape[0]
+    x = np.minimum(np.maximum(x_init, lower), upper)
+    free = np.ones(n, dtype=np.bool_)
+    chol = np.zeros((0, 0))
+    value = x @ gradient + 0.5 * x @ (hessian @ x)
+    factorised = False
+    for it in range(max_iter):
+        grad = gradient + hessian @ x
+        clamped = np.zeros(n, dtype=np.bool_)
+        for i in range(n):
+            clamped[i] = (x[i] <= lower[i] and grad[i] > 0.0) or \
+                         (x[i] >= upper[i] and grad[i] < 0.0)
+        new_free = ~clamped
+        if not new_free.any():
+            return x, new_free, np.zeros((0, 0)), True
+        if it == 0 or (new_free != free).any() or not factorised:
+            idx = np.where(new_free)[0]
+            sub = hessian[idx][:, idx]
+            chol, ok = _cholesky(sub)
+            if not ok:
+                return x, new_free, chol, False
+            factorised = True
+        free = new_free
+        idx = np.where(free)[0]
+        grad_norm = np.sqrt(np.sum(grad[idx] ** 2))
+        if grad_norm < 1e-10:
+            break
+        # Newton step on the free set, clamped controls held where they are.
+        grad_clamped = gradient + hessian @ (x * clamped)
+        rhs = np.empty((idx.shape[0], 1))
+        for a in range(idx.shape[0]):
+            rhs[a, 0] = grad_clamped[idx[a]]
+        newton = _cholesky_solve(chol, rhs)
+        search = np.zeros(n)
+        for a in range(idx.shape[0]):
+            search[idx[a]] = -newton[a, 0] - x[idx[a]]
+        descent = search @ grad
+        if descent >= -1e-15:
+            break
+        step = 1.0
+        candidate = np.minimum(np.maximum(x + step * search, lower), upper)
+        cand_value = candidate @ gradient + 0.5 * candidate @ (hessian @ candidate)
+        while (cand_value - value) / (step * descent) < 0.1:
+            step *= 0.6
+            if step < 1e-20:
+                break
+            candidate = np.minimum(np.maximum(x + step * search, lower), upper)
+            cand_value = candidate @ gradient + 0.5 * candidate @ (hessian @ candidate)
+        improvement = value - cand_value
+        x = candidate
+        value = cand_value
+        if improvement < 1e-12 * (abs(value) + 1e-30):
+            break
+    # Free set and factor at the solution (needed for the feedback gains).
+    grad = gradient + hessian @ x
+    for i in range(n):
+        free[i] = not ((x[i] <= lower[i] and grad[i] > 0.0) or
+                       (x[i] >= upper[i] and grad[i] < 0.0))
+    idx = np.where(free)[0]
+    chol, ok = _cholesky(hessian[idx][:, idx])
+    return x, free, chol, ok
+
+
+# --------------------------------------------------------------------------
+# Trajectory kernels, generic over the problem's compiled functions
+
+
+@njit(cache=True)
+def _rollout(step, running_cost, final_cost, data, x0, x_ref, u_ref, k_ff, gains,
+             alpha, u_min, u_max):
+    """Closed-loop rollout u_k = clip(u_ref + alpha k_ff + K (x_k - x_ref)).
+
+    Returns states (N+1, n), controls (N, m) and the total cost; the cost is
+    +inf if the trajectory leaves the finite numbers.
+    """
+    horizon, m = u_ref.shape
+    n = x0.shape[0]
+    xs = np.empty((horizon + 1, n))
+    us = np.empty((horizon, m))
+    xs[0] = x0
+    total = 0.0
+    for k in range(horizon):
+        u = u_ref[k] + alpha * k_ff[k] + gains[k] @ (xs[k] - x_ref[k])
+        us[k] = np.minimum(np.maximum(u, u_min[k]), u_max[k])
+        total += running_cost(xs[k], us[k], k, data)
+        xs[k + 1] = step(xs[k], us[k], k, data)
+    total += final_cost(xs[horizon], data)
+    if not np.isfinite(total) or not np.all(np.isfinite(xs)):
+        total = np.inf
+    return xs, us, total
+
+
+@njit(cache=True)
+def _linearize(step_jacobians, cost_derivatives, final_derivatives, data, xs, us):
+    """Dynamics Jacobians and cost derivatives along a trajectory."""
+    horizon, m = us.shape
+    n = xs.shape[1]
+    a = np.empty((horizon, n, n))
+    b = np.empty((horizon, n, m))
+    lx = np.empty((horizon, n))
+    lu = np.empty((horizon, m))
+    lxx = np.empty((horizon, n, n))
+    luu = np.empty((horizon, m, m))
+    lux = np.empty((horizon, m, n))
+    for k in range(horizon):
+        _, a[k], b[k] = step_jacobians(xs[k], us[k], k, data)
+        _, lx[k], lu[k], lxx[k], luu[k], lux[k] = cost_derivatives(xs[k], us[k], k, data)
+    _, lx_final, lxx_final = final_derivatives(xs[horizon], data)
+    return a, b, lx, lu, lxx, luu, lux, lx_final, lxx_final
+
+
+@njit(cache=True)
+def _backward_pass(a, b, lx, lu, lxx, luu, lux, lx_final, lxx_final, u_ref,
+                   u_min, u_max, mu, k_prev):
+    """Riccati recursion with a box QP per step.
+
+    Returns ``(failed_at, k_ff, gains, expected)``: failed_at is -1 on success
+    or the step whose regularised Q_uu was not positive definite; expected holds
+    the two coefficients of the expected cost change, alpha e0 + alpha^2 e1.
+    """
+    horizon, n, m = b.shape
+    k_ff = np.zeros((horizon, m))
+    gains = np.zeros((horizon, m, n))
+    v_x = lx_final.copy()
+    v_xx = lxx_final.copy()
+    expected = np.zeros(2)
+    eye_m = np.eye(m)
+    for k in range(horizon - 1, -1, -1):
+        at = a[k].T
+        bt = b[k].T
+        q_x = lx[k] + at @ v_x
+        q_u = lu[k] + bt @ v_x
+        q_xx = lxx[k] + at @ v_xx @ a[k]
+        q_ux = lux[k] + bt @ v_xx @ a[k]
+        q_uu = luu[k] + bt @ v_xx @ b[k]
+        q_uu = 0.5 * (q_uu + q_uu.T)
+        step, free, chol, ok = box_qp(q_uu + mu * eye_m, q_u, u_min[k] - u_ref[k],
+                                      u_max[k] - u_ref[k], k_prev[k])
+        if not ok:
+            return k, k_ff, gains, expected
+        gain = np.zeros((m, n))
+        idx = np.where(free)[0]
+        if idx.shape[0] > 0:
+            rhs = np.empty((idx.shape[0], n))
+            for r in range(idx.shape[0]):
+                rhs[r] = q_ux[idx[r]]
+            solved = _cholesky_solve(chol, rhs)
+            for r in range(idx.shape[0]):
+                gain[idx[r]] = -solved[r]
+        k_ff[k] = step
+        gains[k] = gain
+        expected[0] += step @ q_u
+        expected[1] += 0.5 * step @ (q_uu @ step)
+        gt = gain.T
+        v_x = q_x + gt @ (q_uu @ step) + gt @ q_u + q_ux.T @ step
+        v_xx = q_xx + gt @ q_uu @ gain + gt @ q_ux + q_ux.T @ gain
+        v_xx = 0.5 * (v_xx + v_xx.T)
+    return -1, k_ff, gains, expected
+
+
+# --------------------------------------------------------------------------
+# The driver
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A discrete optimal-control problem over ``horizon`` steps (see module doc)."""
+
+    x0: np.ndarray  # (n,)
+    u_min: np.ndarray  # (N, m) lower control bounds per step
+    u_max: np.ndarray  # (N, m)
+    horizon: int
+    step: Any
+    step_jacobians: Any
+    running_cost: Any
+    running_cost_derivatives: Any
+    final_cost: Any
+    final_cost_derivatives: Any
+    data: Any
+
+
+@dataclass(frozen=True)
+class Options:
+    """Solver settings; defaults follow Tassa et al. 2014."""
+
+    max_iterations: int = 300
+    tolerance: float = 1e-7  # relative cost change
+    gradient_tolerance: float = 1e-5  # mean max |k| / (|u| + 1)
+    mu_init: float = 1e-6
+    mu_min: float = 1e-8
+    mu_max: float = 1e10
+    mu_factor: float = 1.6
+    accept_ratio: float = 1e-4  # actual / expected reduction
+    line_search: tuple[float, ...] = tuple(10.0 ** np.linspace(0.0, -3.0, 11))
+
+
+@dataclass
+class Solution:
+    """States (N+1, n), controls (N, m), feed-forward steps (N, m) and feedback
+    gains (N, m, n) of the last backward pass, with the run's bookkeeping."""
+
+    x: np.ndarray
+    u: np.ndarray
+    k_ff: np.ndarray
+    gains: np.ndarray
+    cost: float
+    cost_history: list[float]
+    iterations: int
+    status: str  # converged | max_iterations | failed
+    reason: str
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def converged(self) -> bool:
+        return self.status == "converged"
+
+
+Progress = Callable[[int, float, float], None]  # (iteration, cost, mu)
+
+
+def rollout(problem: Problem, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Open-loop rollout of controls ``u`` (N, m), clipped to the box."""
+    n, (horizon, m) = problem.x0.shape[0], u.shape
+    return _rollout(problem.step, problem.running_cost, problem.final_cost, problem.data,
+                    problem.x0, np.zeros((horizon + 1, n)), np.ascontiguousarray(u, float),
+                    np.zeros((horizon, m)), np.zeros((horizon, m, n)), 0.0,
+                    problem.u_min, problem.u_max)
+
+
+def solve(problem: Problem, u_init: np.ndarray, options: Options = Options(),
+          progress: Progress | None = None) -> Solution:
+    """Run box-constrained iLQG from the controls ``u_init`` (N, m)."""
+    timings = {"derivatives": 0.0, "backward": 0.0, "forward": 0.0}
+    horizon, m = u_init.shape
+    n = problem.x0.shape[0]
+    t0 = time.perf_counter()
+    xs, us, cost = rollout(problem, u_init)
+    timings["forward"] += time.perf_counter() - t0
+    if not np.isfinite(cost):
+        return Solution(xs, us, np.zeros((horizon, m)), np.zeros((horizon, m, n)), cost,
+                        [cost], 0, "failed", "initial rollout is not finite", timings)
+    history = [cost]
+    mu, mu_factor = options.mu_init, 1.0
+    k_ff = np.zeros((horizon, m))
+    gains = np.zeros((horizon, m, n))
+    status, reason = "max_iterations", f"reached {options.max_iterations} iterations"
+    iteration = 0
+    for iteration in range(1, options.max_iterations + 1):
+        t0 = time.perf_counter()
+        derivs = _linearize(problem.step_jacobians, problem.running_cost_derivatives,
+                            problem.final_cost_derivatives, problem.data, xs, us)
+        timings["derivatives"] += time.perf_counter() - t0
+        # Backward pass, raising mu until every Q_uu is positive definite.
+        t0 = time.perf_counter()
+        while True:
+            failed_at, new_k, new_gains, expected = _backward_pass(
+                *derivs, us, problem.u_min, problem.u_max, mu, k_ff)
+            if failed_at < 0:
+                break
+            mu, mu_factor = _increase(mu, mu_factor, options)
+            if mu > options.mu_max:
+                break
+        timings["backward"] += time.perf_counter() - t0
+        if failed_at >= 0:
+            status, reason = "failed", f"Q_uu not positive definite at step {failed_at}"
+            break
+        k_ff, gains = new_k, new_gains
+        step_size = float(np.mean(np.max(np.abs(k_ff) / (np.abs(us) + 1.0), axis=1)))
+        if step_size < options.gradient_tolerance and mu < 1e-5:
+            status, reason = "converged", f"feed-forward step {step_size:.2e} below tolerance"
+            break
+        # Line search on the closed-loop rollout.
+        t0 = time.perf_counter()
+        accepted = False
+        for alpha in options.line_search:
+            new_x, new_u, new_cost = _rollout(
+                problem.step, problem.running_cost, problem.final_cost, problem.data,
+                problem.x0, xs, us, k_ff, gains, alpha, problem.u_min, problem.u_max)
+            predicted = -(alpha * expected[0] + alpha * alpha * expected[1])
+            actual = cost - new_cost
+            ratio = actual / predicted if predicted > 0 else np.sign(actual)
+            if ratio > options.accept_ratio:
+                accepted = True
+                break
+        timings["forward"] += time.perf_counter() - t0
+        if accepted:
+            mu, mu_factor = _decrease(mu, mu_factor, options)
+            relative = actual / max(abs(cost), 1e-12)
+            xs, us, cost = new_x, new_u, new_cost
+            history.append(cost)
+            if progress is not None:
+                progress(iteration, cost, mu)
+            if relative < options.tolerance:
+                status, reason = "converged", f"relative cost change {relative:.2e} " \
+                                              "below tolerance"
+                break
+        else:
+            mu, mu_factor = _increase(mu, mu_factor, options)
+            if mu > options.mu_max:
+                status, reason = "converged", "no descent left (regularisation at its " \
+                                              "maximum): a local minimum"
+                break
+    return Solution(xs, us, k_ff, gains, cost, history, iteration, status, reason, timings)
+
+
+def _increase(mu: float, factor: float, options: Options) -> tuple[float, float]:
+    factor = max(options.mu_factor, factor * options.mu_factor)
+    return max(options.mu_min, mu * factor), factor
+
+
+def _decrease(mu: float, factor: float, options: Options) -> tuple[float, float]:
+    factor = min(1.0 / options.mu_factor, factor / options.mu_factor)
+    mu = mu * factor
+    return (mu if mu > options.mu_min else 0.0), factor

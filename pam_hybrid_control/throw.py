@@ -1,0 +1,242 @@
+"""The paper's throw as an optimal-control problem (shared/MODEL.md section 4).
+
+    J = sum_k dt (w_pam c(x_k)^2 + w_motor tau_m,k^2) + dt w_pam c(x_N)^2
+        + w_via_theta (theta_kth - theta_th)^2 + w_via_theta_dot (...)^2
+        + w_final_theta (theta_N - theta_f)^2 + w_final_theta_dot (...)^2
+        + sum_{k=0}^{N} dt w_range (range violation of theta_k)^2
+
+with c(x) = P (mode ``pressure``, the paper's proposal) or c(x) = tau_p(x)
+(mode ``torque``, the conventional baseline). Effort sits on the state P, the
+air held in the muscle. Hessians are Gauss-Newton (the square of the
+linearised residuals), exact for every term but the tau_p^2 effort.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from .ilqg import Problem
+from .model import (
+    PRESSURE,
+    TAU_MOTOR,
+    THETA,
+    THETA_DOT,
+    ArmModel,
+    arm_model_from_params,
+    pam_torque,
+    planner_force_law,
+    rk4_step,
+    rk4_step_jacobians,
+)
+from .params import Params
+
+MODE_PRESSURE = 0
+MODE_TORQUE = 1
+MODE_CODES = {"pressure": MODE_PRESSURE, "torque": MODE_TORQUE}
+
+
+class ThrowCost(NamedTuple):
+    """Weights and targets of J (see module doc)."""
+
+    mode: int
+    w_pam: float
+    w_motor: float
+    w_via_theta: float
+    w_via_theta_dot: float
+    w_final_theta: float
+    w_final_theta_dot: float
+    w_range: float
+    theta_lower: float
+    theta_upper: float
+    via_index: int
+    via_theta: float
+    via_theta_dot: float
+    final_theta: float
+    final_theta_dot: float
+
+
+class ThrowData(NamedTuple):
+    """Everything the compiled step and cost functions need."""
+
+    arm: ArmModel
+    law: int  # force law the planner differentiates
+    eps: float  # N, softplus width
+    dt: float  # s
+    cost: ThrowCost
+
+
+@njit(cache=True)
+def throw_step(x, u, k, data):
+    return rk4_step(x, u, data.dt, data.arm, data.law, data.eps)
+
+
+@njit(cache=True)
+def throw_step_jacobians(x, u, k, data):
+    return rk4_step_jacobians(x, u, data.dt, data.arm, data.law, data.eps)
+
+
+@njit(cache=True)
+def _effort(x, data):
+    """c(x) and dc/dx (3,): pressure [MPa] or PAM torque [N m]."""
+    grad = np.zeros(3)
+    if data.cost.mode == MODE_PRESSURE:
+        grad[PRESSURE] = 1.0
+        return x[PRESSURE], grad
+    tau, d_p, d_th = pam_torque(x[PRESSURE], x[THETA], data.arm, data.law, data.eps)
+    grad[PRESSURE] = d_p
+    grad[THETA] = d_th
+    return tau, grad
+
+
+@njit(cache=True)
+def _state_cost(x, k, is_final, data):
+    """State part of the cost at step k, with gradient (3,) and GN Hessian (3, 3)."""
+    c = data.cost
+    lx = np.zeros(3)
+    lxx = np.zeros((3, 3))
+    effort, d_effort = _effort(x, data)
+    value = data.dt * c.w_pam * effort * effort
+    lx += 2.0 * data.dt * c.w_pam * effort * d_effort
+    lxx += 2.0 * data.dt * c.w_pam * np.outer(d_effort, d_effort)
+    violation = max(0.0, x[THETA] - c.theta_upper) - max(0.0, c.theta_lower - x[THETA])
+    if violation != 0.0:
+        value += data.dt * c.w_range * violation * violation
+        lx[THETA] += 2.0 * data.dt * c.w_range * violation
+        lxx[THETA, THETA] += 2.0 * data.dt * c.w_range
+    targets = (k == c.via_index, is_final)
+    for which in range(2):
+        if not targets[which]:
+            continue
+        if which == 0:
+            w_th, w_v, th, v = c.w_via_theta, c.w_via_theta_dot, c.via_theta, c.via_theta_dot
+        else:
+            w_th, w_v = c.w_final_theta, c.w_final_theta_dot
+            th, v = c.final_theta, c.final_theta_dot
+        e_th, e_v = x[THETA] - th, x[THETA_DOT] - v
+        value += w_th * e_th * e_th + w_v * e_v * e_v
+        lx[THETA] += 2.0 * w_th * e_th
+        lx[THETA_DOT] += 2.0 * w_v * e_v
+        lxx[THETA, THETA] += 2.0 * w_th
+        lxx[THETA_DOT, THETA_DOT] += 2.0 * w_v
+    return value, lx, lxx
+
+
+@njit(cache=True)
+def throw_running_cost(x, u, k, data):
+    value, _, _ = _state_cost(x, k, False, data)
+    return value + data.dt * data.cost.w_motor * u[TAU_MOTOR] ** 2
+
+
+@njit(cache=True)
+def throw_running_cost_derivatives(x, u, k, data):
+    value, lx, lxx = _state_cost(x, k, False, data)
+    w = data.dt * data.cost.w_motor
+    lu = np.zeros(2)
+    luu = np.zeros((2, 2))
+    lu[TAU_MOTOR] = 2.0 * w * u[TAU_MOTOR]
+    luu[TAU_MOTOR, TAU_MOTOR] = 2.0 * w
+    return value + w * u[TAU_MOTOR] ** 2, lx, lu, lxx, luu, np.zeros((2, 3))
+
+
+@njit(cache=True)
+def throw_final_cost(x, data):
+    return _state_cost(x, -1, True, data)[0]
+
+
+@njit(cache=True)
+def throw_final_cost_derivatives(x, data):
+    return _state_cost(x, -1, True, data)
+
+
+@njit(cache=True)
+def cost_terms(xs, us, data):
+    """J split into its parts: effort_pam, effort_motor, via, final, range."""
+    c = data.cost
+    horizon = us.shape[0]
+    out = np.zeros(5)
+    for k in range(horizon + 1):
+        effort, _ = _effort(xs[k], data)
+        out[0] += data.dt * c.w_pam * effort * effort
+        violation = max(0.0, xs[k, THETA] - c.theta_upper) - \
+            max(0.0, c.theta_lower - xs[k, THETA])
+        out[4] += data.dt * c.w_range * violation * violation
+        if k < horizon:
+            out[1] += data.dt * c.w_motor * us[k, TAU_MOTOR] ** 2
+    kv = c.via_index
+    out[2] = c.w_via_theta * (xs[kv, THETA] - c.via_theta) ** 2 + \
+        c.w_via_theta_dot * (xs[kv, THETA_DOT] - c.via_theta_dot) ** 2
+    out[3] = c.w_final_theta * (xs[horizon, THETA] - c.final_theta) ** 2 + \
+        c.w_final_theta_dot * (xs[horizon, THETA_DOT] - c.final_theta_dot) ** 2
+    return out
+
+
+COST_TERM_NAMES = ("effort_pam", "effort_motor", "via", "final", "range")
+
+
+class ThrowSpec(NamedTuple):
+    """The problem's sizes and constants, in the planner's units."""
+
+    data: ThrowData
+    horizon: int
+    x0: np.ndarray
+    u_min: np.ndarray  # (N, 2)
+    u_max: np.ndarray  # (N, 2)
+
+
+def throw_spec(params: Params, mode: str | None = None, eps: float | None = None,
+               dt: float | None = None, horizon_s: float | None = None) -> ThrowSpec:
+    """Build the throw for ``mode`` (default: task.mode) from validated params.
+
+    ``dt`` and ``horizon_s`` override the period and horizon (resampling the same
+    throw, e.g. for scaling benchmarks); the via time keeps its value in seconds.
+    """
+    p = params.planner
+    mode = mode or p["task.mode"]
+    arm = arm_model_from_params(params.model_dict())
+    dt = dt or params.model["model.control_period"]
+    horizon_s = horizon_s or p["task.horizon"]
+    horizon = int(round(horizon_s / dt))
+    weights = {k.split(".")[-1]: v for k, v in p.items() if k.startswith(f"cost.{mode}.")}
+    cost = ThrowCost(
+        mode=MODE_CODES[mode],
+        w_pam=weights["w_pam"], w_motor=weights["w_motor"],
+        w_via_theta=weights["w_via_theta"], w_via_theta_dot=weights["w_via_theta_dot"],
+        w_final_theta=weights["w_final_theta"],
+        w_final_theta_dot=weights["w_final_theta_dot"],
+        w_range=p["cost.w_range"],
+        theta_lower=params.model["model.theta_lower"],
+        theta_upper=params.model["model.theta_upper"],
+        via_index=int(round(p["task.via_time"] / dt)),
+        via_theta=p["task.via_theta"], via_theta_dot=p["task.via_theta_dot"],
+        final_theta=p["task.final_theta"], final_theta_dot=p["task.final_theta_dot"],
+    )
+    data = ThrowData(arm=arm, law=planner_force_law(arm),
+                     eps=float(eps or p["solver.smoothing_force"]), dt=float(dt), cost=cost)
+    x0 = np.array([p["task.initial_theta"], p["task.initial_theta_dot"],
+                   p["task.initial_pressure_mpa"]])
+    u_min = np.tile([0.0, -params.model["model.tau_motor_max"]], (horizon, 1))
+    u_max = np.tile([params.model["model.p_ref_max_mpa"], params.model["model.tau_motor_max"]],
+                    (horizon, 1))
+    return ThrowSpec(data, horizon, x0, u_min, u_max)
+
+
+def make_problem(spec: ThrowSpec, eps: float | None = None) -> Problem:
+    """The generic solver's view of the throw, optionally with another smoothing width."""
+    data = spec.data if eps is None else spec.data._replace(eps=float(eps))
+    return Problem(
+        x0=spec.x0, u_min=spec.u_min, u_max=spec.u_max, horizon=spec.horizon,
+        step=throw_step, step_jacobians=throw_step_jacobians,
+        running_cost=throw_running_cost,
+        running_cost_derivatives=throw_running_cost_derivatives,
+        final_cost=throw_final_cost, final_cost_derivatives=throw_final_cost_derivatives,
+        data=data,
+    )
+
+
+def effort_series(xs: np.ndarray, data: ThrowData) -> np.ndarray:
+    """c(x_k) along a trajectory (N+1,)."""
+    return np.array([_effort(x, data)[0] for x in xs])
+
