@@ -36,6 +36,10 @@
       p_ref_max_mpa: 0.8           # MPa, valve command limit [assumed]: rated maximum
       tau_motor_max: 2.0           # N m, |tau_m| limit [assumed]: a light motor (MODEL.md 6)
       force_model: clamped         # clamped: F = max(0, F_lin) [corrected]; paper_affine: eq. (2) as printed
+    start:                         # the rest state a throw starts from (x_0), and the plant resets to
+      theta: 0.0                   # rad
+      theta_dot: 0.0               # rad/s
+      pressure_mpa: 0.0            # MPa
 
 pam_planner:
   ros__parameters:
@@ -47,9 +51,6 @@ pam_planner:
       via_theta_dot: 4.0           # rad/s, target velocity at T_th
       final_theta: 0.31            # rad, target angle at T_f
       final_theta_dot: -2.0        # rad/s, target velocity at T_f
-      initial_theta: 0.0           # rad, x_0
-      initial_theta_dot: 0.0       # rad/s, x_0
-      initial_pressure_mpa: 0.0    # MPa, x_0
     cost:
       pressure:                    # weights of J_P (Fig. 4 caption)
         w_via_theta: 1.0e+5

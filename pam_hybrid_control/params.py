@@ -104,6 +104,9 @@ MODEL_SCHEMA: dict[str, Spec] = {
     "model.p_ref_max_mpa": _pos("MPa", "valve command limit"),
     "model.tau_motor_max": _pos("N m", "motor torque limit |tau_m|"),
     "model.force_model": Spec(str, "", "force law", choices=("clamped", "paper_affine")),
+    "start.theta": _num("rad", "start (rest) angle of a throw"),
+    "start.theta_dot": _num("rad/s", "start velocity of a throw"),
+    "start.pressure_mpa": _nonneg("MPa", "start PAM pressure of a throw"),
 }
 
 PLANNER_SCHEMA: dict[str, Spec] = {
@@ -114,9 +117,6 @@ PLANNER_SCHEMA: dict[str, Spec] = {
     "task.via_theta_dot": _num("rad/s", "target velocity at T_th"),
     "task.final_theta": _num("rad", "target angle at T_f"),
     "task.final_theta_dot": _num("rad/s", "target velocity at T_f"),
-    "task.initial_theta": _num("rad", "initial angle"),
-    "task.initial_theta_dot": _num("rad/s", "initial velocity"),
-    "task.initial_pressure_mpa": _nonneg("MPa", "initial PAM pressure"),
     **{f"cost.pressure.{k}": v for k, v in _weights().items()},
     **{f"cost.torque.{k}": v for k, v in _weights().items()},
     "cost.w_range": _nonneg("1/(rad^2 s)", "movable-range penalty weight"),
@@ -259,8 +259,9 @@ class Params:
     monitor: dict[str, Any]
 
     def model_dict(self) -> dict[str, Any]:
-        """The model section without the ``model.`` prefix."""
-        return {k.removeprefix("model."): v for k, v in self.model.items()}
+        """The ``model.*`` parameters without the prefix."""
+        return {k.removeprefix("model."): v for k, v in self.model.items()
+                if k.startswith("model.")}
 
 
 def parse_params(document: dict[str, Any]) -> Params:

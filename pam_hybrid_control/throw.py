@@ -215,8 +215,8 @@ def throw_spec(params: Params, mode: str | None = None, eps: float | None = None
     )
     data = ThrowData(arm=arm, law=planner_force_law(arm),
                      eps=float(eps or p["solver.smoothing_force"]), dt=float(dt), cost=cost)
-    x0 = np.array([p["task.initial_theta"], p["task.initial_theta_dot"],
-                   p["task.initial_pressure_mpa"]])
+    x0 = np.array([params.model["start.theta"], params.model["start.theta_dot"],
+                   params.model["start.pressure_mpa"]])
     u_min = np.tile([0.0, -params.model["model.tau_motor_max"]], (horizon, 1))
     u_max = np.tile([params.model["model.p_ref_max_mpa"], params.model["model.tau_motor_max"]],
                     (horizon, 1))

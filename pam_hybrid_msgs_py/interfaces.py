@@ -1,0 +1,255 @@
+"""Topic and service names, message types, QoS, units and message builders.
+
+Standard message types only. Angles in rad, velocities in rad/s, torques in
+N m, pressures in Pa, stamps in ROS time. See docs/interfaces.md for the table.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from builtin_interfaces.msg import Duration, Time
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import FluidPressure, JointState
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+__all__ = [
+    "PACKAGE", "PLANNER_NODE", "PLANT_NODE", "MONITOR_NODE", "JOINT_NAME",
+    "PAM_CHANNELS", "Topic", "Service", "JOINT_STATES", "PAM_PRESSURE",
+    "PRESSURE_COMMAND", "MOTOR_COMMAND", "PLAN_REFERENCE", "PLAN_PAM", "PLAN_EVENTS",
+    "TRACKING_ERROR", "DIAGNOSTICS", "PLAN_THROW", "RESET", "LAST_SUMMARY", "STREAM_QOS", "PLAN_QOS",
+    "EVENT_QOS", "TOPICS", "MessageError", "pa_from_mpa", "mpa_from_pa", "to_time",
+    "from_time", "to_duration", "from_duration", "pressure_msg", "parse_pressure",
+    "joint_state_msg", "parse_joint_state", "motor_command_msg", "parse_motor_command",
+    "trajectory_msg", "parse_trajectory", "event_msg", "parse_event",
+]
+
+PACKAGE = "pam_hybrid"
+PLANNER_NODE = "pam_planner"
+PLANT_NODE = "pam_plant"
+MONITOR_NODE = "pam_monitor"
+JOINT_NAME = "pam_joint"
+# Channels of the pressure side of the plan (positions of plan/pam, SI units).
+PAM_CHANNELS = ("pam_pressure", "pam_pressure_command", "pam_torque")
+
+PA_PER_MPA = 1.0e6
+
+# Streams: reliable so the monitor records every sample; deep enough to hold
+# the commands sent one lead time ahead of when they apply.
+STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                        reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+# The plan: the latest one stays available to late joiners.
+PLAN_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Throw events: a few kept for a monitor that starts late.
+EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+@dataclass(frozen=True)
+class Topic:
+    """A topic: name (relative: remappable, namespaced), type, QoS and units."""
+
+    name: str
+    type: Any
+    qos: QoSProfile
+    units: str
+
+    @property
+    def type_name(self) -> str:
+        """Full ROS type name, e.g. ``sensor_msgs/msg/JointState``."""
+        module = self.type.__module__.split(".")[0]
+        return f"{module}/msg/{self.type.__name__}"
+
+
+@dataclass(frozen=True)
+class Service:
+    """A service: name (``~/`` = private to the node that serves it) and type."""
+
+    name: str
+    type: Any
+    node: str
+
+    @property
+    def full_name(self) -> str:
+        """The absolute name a client calls, e.g. ``/pam_planner/plan_throw``."""
+        return "/" + self.node + self.name[1:] if self.name.startswith("~") else self.name
+
+
+JOINT_STATES = Topic("joint_states", JointState, STREAM_QOS,
+                     "position rad, velocity rad/s, effort N m (tau_m + tau_p applied)")
+PAM_PRESSURE = Topic("pam/pressure", FluidPressure, STREAM_QOS, "fluid_pressure Pa (measured P)")
+PRESSURE_COMMAND = Topic("pam/pressure_command", FluidPressure, STREAM_QOS,
+                         "fluid_pressure Pa (P_ref); stamp = time it applies at")
+MOTOR_COMMAND = Topic("motor/torque_command", JointState, STREAM_QOS,
+                      "effort N m (tau_m); stamp = time it applies at")
+PLAN_REFERENCE = Topic("plan/reference", JointTrajectory, PLAN_QOS,
+                       "positions rad, velocities rad/s, effort N m (tau_m); "
+                       "header.stamp = execution start")
+PLAN_PAM = Topic("plan/pam", JointTrajectory, PLAN_QOS,
+                 "channels pam_pressure Pa, pam_pressure_command Pa, pam_torque N m "
+                 "in positions; header.stamp = execution start")
+PLAN_EVENTS = Topic("plan/events", String, EVENT_QOS,
+                    "JSON: throw id, event (started, finished, aborted), plan summary")
+TRACKING_ERROR = Topic("tracking/error", JointState, STREAM_QOS,
+                       "position rad, velocity rad/s: measured minus planned")
+DIAGNOSTICS = Topic("diagnostics", DiagnosticArray, EVENT_QOS,
+                    "the plant's counters (saturations, rejected commands, command timeouts, "
+                    "safe state) as key/value pairs; at 2 Hz and on every change")
+TOPICS = (JOINT_STATES, PAM_PRESSURE, PRESSURE_COMMAND, MOTOR_COMMAND, PLAN_REFERENCE,
+          PLAN_PAM, PLAN_EVENTS, TRACKING_ERROR, DIAGNOSTICS)
+
+PLAN_THROW = Service("~/plan_throw", Trigger, PLANNER_NODE)
+RESET = Service("~/reset", Trigger, PLANT_NODE)
+LAST_SUMMARY = Service("~/last_summary", Trigger, MONITOR_NODE)
+
+
+class MessageError(ValueError):
+    """A message that is badly formed for its topic (wrong joint, empty field)."""
+
+
+def pa_from_mpa(pressure_mpa: float) -> float:
+    """MPa (model) -> Pa (wire)."""
+    return pressure_mpa * PA_PER_MPA
+
+
+def mpa_from_pa(pressure_pa: float) -> float:
+    """Pa (wire) -> MPa (model)."""
+    return pressure_pa / PA_PER_MPA
+
+
+def to_time(seconds: float) -> Time:
+    """Seconds of ROS time -> builtin_interfaces/Time."""
+    nanoseconds = int(round(seconds * 1e9))
+    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
+def from_time(stamp: Time) -> float:
+    """builtin_interfaces/Time -> seconds."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def to_duration(seconds: float) -> Duration:
+    nanoseconds = int(round(seconds * 1e9))
+    return Duration(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
+def from_duration(duration: Duration) -> float:
+    return duration.sec + duration.nanosec * 1e-9
+
+
+def pressure_msg(stamp: float, pressure_mpa: float) -> FluidPressure:
+    """A FluidPressure in Pa from a model pressure in MPa."""
+    msg = FluidPressure()
+    msg.header.stamp = to_time(stamp)
+    msg.fluid_pressure = pa_from_mpa(pressure_mpa)
+    return msg
+
+
+def parse_pressure(msg: FluidPressure) -> tuple[float, float]:
+    """(stamp s, pressure MPa) of a FluidPressure; the value may be non-finite."""
+    return from_time(msg.header.stamp), mpa_from_pa(msg.fluid_pressure)
+
+
+def joint_state_msg(stamp: float, theta: float, theta_dot: float, effort: float) -> JointState:
+    msg = JointState()
+    msg.header.stamp = to_time(stamp)
+    msg.name = [JOINT_NAME]
+    msg.position = [float(theta)]
+    msg.velocity = [float(theta_dot)]
+    msg.effort = [float(effort)]
+    return msg
+
+
+def _joint_index(msg: JointState) -> int:
+    try:
+        return list(msg.name).index(JOINT_NAME)
+    except ValueError:
+        raise MessageError(f"no joint named '{JOINT_NAME}' in {list(msg.name)}") from None
+
+
+def parse_joint_state(msg: JointState) -> tuple[float, float, float]:
+    """(stamp s, theta rad, theta_dot rad/s) of our joint."""
+    i = _joint_index(msg)
+    if len(msg.position) <= i or len(msg.velocity) <= i:
+        raise MessageError("joint state without position or velocity for our joint")
+    return from_time(msg.header.stamp), float(msg.position[i]), float(msg.velocity[i])
+
+
+def motor_command_msg(stamp: float, torque: float) -> JointState:
+    msg = JointState()
+    msg.header.stamp = to_time(stamp)
+    msg.name = [JOINT_NAME]
+    msg.effort = [float(torque)]
+    return msg
+
+
+def parse_motor_command(msg: JointState) -> tuple[float, float]:
+    """(stamp s, tau_m N m); raises MessageError if the joint or effort is missing."""
+    i = _joint_index(msg)
+    if len(msg.effort) <= i:
+        raise MessageError("motor command without an effort for our joint")
+    return from_time(msg.header.stamp), float(msg.effort[i])
+
+
+def trajectory_msg(start: float, period: float, joint_names: tuple[str, ...] | list[str],
+                   positions, velocities=None, efforts=None) -> JointTrajectory:
+    """A JointTrajectory sampled every ``period`` s from ``start``; arrays (K, J)."""
+    msg = JointTrajectory()
+    msg.header.stamp = to_time(start)
+    msg.joint_names = list(joint_names)
+    for k in range(len(positions)):
+        point = JointTrajectoryPoint()
+        point.positions = [float(v) for v in positions[k]]
+        if velocities is not None:
+            point.velocities = [float(v) for v in velocities[k]]
+        if efforts is not None:
+            point.effort = [float(v) for v in efforts[k]]
+        point.time_from_start = to_duration(k * period)
+        msg.points.append(point)
+    return msg
+
+
+def parse_trajectory(msg: JointTrajectory) -> dict[str, Any]:
+    """Arrays of a trajectory: ``start`` s, ``t`` (K,), ``positions``/``velocities``/
+    ``effort`` lists of rows, ``joint_names``."""
+    return {
+        "start": from_time(msg.header.stamp),
+        "joint_names": list(msg.joint_names),
+        "t": [from_duration(p.time_from_start) for p in msg.points],
+        "positions": [list(p.positions) for p in msg.points],
+        "velocities": [list(p.velocities) for p in msg.points],
+        "effort": [list(p.effort) for p in msg.points],
+    }
+
+
+def event_msg(event: dict[str, Any]) -> String:
+    """A throw event (JSON object) on plan/events."""
+    return String(data=json.dumps(event, allow_nan=False, default=_json_default))
+
+
+def parse_event(msg: String) -> dict[str, Any]:
+    try:
+        event = json.loads(msg.data)
+    except json.JSONDecodeError as err:
+        raise MessageError(f"plan event is not JSON: {err}") from None
+    if not isinstance(event, dict) or "event" not in event or "throw_id" not in event:
+        raise MessageError("plan event needs 'event' and 'throw_id'")
+    return event
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
