@@ -131,6 +131,13 @@ PLANT_SCHEMA: dict[str, Spec] = {
     "substeps": Spec(int, "", "RK4 substeps per control period", low=1, high=1000),
     "command_timeout": _pos("s", "command silence that triggers the safe state"),
     "extra_delay_ticks": Spec(int, "ticks", "deliberate input delay", low=0, high=1000),
+    "seed": Spec(int, "", "seed of the pressure-sensor noise (re-seeded at every reset)",
+                 low=0, high=2**31 - 1),
+    "mismatch.inertia_scale": _pos("", "plant inertia = scale * model.inertia", high=100.0),
+    "mismatch.friction_scale": _nonneg("", "plant friction = scale * model.friction"),
+    "mismatch.force_scale": _nonneg("", "plant PAM force = scale * modelled force"),
+    "mismatch.pressure_noise_pa": _nonneg("Pa", "std of Gaussian noise on the measured "
+                                          "pressure (physics uses the true pressure)"),
 }
 
 MONITOR_SCHEMA: dict[str, Spec] = {
@@ -146,11 +153,34 @@ SCHEMA: dict[str, dict[str, Spec]] = {
 
 
 def default_params_path() -> Path:
-    """The packaged ``pam_hybrid.yaml`` (installed beside the package), else the repo's."""
-    packaged = resources.files("pam_hybrid_control") / "config" / "pam_hybrid.yaml"
-    if packaged.is_file():
-        return Path(str(packaged))
-    return Path(__file__).resolve().parent.parent / "config" / "pam_hybrid.yaml"
+    """The default ``pam_hybrid.yaml``.
+
+    In a source checkout (running from the tree, an editable pip install or
+    colcon --symlink-install) the repository's ``config/pam_hybrid.yaml``, so
+    that edits there take effect; otherwise the installed copy in
+    ``share/pam_hybrid/config`` of the package's ament prefix or of
+    ``sys.prefix``. If none exists, the repository path (reading it then fails
+    with an error that names it).
+    """
+    import sys
+
+    relative = Path("config") / "pam_hybrid.yaml"
+    source_root = Path(str(resources.files("pam_hybrid_control"))).resolve().parent
+    in_checkout = source_root / relative
+    if in_checkout.is_file() and (source_root / "package.xml").is_file():
+        return in_checkout
+    candidates = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        candidates.append(Path(get_package_share_directory("pam_hybrid")) / relative)
+    except (ImportError, LookupError, OSError, ValueError):
+        pass  # not in the ament index (or no AMENT_PREFIX_PATH): try sys.prefix
+    candidates.append(Path(sys.prefix) / "share" / "pam_hybrid" / relative)
+    for candidate in candidates:
+        if candidate.is_file():
+            return candidate
+    return in_checkout
 
 
 def flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
