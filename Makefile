@@ -16,10 +16,12 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 
 setup: $(WARMED)
 
-$(INSTALLED): setup.py setup.cfg pyproject.toml package.xml
+# Also redone when a file installed as a copy (data files) changes.
+$(INSTALLED): setup.py setup.cfg pyproject.toml package.xml config/pam_hybrid.yaml \
+		$(wildcard scripts/*) resource/pam_hybrid
 	@test -x $(VPY) || { echo "creating $(VENV) with $$(command -v $(PYTHON))"; \
 		$(PYTHON) -m venv $(VENV); }
-	$(VPY) -m pip install --quiet -e '.[test]'
+	$(VPY) -m pip install --quiet --quiet -e '.[test]'
 	@touch $@
 
 # Compiles the numba kernels into their cache once, so that later processes

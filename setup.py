@@ -13,6 +13,7 @@ import re
 from pathlib import Path
 
 from setuptools import setup
+from setuptools.dist import Distribution
 
 HERE = Path(__file__).resolve().parent
 PACKAGE = "pam_hybrid"
@@ -20,7 +21,21 @@ VERSION = re.search(r"<version>\s*([^<\s]+)\s*</version>",
                     (HERE / "package.xml").read_text()).group(1)
 EXECUTABLES = ("planner", "plant", "monitor")
 
+
+class _Distribution(Distribution):
+    """Makes ``pip install -e .`` install the data files too.
+
+    setuptools' editable_wheel installs them only if the distribution answers
+    ``has_data()``, a method it does not define (it has ``has_data_files()``),
+    so an editable install would silently lack the ament index marker and the
+    lib/pam_hybrid wrappers. Regular installs and colcon are unaffected.
+    """
+
+    def has_data(self) -> bool:
+        return bool(self.has_data_files())
+
 setup(
+    distclass=_Distribution,
     name=PACKAGE,
     version=VERSION,
     description="iLQG planning and simulated execution for a pneumatic-electric hybrid arm",

@@ -158,9 +158,9 @@ def default_params_path() -> Path:
     In a source checkout (running from the tree, an editable pip install or
     colcon --symlink-install) the repository's ``config/pam_hybrid.yaml``, so
     that edits there take effect; otherwise the installed copy in
-    ``share/pam_hybrid/config`` of the package's ament prefix or of
-    ``sys.prefix``. If none exists, the repository path (reading it then fails
-    with an error that names it).
+    ``share/pam_hybrid/config`` of the package's ament prefix, of the prefix
+    the package is installed in, or of ``sys.prefix``. If none exists, the
+    repository path (reading it then fails with an error that names it).
     """
     import sys
 
@@ -175,8 +175,11 @@ def default_params_path() -> Path:
 
         candidates.append(Path(get_package_share_directory("pam_hybrid")) / relative)
     except (ImportError, LookupError, OSError, ValueError):
-        pass  # not in the ament index (or no AMENT_PREFIX_PATH): try sys.prefix
-    candidates.append(Path(sys.prefix) / "share" / "pam_hybrid" / relative)
+        pass  # not in the ament index (or no AMENT_PREFIX_PATH): try the prefixes
+    # <prefix>/lib/pythonX.Y/site-packages/pam_hybrid_control: the prefix it was
+    # installed into (colcon's install/pam_hybrid, a venv), then the interpreter's.
+    for prefix in (source_root.parent.parent.parent, Path(sys.prefix)):
+        candidates.append(prefix / "share" / "pam_hybrid" / relative)
     for candidate in candidates:
         if candidate.is_file():
             return candidate
