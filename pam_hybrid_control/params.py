@@ -131,13 +131,6 @@ PLANT_SCHEMA: dict[str, Spec] = {
     "substeps": Spec(int, "", "RK4 substeps per control period", low=1, high=1000),
     "command_timeout": _pos("s", "command silence that triggers the safe state"),
     "extra_delay_ticks": Spec(int, "ticks", "deliberate input delay", low=0, high=1000),
-    "seed": Spec(int, "", "seed of the pressure-sensor noise (re-seeded at every reset)",
-                 low=0, high=2**31 - 1),
-    "mismatch.inertia_scale": _pos("", "plant inertia = scale * model.inertia", high=100.0),
-    "mismatch.friction_scale": _nonneg("", "plant friction = scale * model.friction"),
-    "mismatch.force_scale": _nonneg("", "plant PAM force = scale * modelled force"),
-    "mismatch.pressure_noise_pa": _nonneg("Pa", "std of Gaussian noise on the measured "
-                                          "pressure (physics uses the true pressure)"),
 }
 
 MONITOR_SCHEMA: dict[str, Spec] = {
