@@ -51,6 +51,8 @@ pam_planner:
       via_theta_dot: 4.0           # rad/s, target velocity at T_th
       final_theta: 0.31            # rad, target angle at T_f
       final_theta_dot: -2.0        # rad/s, target velocity at T_f
+      tolerance_theta: 0.01        # rad, a plan that misses a target angle by more is refused
+      tolerance_theta_dot: 0.1     # rad/s, likewise for the target velocities
     cost:
       pressure:                    # weights of J_P (Fig. 4 caption)
         w_via_theta: 1.0e+5
@@ -67,11 +69,21 @@ pam_planner:
         w_pam: 10.0                # on tau_p^2 [N^-2 m^-2 s^-1]
         w_motor: 1.0
       w_range: 1.0e+5              # movable-range penalty, per rad^2 s
-    solver:
-      smoothing_force: 1.0         # N, eps_F: softplus width of the planner's force clamp
-      max_iterations: 300          # per continuation stage
-      tolerance: 1.0e-7            # relative cost change that ends a stage
-      gradient_tolerance: 1.0e-5   # ends a stage when the feed-forward step is this small
+    solver:                        # box-constrained iLQG and its cold start (docs/planner.md)
+      smoothing_force: 1.0         # N, eps_F: softplus width of the planned force clamp [assumed]
+      max_iterations: 1000         # iLQG iterations per solve
+      tolerance: 1.0e-7            # relative cost change that ends a final solve
+      stage_tolerance: 1.0e-7      # relative cost change that ends an intermediate solve
+      gradient_tolerance: 1.0e-5   # ends a solve when the feed-forward step is this small
+      starts:                      # cold-start families, all solved, cheapest plan kept
+        pressure: [motor_only, terminal_burst]
+        torque: [motor_only, precharge]
+      burst_min_duration: 0.14     # s, terminal valve bursts tried: full command for the last
+      burst_max_duration: 0.22     # s   d seconds, d from min to max in strides of periods
+      burst_stride: 1              # periods
+      burst_candidates: 2          # best-ranked bursts solved in full
+      precharge_levels_mpa: [0.6, 0.62, 0.64, 0.66, 0.67]  # MPa, constant valve starts
+      continuation_widths: [300.0, 100.0, 30.0, 10.0, 3.0]  # N, eps_F stages before the last
     execution:
       lead_time: 0.004             # s, commands are sent this far ahead of the time they apply at
 
@@ -80,7 +92,16 @@ pam_plant:
     substeps: 4                    # RK4 substeps per control period (1 ms)
     command_timeout: 0.1           # s, no command this long during a throw -> safe state
     extra_delay_ticks: 0           # deliberate input delay for experiments, whole periods
+    seed: 0                        # seed of the pressure-sensor noise RNG, re-seeded at every reset
+    mismatch:                      # deliberate plant-vs-model mismatch; defaults = none
+      inertia_scale: 1.0           # [-], plant inertia = scale * model.inertia
+      friction_scale: 1.0          # [-], plant viscous friction = scale * model.friction
+      force_scale: 1.0             # [-], plant PAM force = scale * the modelled force
+      pressure_noise_pa: 0.0       # Pa, std of Gaussian noise on the measured pressure (physics uses the true P)
 
 pam_monitor:
   ros__parameters:
-    record_dir: runs               # where each throw's record folder is written
+    record_dir: runs               # where each throw's record folder is written (relative: to the monitor's working folder)
+    end_margin: 1.0                # s, after the horizon: wait this long for 'finished' and the last samples, then close
+    close_delay: 0.1               # s, keep recording this long after a throw finished (trailing messages)
+    pre_roll: 1.0                  # s, messages from before the 'started' event (plan, early commands) go into the record

@@ -35,117 +35,87 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from .linalg import cholesky, cholesky_solve, matmul, matmul_tn, matvec, matvec_t, quad_form
+
 # --------------------------------------------------------------------------
-# Small dense linear algebra for the box QP (m is tiny; no LAPACK call needed)
+# The box QP of the backward pass
 
 
 @njit(cache=True)
-def _cholesky(matrix: np.ndarray):
-    """Lower Cholesky factor of a symmetric matrix; ok=False if not positive definite."""
-    n = matrix.shape[0]
-    lower = np.zeros((n, n))
+def _masked(hessian: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """H restricted to the free set, padded with identity rows/columns for the
+    clamped controls, so that one full-size factorisation serves the subset."""
+    n = hessian.shape[0]
+    out = np.zeros((n, n))
     for i in range(n):
-        for j in range(i + 1):
-            s = matrix[i, j]
-            for p in range(j):
-                s -= lower[i, p] * lower[j, p]
-            if i == j:
-                if s <= 0.0:
-                    return lower, False
-                lower[i, i] = np.sqrt(s)
-            else:
-                lower[i, j] = s / lower[j, j]
-    return lower, True
+        for j in range(n):
+            if free[i] and free[j]:
+                out[i, j] = hessian[i, j]
+        if not free[i]:
+            out[i, i] = 1.0
+    return out
 
 
 @njit(cache=True)
-def _cholesky_solve(lower: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Solve (L L^T) X = rhs for X; rhs of shape (n, k)."""
-    n, cols = rhs.shape
-    y = np.empty((n, cols))
-    for c in range(cols):
-        for i in range(n):
-            s = rhs[i, c]
-            for p in range(i):
-                s -= lower[i, p] * y[p, c]
-            y[i, c] = s / lower[i, i]
-        for i in range(n - 1, -1, -1):
-            s = y[i, c]
-            for p in range(i + 1, n):
-                s -= lower[p, i] * y[p, c]
-            y[i, c] = s / lower[i, i]
-    return y
+def _clamped_set(x, grad, lower, upper):
+    n = x.shape[0]
+    clamped = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        clamped[i] = (x[i] <= lower[i] and grad[i] > 0.0) or (x[i] >= upper[i] and grad[i] < 0.0)
+    return clamped
+
+
+@njit(cache=True)
+def _qp_value(hessian, gradient, x):
+    return x @ gradient + 0.5 * x @ matvec(hessian, x)
 
 
 @njit(cache=True)
 def box_qp(hessian: np.ndarray, gradient: np.ndarray, lower: np.ndarray,
            upper: np.ndarray, x_init: np.ndarray, max_iter: int = 100):
-    """Minimise 0.5 x'Hx + g'x subject to lower <= x <= upper (projected Newton).
+    """Minimise 0.5 x'Hx + g'x subject to lower <= x <= upper (projected Newton,
+    Tassa et al. 2014, Alg. 1).
 
-    Returns ``(x, free, chol_free, ok)``: the minimiser, a boolean mask of the
-    controls not held at a bound, the Cholesky factor of H restricted to them,
-    and ok=False if that block is not positive definite.
+    Returns ``(x, free, chol, ok)``: the minimiser, a boolean mask of the
+    controls not held at a bound, the Cholesky factor of H on the free set
+    (identity on the clamped rows), and ok=False if that block is not positive
+    definite.
     """
     n = gradient.shape[0]
     x = np.minimum(np.maximum(x_init, lower), upper)
-    free = np.ones(n, dtype=np.bool_)
-    chol = np.zeros((0, 0))
-    value = x @ gradient + 0.5 * x @ (hessian @ x)
-    factorised = False
-    for it in range(max_iter):
-        grad = gradient + hessian @ x
-        clamped = np.zeros(n, dtype=np.bool_)
-        for i in range(n):
-            clamped[i] = (x[i] <= lower[i] and grad[i] > 0.0) or \
-                         (x[i] >= upper[i] and grad[i] < 0.0)
-        new_free = ~clamped
-        if not new_free.any():
-            return x, new_free, np.zeros((0, 0)), True
-        if it == 0 or (new_free != free).any() or not factorised:
-            idx = np.where(new_free)[0]
-            sub = hessian[idx][:, idx]
-            chol, ok = _cholesky(sub)
-            if not ok:
-                return x, new_free, chol, False
-            factorised = True
-        free = new_free
-        idx = np.where(free)[0]
-        grad_norm = np.sqrt(np.sum(grad[idx] ** 2))
-        if grad_norm < 1e-10:
+    value = _qp_value(hessian, gradient, x)
+    for _ in range(max_iter):
+        grad = gradient + matvec(hessian, x)
+        clamped = _clamped_set(x, grad, lower, upper)
+        free = ~clamped
+        if not free.any():
+            break
+        chol, ok = cholesky(_masked(hessian, free))
+        if not ok:
+            return x, free, chol, False
+        if np.sqrt(np.sum((grad * free) ** 2)) < 1e-10:
             break
         # Newton step on the free set, clamped controls held where they are.
-        grad_clamped = gradient + hessian @ (x * clamped)
-        rhs = np.empty((idx.shape[0], 1))
-        for a in range(idx.shape[0]):
-            rhs[a, 0] = grad_clamped[idx[a]]
-        newton = _cholesky_solve(chol, rhs)
-        search = np.zeros(n)
-        for a in range(idx.shape[0]):
-            search[idx[a]] = -newton[a, 0] - x[idx[a]]
+        grad_clamped = (gradient + matvec(hessian, x * clamped)) * free
+        newton = cholesky_solve(chol, grad_clamped.reshape(n, 1))[:, 0]
+        search = (-newton - x) * free
         descent = search @ grad
         if descent >= -1e-15:
             break
         step = 1.0
-        candidate = np.minimum(np.maximum(x + step * search, lower), upper)
-        cand_value = candidate @ gradient + 0.5 * candidate @ (hessian @ candidate)
-        while (cand_value - value) / (step * descent) < 0.1:
+        candidate = np.minimum(np.maximum(x + search, lower), upper)
+        cand_value = _qp_value(hessian, gradient, candidate)
+        while (cand_value - value) / (step * descent) < 0.1 and step > 1e-20:
             step *= 0.6
-            if step < 1e-20:
-                break
             candidate = np.minimum(np.maximum(x + step * search, lower), upper)
-            cand_value = candidate @ gradient + 0.5 * candidate @ (hessian @ candidate)
+            cand_value = _qp_value(hessian, gradient, candidate)
         improvement = value - cand_value
-        x = candidate
-        value = cand_value
+        x, value = candidate, cand_value
         if improvement < 1e-12 * (abs(value) + 1e-30):
             break
-    # Free set and factor at the solution (needed for the feedback gains).
-    grad = gradient + hessian @ x
-    for i in range(n):
-        free[i] = not ((x[i] <= lower[i] and grad[i] > 0.0) or
-                       (x[i] >= upper[i] and grad[i] < 0.0))
-    idx = np.where(free)[0]
-    chol, ok = _cholesky(hessian[idx][:, idx])
+    # Free set and factor at the solution: the feedback gains need them.
+    free = ~_clamped_set(x, gradient + matvec(hessian, x), lower, upper)
+    chol, ok = cholesky(_masked(hessian, free))
     return x, free, chol, ok
 
 
@@ -168,7 +138,7 @@ def _rollout(step, running_cost, final_cost, data, x0, x_ref, u_ref, k_ff, gains
     xs[0] = x0
     total = 0.0
     for k in range(horizon):
-        u = u_ref[k] + alpha * k_ff[k] + gains[k] @ (xs[k] - x_ref[k])
+        u = u_ref[k] + alpha * k_ff[k] + matvec(gains[k], xs[k] - x_ref[k])
         us[k] = np.minimum(np.maximum(u, u_min[k]), u_max[k])
         total += running_cost(xs[k], us[k], k, data)
         xs[k + 1] = step(xs[k], us[k], k, data)
@@ -214,34 +184,28 @@ def _backward_pass(a, b, lx, lu, lxx, luu, lux, lx_final, lxx_final, u_ref,
     expected = np.zeros(2)
     eye_m = np.eye(m)
     for k in range(horizon - 1, -1, -1):
-        at = a[k].T
-        bt = b[k].T
-        q_x = lx[k] + at @ v_x
-        q_u = lu[k] + bt @ v_x
-        q_xx = lxx[k] + at @ v_xx @ a[k]
-        q_ux = lux[k] + bt @ v_xx @ a[k]
-        q_uu = luu[k] + bt @ v_xx @ b[k]
+        q_x = lx[k] + matvec_t(a[k], v_x)
+        q_u = lu[k] + matvec_t(b[k], v_x)
+        v_xx_a = matmul(v_xx, a[k])
+        q_xx = lxx[k] + matmul_tn(a[k], v_xx_a)
+        q_ux = lux[k] + matmul_tn(b[k], v_xx_a)
+        q_uu = luu[k] + quad_form(b[k], v_xx)
         q_uu = 0.5 * (q_uu + q_uu.T)
         step, free, chol, ok = box_qp(q_uu + mu * eye_m, q_u, u_min[k] - u_ref[k],
                                       u_max[k] - u_ref[k], k_prev[k])
         if not ok:
             return k, k_ff, gains, expected
-        gain = np.zeros((m, n))
-        idx = np.where(free)[0]
-        if idx.shape[0] > 0:
-            rhs = np.empty((idx.shape[0], n))
-            for r in range(idx.shape[0]):
-                rhs[r] = q_ux[idx[r]]
-            solved = _cholesky_solve(chol, rhs)
-            for r in range(idx.shape[0]):
-                gain[idx[r]] = -solved[r]
+        # Feedback only through the free controls; clamped rows stay zero.
+        rhs = q_ux * free.reshape(m, 1)
+        gain = -cholesky_solve(chol, rhs)
         k_ff[k] = step
         gains[k] = gain
+        q_uu_step = matvec(q_uu, step)
         expected[0] += step @ q_u
-        expected[1] += 0.5 * step @ (q_uu @ step)
-        gt = gain.T
-        v_x = q_x + gt @ (q_uu @ step) + gt @ q_u + q_ux.T @ step
-        v_xx = q_xx + gt @ q_uu @ gain + gt @ q_ux + q_ux.T @ gain
+        expected[1] += 0.5 * step @ q_uu_step
+        v_x = q_x + matvec_t(gain, q_uu_step + q_u) + matvec_t(q_ux, step)
+        gt_q_ux = matmul_tn(gain, q_ux)
+        v_xx = q_xx + quad_form(gain, q_uu) + gt_q_ux + gt_q_ux.T
         v_xx = 0.5 * (v_xx + v_xx.T)
     return -1, k_ff, gains, expected
 

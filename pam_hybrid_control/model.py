@@ -27,6 +27,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from .linalg import matmul
+
 N_STATE = 3
 N_INPUT = 2
 THETA, THETA_DOT, PRESSURE = 0, 1, 2
@@ -37,6 +39,20 @@ FORCE_CLAMPED = 0  # exact max(0, F_lin): the plant
 FORCE_SOFTPLUS = 1  # eps * log(1 + exp(F_lin / eps)): the planner
 FORCE_AFFINE = 2  # eq. (2) as printed, for comparison only
 FORCE_MODEL_NAMES = ("clamped", "paper_affine")
+
+
+class ForceLaw(NamedTuple):
+    """How the muscle force is computed from F_lin (eq. 2).
+
+    ``kind`` is a FORCE_* code; ``width`` [N] is the softplus width eps_F;
+    ``affine_weight`` in [0, 1] blends the softplus with the unclamped F_lin,
+    ``w F_lin + (1 - w) softplus``: the planner's continuation starts from the
+    paper's affine model (w = 1), where the dead zone has a gradient.
+    """
+
+    kind: int
+    width: float = 1.0
+    affine_weight: float = 0.0
 
 
 class ArmModel(NamedTuple):
@@ -89,9 +105,16 @@ def arm_model_from_params(model: dict) -> ArmModel:
     )
 
 
-def planner_force_law(arm: ArmModel) -> int:
-    """The law the planner differentiates: softplus in place of the exact clamp."""
-    return FORCE_SOFTPLUS if arm.force_law == FORCE_CLAMPED else arm.force_law
+def plant_force_law(arm: ArmModel) -> ForceLaw:
+    """The exact law of the arm's force model (the plant's)."""
+    return ForceLaw(arm.force_law, 1.0, 0.0)
+
+
+def planner_force_law(arm: ArmModel, width: float, affine_weight: float = 0.0) -> ForceLaw:
+    """The law the planner differentiates: softplus of ``width`` [N] in place of the clamp."""
+    if arm.force_law == FORCE_AFFINE:
+        return ForceLaw(FORCE_AFFINE, width, 1.0)
+    return ForceLaw(FORCE_SOFTPLUS, float(width), float(affine_weight))
 
 
 # --------------------------------------------------------------------------
@@ -132,36 +155,39 @@ def affine_force(pressure: float, theta: float, arm: ArmModel):
 
 
 @njit(cache=True)
-def muscle_force(pressure: float, theta: float, arm: ArmModel, law: int, eps: float):
+def muscle_force(pressure: float, theta: float, arm: ArmModel, law: ForceLaw):
     """PAM force F [N] under ``law`` with partials dF/dP, dF/dtheta.
 
-    ``eps`` [N] is the softplus width, used only by FORCE_SOFTPLUS. The exact
-    clamp has a zero derivative in the dead zone (F_lin <= 0).
+    The exact clamp has a zero derivative in the dead zone (F_lin <= 0).
     """
     f_lin, d_p, d_th = affine_force(pressure, theta, arm)
     f_lin *= arm.force_scale
     d_p *= arm.force_scale
     d_th *= arm.force_scale
-    if law == FORCE_AFFINE:
+    if law.kind == FORCE_AFFINE:
         return f_lin, d_p, d_th
-    if law == FORCE_CLAMPED:
+    if law.kind == FORCE_CLAMPED:
         if f_lin > 0.0:
             return f_lin, d_p, d_th
         return 0.0, 0.0, 0.0
-    z = f_lin / eps
+    z = f_lin / law.width
     if z > 35.0:
-        return f_lin, d_p, d_th
-    if z < -700.0:
-        return 0.0, 0.0, 0.0
-    force = eps * math.log1p(math.exp(z))
-    slope = 1.0 / (1.0 + math.exp(-z))
+        force, slope = f_lin, 1.0
+    elif z < -700.0:
+        force, slope = 0.0, 0.0
+    else:
+        force = law.width * math.log1p(math.exp(z))
+        slope = 1.0 / (1.0 + math.exp(-z))
+    w = law.affine_weight
+    force = w * f_lin + (1.0 - w) * force
+    slope = w + (1.0 - w) * slope
     return force, slope * d_p, slope * d_th
 
 
 @njit(cache=True)
-def pam_torque(pressure: float, theta: float, arm: ArmModel, law: int, eps: float):
+def pam_torque(pressure: float, theta: float, arm: ArmModel, law: ForceLaw):
     """PAM joint torque tau_p = r F [N m] (eq. 1) with partials d/dP, d/dtheta."""
-    force, d_p, d_th = muscle_force(pressure, theta, arm, law, eps)
+    force, d_p, d_th = muscle_force(pressure, theta, arm, law)
     r = arm.pulley_radius
     return r * force, r * d_p, r * d_th
 
@@ -185,9 +211,9 @@ def lag_time_constant(pressure: float, p_ref: float, arm: ArmModel) -> float:
 
 @njit(cache=True)
 def dynamics(x: np.ndarray, u: np.ndarray, t_c: float, arm: ArmModel,
-             law: int, eps: float) -> np.ndarray:
+             law: ForceLaw) -> np.ndarray:
     """x_dot = f(x, u) with the lag time constant t_c held fixed. Shapes (3,), (2,)."""
-    tau_p, _, _ = pam_torque(x[PRESSURE], x[THETA], arm, law, eps)
+    tau_p, _, _ = pam_torque(x[PRESSURE], x[THETA], arm, law)
     xdot = np.empty(N_STATE)
     xdot[THETA] = x[THETA_DOT]
     xdot[THETA_DOT] = (tau_p + u[TAU_MOTOR] - arm.friction * x[THETA_DOT]
@@ -198,9 +224,9 @@ def dynamics(x: np.ndarray, u: np.ndarray, t_c: float, arm: ArmModel,
 
 @njit(cache=True)
 def dynamics_jacobians(x: np.ndarray, u: np.ndarray, t_c: float, arm: ArmModel,
-                       law: int, eps: float):
+                       law: ForceLaw):
     """f(x, u) and its analytic Jacobians df/dx (3, 3) and df/du (3, 2)."""
-    tau_p, dtau_dp, dtau_dth = pam_torque(x[PRESSURE], x[THETA], arm, law, eps)
+    tau_p, dtau_dp, dtau_dth = pam_torque(x[PRESSURE], x[THETA], arm, law)
     inv_i = 1.0 / arm.inertia
     xdot = np.empty(N_STATE)
     xdot[THETA] = x[THETA_DOT]
@@ -225,19 +251,19 @@ def dynamics_jacobians(x: np.ndarray, u: np.ndarray, t_c: float, arm: ArmModel,
 
 @njit(cache=True)
 def rk4_step(x: np.ndarray, u: np.ndarray, h: float, arm: ArmModel,
-             law: int, eps: float) -> np.ndarray:
+             law: ForceLaw) -> np.ndarray:
     """The planner's step (MODEL.md 3): one RK4 step of length h [s], t_c fixed at start."""
     t_c = lag_time_constant(x[PRESSURE], u[P_REF], arm)
-    k1 = dynamics(x, u, t_c, arm, law, eps)
-    k2 = dynamics(x + 0.5 * h * k1, u, t_c, arm, law, eps)
-    k3 = dynamics(x + 0.5 * h * k2, u, t_c, arm, law, eps)
-    k4 = dynamics(x + h * k3, u, t_c, arm, law, eps)
+    k1 = dynamics(x, u, t_c, arm, law)
+    k2 = dynamics(x + 0.5 * h * k1, u, t_c, arm, law)
+    k3 = dynamics(x + 0.5 * h * k2, u, t_c, arm, law)
+    k4 = dynamics(x + h * k3, u, t_c, arm, law)
     return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
 @njit(cache=True)
 def rk4_step_jacobians(x: np.ndarray, u: np.ndarray, h: float, arm: ArmModel,
-                       law: int, eps: float):
+                       law: ForceLaw):
     """The planner's step and its exact Jacobians A (3, 3), B (3, 2).
 
     Chain rule through the four stages: with x_i the stage points and F_i the
@@ -245,18 +271,18 @@ def rk4_step_jacobians(x: np.ndarray, u: np.ndarray, h: float, arm: ArmModel,
     """
     t_c = lag_time_constant(x[PRESSURE], u[P_REF], arm)
     eye = np.eye(N_STATE)
-    k1, f1x, f1u = dynamics_jacobians(x, u, t_c, arm, law, eps)
-    k2, f2x, f2u = dynamics_jacobians(x + 0.5 * h * k1, u, t_c, arm, law, eps)
-    k3, f3x, f3u = dynamics_jacobians(x + 0.5 * h * k2, u, t_c, arm, law, eps)
-    k4, f4x, f4u = dynamics_jacobians(x + h * k3, u, t_c, arm, law, eps)
+    k1, f1x, f1u = dynamics_jacobians(x, u, t_c, arm, law)
+    k2, f2x, f2u = dynamics_jacobians(x + 0.5 * h * k1, u, t_c, arm, law)
+    k3, f3x, f3u = dynamics_jacobians(x + 0.5 * h * k2, u, t_c, arm, law)
+    k4, f4x, f4u = dynamics_jacobians(x + h * k3, u, t_c, arm, law)
     d1x = f1x
     d1u = f1u
-    d2x = f2x @ (eye + 0.5 * h * d1x)
-    d2u = f2u + 0.5 * h * (f2x @ d1u)
-    d3x = f3x @ (eye + 0.5 * h * d2x)
-    d3u = f3u + 0.5 * h * (f3x @ d2u)
-    d4x = f4x @ (eye + h * d3x)
-    d4u = f4u + h * (f4x @ d3u)
+    d2x = matmul(f2x, eye + 0.5 * h * d1x)
+    d2u = f2u + 0.5 * h * matmul(f2x, d1u)
+    d3x = matmul(f3x, eye + 0.5 * h * d2x)
+    d3u = f3u + 0.5 * h * matmul(f3x, d2u)
+    d4x = matmul(f4x, eye + h * d3x)
+    d4u = f4u + h * matmul(f4x, d3u)
     x_next = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     a = eye + (h / 6.0) * (d1x + 2.0 * d2x + 2.0 * d3x + d4x)
     b = (h / 6.0) * (d1u + 2.0 * d2u + 2.0 * d3u + d4u)
@@ -269,21 +295,22 @@ def plant_step(x: np.ndarray, u: np.ndarray, period: float, substeps: int,
     """The plant's step (MODEL.md 3): RK4 substeps of period/substeps, inputs held,
     t_c re-evaluated at every substep, the exact force law of ``arm``."""
     h = period / substeps
+    law = ForceLaw(arm.force_law, 1.0, 0.0)
     for _ in range(substeps):
         t_c = lag_time_constant(x[PRESSURE], u[P_REF], arm)
-        k1 = dynamics(x, u, t_c, arm, arm.force_law, 1.0)
-        k2 = dynamics(x + 0.5 * h * k1, u, t_c, arm, arm.force_law, 1.0)
-        k3 = dynamics(x + 0.5 * h * k2, u, t_c, arm, arm.force_law, 1.0)
-        k4 = dynamics(x + h * k3, u, t_c, arm, arm.force_law, 1.0)
+        k1 = dynamics(x, u, t_c, arm, law)
+        k2 = dynamics(x + 0.5 * h * k1, u, t_c, arm, law)
+        k3 = dynamics(x + 0.5 * h * k2, u, t_c, arm, law)
+        k4 = dynamics(x + h * k3, u, t_c, arm, law)
         x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return x
 
 
 @njit(cache=True)
 def pam_torque_series(pressure: np.ndarray, theta: np.ndarray, arm: ArmModel,
-                      law: int, eps: float) -> np.ndarray:
+                      law: ForceLaw) -> np.ndarray:
     """tau_p [N m] along a trajectory, shapes (N,) -> (N,)."""
     out = np.empty(pressure.shape[0])
     for k in range(pressure.shape[0]):
-        out[k] = pam_torque(pressure[k], theta[k], arm, law, eps)[0]
+        out[k] = pam_torque(pressure[k], theta[k], arm, law)[0]
     return out

@@ -23,6 +23,7 @@ PLANT_NODE = "pam_plant"
 MONITOR_NODE = "pam_monitor"
 NODE_KEYS = (ALL_NODES, PLANNER_NODE, PLANT_NODE, MONITOR_NODE)
 COST_MODES = ("pressure", "torque")
+START_FAMILIES = ("motor_only", "terminal_burst", "precharge")
 
 
 class ParameterError(ValueError):
@@ -42,14 +43,20 @@ class Spec:
     open_low: bool = False
     open_high: bool = False
     choices: tuple[str, ...] = ()
-    length: int = 0  # for lists of floats
+    length: int = 0  # for lists: the required length, 0 = any non-empty
+    item: type = float  # for lists: float or str
 
     def allowed(self) -> str:
         """Human-readable statement of the allowed values."""
         if self.choices:
             return "one of " + ", ".join(self.choices)
         if self.kind is list:
-            return f"a list of {self.length} finite numbers"
+            count = str(self.length) if self.length else "one or more"
+            if self.item is str:
+                return f"a list of {count} of " + ", ".join(self.choices)
+            bounds = "" if self.low is None else f" >= {self.low:g}" if not self.open_low \
+                else f" > {self.low:g}"
+            return f"a list of {count} finite numbers{bounds} [{self.unit}]"
         parts = [{float: "a finite number", int: "an integer", str: "a string"}[self.kind]]
         if self.low is not None:
             parts.append(f"{'>' if self.open_low else '>='} {self.low:g}")
@@ -124,6 +131,24 @@ PLANNER_SCHEMA: dict[str, Spec] = {
     "solver.max_iterations": Spec(int, "", "iLQG iterations per stage", low=1, high=100000),
     "solver.tolerance": _pos("", "relative cost change that ends a stage", high=1.0),
     "solver.gradient_tolerance": _pos("", "feed-forward step size that ends a stage"),
+    "solver.stage_tolerance": _pos("", "relative cost change that ends an intermediate stage",
+                                   high=1.0),
+    "solver.starts.pressure": Spec(list, "", "cold-start families in pressure mode",
+                                   item=str, choices=START_FAMILIES),
+    "solver.starts.torque": Spec(list, "", "cold-start families in torque mode",
+                                 item=str, choices=START_FAMILIES),
+    "solver.continuation_widths": Spec(list, "N", "softplus widths of the precharge "
+                                       "continuation, wide to narrow", low=0.0, open_low=True),
+    "solver.precharge_levels_mpa": Spec(list, "MPa", "valve levels of the precharge starts",
+                                        low=0.0),
+    "solver.burst_min_duration": _pos("s", "shortest terminal burst tried"),
+    "solver.burst_max_duration": _pos("s", "longest terminal burst tried"),
+    "solver.burst_stride": Spec(int, "periods", "step between the burst durations tried",
+                                low=1, high=1000),
+    "solver.burst_candidates": Spec(int, "", "best bursts solved in full", low=1, high=100),
+    "task.tolerance_theta": _pos("rad", "largest planned target angle error of a usable plan"),
+    "task.tolerance_theta_dot": _pos("rad/s", "largest planned target velocity error of a "
+                                     "usable plan"),
     "execution.lead_time": _nonneg("s", "how far ahead of its time a command is sent"),
 }
 
@@ -131,10 +156,23 @@ PLANT_SCHEMA: dict[str, Spec] = {
     "substeps": Spec(int, "", "RK4 substeps per control period", low=1, high=1000),
     "command_timeout": _pos("s", "command silence that triggers the safe state"),
     "extra_delay_ticks": Spec(int, "ticks", "deliberate input delay", low=0, high=1000),
+    "seed": Spec(int, "", "seed of the pressure-sensor noise (re-seeded at every reset)",
+                 low=0, high=2**31 - 1),
+    "mismatch.inertia_scale": _pos("", "plant inertia = scale * model.inertia", high=100.0),
+    "mismatch.friction_scale": _nonneg("", "plant friction = scale * model.friction"),
+    "mismatch.force_scale": _nonneg("", "plant PAM force = scale * modelled force"),
+    "mismatch.pressure_noise_pa": _nonneg("Pa", "std of Gaussian noise on the measured "
+                                          "pressure (physics uses the true pressure)"),
 }
 
 MONITOR_SCHEMA: dict[str, Spec] = {
     "record_dir": Spec(str, "", "folder that receives one record folder per throw"),
+    "end_margin": _pos("s", "how long after the plan's horizon to wait for the 'finished' "
+                       "event and the last samples before closing a throw", high=60.0),
+    "close_delay": _num("s", "trailing messages recorded after a throw has finished",
+                        0.0, 10.0),
+    "pre_roll": _num("s", "messages kept from before a throw's 'started' event (the plan, "
+                     "commands sent ahead) and written into its record", 0.0, 60.0),
 }
 
 SCHEMA: dict[str, dict[str, Spec]] = {
@@ -213,11 +251,15 @@ def check_value(name: str, value: Any, spec: Spec) -> Any:
             raise bad(f"{value!r} is not a known value")
         return value
     elif spec.kind is list:
-        if not isinstance(value, (list, tuple)) or len(value) != spec.length:
+        if not isinstance(value, (list, tuple)) or not value or \
+                (spec.length and len(value) != spec.length):
             raise bad(f"got {value!r}")
-        items = [check_value(f"{name}[{i}]", v, Spec(float, spec.unit, ""))
-                 for i, v in enumerate(value)]
-        return items
+        item = Spec(spec.item, spec.unit, "", low=spec.low, high=spec.high,
+                    open_low=spec.open_low, open_high=spec.open_high, choices=spec.choices)
+        try:
+            return [check_value(f"{name}[{i}]", v, item) for i, v in enumerate(value)]
+        except ParameterError as err:
+            raise bad(str(err).split(": ", 1)[1].split("; allowed")[0]) from None
     if spec.low is not None and (value < spec.low or (spec.open_low and value == spec.low)):
         raise bad(f"{value:g} is out of range")
     if spec.high is not None and (value > spec.high or (spec.open_high and value == spec.high)):
@@ -236,6 +278,11 @@ def _check_model(p: dict[str, Any]) -> None:
 
 
 def _check_planner(p: dict[str, Any], period: float) -> None:
+    if p["solver.burst_max_duration"] < p["solver.burst_min_duration"]:
+        raise ParameterError("parameter 'solver.burst_max_duration': must be at least "
+                             "solver.burst_min_duration")
+    if p["solver.burst_max_duration"] > p["task.horizon"]:
+        raise ParameterError("parameter 'solver.burst_max_duration': longer than the horizon")
     horizon, via = p["task.horizon"], p["task.via_time"]
     if via >= horizon:
         raise ParameterError(f"parameter 'task.via_time': {via:g} s must lie inside the "

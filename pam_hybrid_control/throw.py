@@ -25,6 +25,7 @@ from .model import (
     THETA,
     THETA_DOT,
     ArmModel,
+    ForceLaw,
     arm_model_from_params,
     pam_torque,
     planner_force_law,
@@ -62,20 +63,19 @@ class ThrowData(NamedTuple):
     """Everything the compiled step and cost functions need."""
 
     arm: ArmModel
-    law: int  # force law the planner differentiates
-    eps: float  # N, softplus width
+    force: ForceLaw  # the law the planner differentiates (softplus, maybe blended)
     dt: float  # s
     cost: ThrowCost
 
 
 @njit(cache=True)
 def throw_step(x, u, k, data):
-    return rk4_step(x, u, data.dt, data.arm, data.law, data.eps)
+    return rk4_step(x, u, data.dt, data.arm, data.force)
 
 
 @njit(cache=True)
 def throw_step_jacobians(x, u, k, data):
-    return rk4_step_jacobians(x, u, data.dt, data.arm, data.law, data.eps)
+    return rk4_step_jacobians(x, u, data.dt, data.arm, data.force)
 
 
 @njit(cache=True)
@@ -85,7 +85,7 @@ def _effort(x, data):
     if data.cost.mode == MODE_PRESSURE:
         grad[PRESSURE] = 1.0
         return x[PRESSURE], grad
-    tau, d_p, d_th = pam_torque(x[PRESSURE], x[THETA], data.arm, data.law, data.eps)
+    tau, d_p, d_th = pam_torque(x[PRESSURE], x[THETA], data.arm, data.force)
     grad[PRESSURE] = d_p
     grad[THETA] = d_th
     return tau, grad
@@ -213,8 +213,8 @@ def throw_spec(params: Params, mode: str | None = None, eps: float | None = None
         via_theta=p["task.via_theta"], via_theta_dot=p["task.via_theta_dot"],
         final_theta=p["task.final_theta"], final_theta_dot=p["task.final_theta_dot"],
     )
-    data = ThrowData(arm=arm, law=planner_force_law(arm),
-                     eps=float(eps or p["solver.smoothing_force"]), dt=float(dt), cost=cost)
+    force = planner_force_law(arm, eps or p["solver.smoothing_force"])
+    data = ThrowData(arm=arm, force=force, dt=float(dt), cost=cost)
     x0 = np.array([params.model["start.theta"], params.model["start.theta_dot"],
                    params.model["start.pressure_mpa"]])
     u_min = np.tile([0.0, -params.model["model.tau_motor_max"]], (horizon, 1))
@@ -223,9 +223,14 @@ def throw_spec(params: Params, mode: str | None = None, eps: float | None = None
     return ThrowSpec(data, horizon, x0, u_min, u_max)
 
 
-def make_problem(spec: ThrowSpec, eps: float | None = None) -> Problem:
-    """The generic solver's view of the throw, optionally with another smoothing width."""
-    data = spec.data if eps is None else spec.data._replace(eps=float(eps))
+def make_problem(spec: ThrowSpec, eps: float | None = None,
+                 affine_weight: float = 0.0) -> Problem:
+    """The generic solver's view of the throw, optionally with another force law:
+    softplus width ``eps`` [N] and blend ``affine_weight`` (see ForceLaw)."""
+    data = spec.data
+    if eps is not None or affine_weight:
+        width = data.force.width if eps is None else eps
+        data = data._replace(force=planner_force_law(data.arm, width, affine_weight))
     return Problem(
         x0=spec.x0, u_min=spec.u_min, u_max=spec.u_max, horizon=spec.horizon,
         step=throw_step, step_jacobians=throw_step_jacobians,

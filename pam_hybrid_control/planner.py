@@ -1,0 +1,264 @@
+"""Plan the throw from a cold start: deterministic multi-start iLQG.
+
+Why starts are needed (shared/MODEL.md section 6, docs/model.md): below a
+threshold pressure of about 0.68 MPa the muscle gives no force, so from zero
+controls a local solver sees no gradient towards the muscle and stays
+motor-only (J ~ 400, targets missed with the 2 N m motor). The planner
+therefore solves from a few deterministic starts and keeps the cheapest plan:
+
+* ``motor_only``: zero controls; the answer when the muscle is not worth its
+  air (e.g. a strong motor).
+* ``terminal_burst``: full valve command during the last d seconds, for d on a
+  grid. Air still in the muscle when the horizon ends is never paid for while
+  venting, so a burst timed to end with the throw is the cheapest way to use
+  the muscle under the pressure cost. Each d is ranked by re-optimising the
+  motor with that valve command held fixed; the best few are then solved in
+  full.
+* ``precharge``: constant valve command at a level below the threshold, solved
+  with continuation on the softplus width eps_F (wide to narrow, ending at the
+  plan's eps_F). Under the torque cost, air below the threshold is free and
+  keeps the muscle at the edge of its dead zone, where it can add torque fast.
+
+Which families run in which mode is a parameter (``solver.starts.<mode>``);
+every candidate and its cost are reported in the plan's ``strategy``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from . import ilqg
+from .model import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT, pam_torque_series, plant_force_law
+from .params import Params
+from .throw import COST_TERM_NAMES, ThrowSpec, cost_terms, make_problem, throw_spec
+
+Progress = Callable[[str, int, float], None]  # (stage, iteration, cost)
+
+
+@dataclass(frozen=True)
+class Strategy:
+    """The cold-start settings (``solver.*`` parameters)."""
+
+    starts: tuple[str, ...]
+    final_width: float  # N
+    continuation_widths: tuple[float, ...]  # N, wide to narrow, before final_width
+    precharge_levels: tuple[float, ...]  # MPa
+    burst_durations: tuple[float, ...]  # s
+    burst_candidates: int
+    options: ilqg.Options
+    stage_options: ilqg.Options
+
+    @classmethod
+    def from_params(cls, params: Params, mode: str, dt: float) -> Strategy:
+        p = params.planner
+        options = ilqg.Options(max_iterations=p["solver.max_iterations"],
+                               tolerance=p["solver.tolerance"],
+                               gradient_tolerance=p["solver.gradient_tolerance"])
+        stage = dataclasses.replace(options, tolerance=p["solver.stage_tolerance"])
+        lo, hi = p["solver.burst_min_duration"], p["solver.burst_max_duration"]
+        stride = p["solver.burst_stride"]
+        durations = tuple(dt * n for n in range(int(round(lo / dt)), int(round(hi / dt)) + 1,
+                                                stride))
+        return cls(
+            starts=tuple(p[f"solver.starts.{mode}"]),
+            final_width=p["solver.smoothing_force"],
+            continuation_widths=tuple(p["solver.continuation_widths"]),
+            precharge_levels=tuple(p["solver.precharge_levels_mpa"]),
+            burst_durations=durations,
+            burst_candidates=p["solver.burst_candidates"],
+            options=options, stage_options=stage,
+        )
+
+
+@dataclass
+class Candidate:
+    """One start's outcome, solved at the plan's smoothing width."""
+
+    name: str
+    solution: ilqg.Solution
+    iterations: int
+
+    @property
+    def cost(self) -> float:
+        return self.solution.cost
+
+
+@dataclass
+class Plan:
+    """A planned throw: states x (N+1, 3) [rad, rad/s, MPa], controls u (N, 2)
+    [MPa, N m], feedback gains (N, 2, 3), and how it was found."""
+
+    mode: str
+    spec: ThrowSpec
+    solution: ilqg.Solution
+    candidates: list[Candidate]
+    chosen: str
+    iterations: int
+    solve_time_s: float
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.solution.x
+
+    @property
+    def u(self) -> np.ndarray:
+        return self.solution.u
+
+    @property
+    def gains(self) -> np.ndarray:
+        return self.solution.gains
+
+    @property
+    def period(self) -> float:
+        return self.spec.data.dt
+
+    @property
+    def horizon(self) -> int:
+        return self.spec.horizon
+
+    @property
+    def converged(self) -> bool:
+        return self.solution.converged and bool(np.isfinite(self.solution.cost))
+
+    def pam_torque(self) -> np.ndarray:
+        """tau_p [N m] along the planned states (N+1,), with the exact clamp."""
+        arm = self.spec.data.arm
+        return pam_torque_series(self.x[:, PRESSURE].copy(), self.x[:, THETA].copy(), arm,
+                                 plant_force_law(arm))
+
+    def target_errors(self) -> dict[str, dict[str, float]]:
+        """Planned minus target at the via point and the final time."""
+        c, kv = self.spec.data.cost, self.spec.data.cost.via_index
+        return {
+            "via_error": {"theta": float(self.x[kv, THETA] - c.via_theta),
+                          "theta_dot": float(self.x[kv, THETA_DOT] - c.via_theta_dot)},
+            "final_error": {"theta": float(self.x[-1, THETA] - c.final_theta),
+                            "theta_dot": float(self.x[-1, THETA_DOT] - c.final_theta_dot)},
+        }
+
+    def summary(self) -> dict[str, Any]:
+        """The plan as a JSON-ready dict (the keys of ``pam-hybrid plan --json``)."""
+        terms = cost_terms(self.x, self.u, self.spec.data)
+        n = self.horizon
+        return {
+            "mode": self.mode,
+            "status": self.solution.status,
+            "reason": self.solution.reason,
+            "converged": self.converged,
+            "iterations": self.iterations,
+            "solve_time_s": self.solve_time_s,
+            "cost": float(self.solution.cost),
+            "cost_terms": {name: float(v) for name, v in zip(COST_TERM_NAMES, terms)},
+            "sum_P_MPa": float(np.sum(self.x[:n, PRESSURE])),
+            "sum_P_ref_MPa": float(np.sum(self.u[:, P_REF])),
+            "sum_abs_tau_m_Nm": float(np.sum(np.abs(self.u[:, TAU_MOTOR]))),
+            "max_tau_p_Nm": float(np.max(self.pam_torque())),
+            **self.target_errors(),
+            "strategy": {
+                "starts": [c.name for c in self.candidates],
+                "chosen": self.chosen,
+                "candidates": [{"name": c.name, "cost": float(c.cost),
+                                "iterations": c.iterations} for c in self.candidates],
+            },
+            "horizon": n,
+            "period_s": self.period,
+            "timings_s": self.timings,
+        }
+
+
+def plan_throw(params: Params, mode: str | None = None, progress: Progress | None = None,
+               warm_start: np.ndarray | None = None, spec: ThrowSpec | None = None) -> Plan:
+    """Plan the throw of ``params`` in ``mode`` (default ``task.mode``).
+
+    With ``warm_start`` controls (N, 2) a single solve starts from them (a
+    re-plan); otherwise the cold-start strategy of the module doc runs.
+    """
+    mode = mode or params.planner["task.mode"]
+    spec = spec or throw_spec(params, mode)
+    strategy = Strategy.from_params(params, mode, spec.data.dt)
+    started = time.perf_counter()
+    if warm_start is not None:
+        u0 = np.clip(np.asarray(warm_start, float), spec.u_min, spec.u_max)
+        candidates = [_solve("warm_start", spec, u0, strategy, progress)]
+    else:
+        candidates = []
+        for family in strategy.starts:
+            candidates += _STARTS[family](spec, strategy, progress)
+    best = min(candidates, key=lambda c: c.cost if np.isfinite(c.cost) else np.inf)
+    timings = {"derivatives": 0.0, "backward": 0.0, "forward": 0.0}
+    for c in candidates:
+        for key, value in c.solution.timings.items():
+            timings[key] = timings.get(key, 0.0) + value
+    return Plan(mode=mode, spec=spec, solution=best.solution, candidates=candidates,
+                chosen=best.name, iterations=sum(c.iterations for c in candidates),
+                solve_time_s=time.perf_counter() - started, timings=timings)
+
+
+def _report(progress: Progress | None, stage: str) -> ilqg.Progress | None:
+    if progress is None:
+        return None
+    return lambda iteration, cost, mu: progress(stage, iteration, cost)
+
+
+def _solve(name: str, spec: ThrowSpec, u0: np.ndarray, strategy: Strategy,
+           progress: Progress | None, iterations: int = 0) -> Candidate:
+    problem = make_problem(spec, strategy.final_width)
+    solution = ilqg.solve(problem, u0, strategy.options, _report(progress, name))
+    return Candidate(name, solution, iterations + solution.iterations)
+
+
+def _motor_only(spec: ThrowSpec, strategy: Strategy, progress: Progress | None):
+    return [_solve("motor_only", spec, np.zeros((spec.horizon, 2)), strategy, progress)]
+
+
+def _terminal_burst(spec: ThrowSpec, strategy: Strategy, progress: Progress | None):
+    """Rank valve bursts that end with the horizon, then solve the best in full."""
+    problem = make_problem(spec, strategy.final_width)
+    n, p_max = spec.horizon, float(spec.u_max[0, P_REF])
+    ranked = []
+    u = np.zeros((n, 2))
+    spent = 0
+    for duration in strategy.burst_durations:
+        valve = np.zeros(n)
+        valve[n - int(round(duration / spec.data.dt)):] = p_max
+        lower, upper = spec.u_min.copy(), spec.u_max.copy()
+        lower[:, P_REF] = upper[:, P_REF] = u[:, P_REF] = valve
+        motor_only = dataclasses.replace(problem, u_min=lower, u_max=upper)
+        solution = ilqg.solve(motor_only, u, strategy.stage_options)
+        u = solution.u.copy()  # the next duration starts from this motor plan
+        spent += solution.iterations
+        ranked.append((solution.cost, duration, u.copy()))
+    ranked.sort(key=lambda r: r[0])
+    out = []
+    for rank, (_, duration, u0) in enumerate(ranked[:strategy.burst_candidates]):
+        out.append(_solve(f"terminal_burst_{duration:.3f}s", spec, u0, strategy, progress,
+                          spent if rank == 0 else 0))
+    return out
+
+
+def _precharge(spec: ThrowSpec, strategy: Strategy, progress: Progress | None):
+    """Constant valve level below the threshold, continuation on eps_F."""
+    out = []
+    for level in strategy.precharge_levels:
+        u = np.zeros((spec.horizon, 2))
+        u[:, P_REF] = level
+        spent = 0
+        name = f"precharge_{level:.3f}MPa"
+        for width in strategy.continuation_widths:
+            stage = ilqg.solve(make_problem(spec, width), u, strategy.stage_options,
+                               _report(progress, f"{name} eps={width:g}N"))
+            u, spent = stage.u, spent + stage.iterations
+        out.append(_solve(name, spec, u, strategy, progress, spent))
+    return out
+
+
+_STARTS = {"motor_only": _motor_only, "terminal_burst": _terminal_burst,
+           "precharge": _precharge}
+START_FAMILIES = tuple(_STARTS)
