@@ -2,114 +2,161 @@
 
 The kernels are compiled with ``cache=True``: the first process that calls one
 compiles it (tens of seconds for the whole set) and writes the machine code
-to ``__pycache__``; every later process only loads it. ``make setup`` runs
-this module so that the first test, node or tool start does not pay for it::
+to ``__pycache__``; later processes only load it. ``make setup`` runs this
+module so that the first test, node or tool start does not pay for it::
 
     python -m pam_hybrid_control.warmup
 
-Each kernel is called once on tiny inputs with the argument types the planner
-and the plant use (numba compiles per type signature). Only what exists is
-called, so a kernel renamed while the library evolves gives a warning here,
-not a broken setup; the exit status is 0 unless the model cannot be imported.
+numba compiles per argument-type signature, so each kernel is called with the
+types the planner and the plant pass: every compiled function of
+:mod:`~pam_hybrid_control.model` and :mod:`~pam_hybrid_control.throw` is
+called once on tiny inputs chosen by its parameter names (``x``, ``u``,
+``arm``, ``law``, ``data``, ...), and a two-iteration iLQG solve of the real
+throw compiles the solver's loops for the throw's kernels. Only what exists is
+called and a failing call is reported, never fatal: the library evolves, and
+a renamed kernel must not break ``make setup`` (the tests will tell). The exit
+status is 1 only if the model cannot be imported.
 """
 
 from __future__ import annotations
 
+import inspect
 import sys
 import time
 from collections.abc import Callable
+from types import ModuleType
 from typing import Any
 
+Thunk = Callable[[], Any]
 
-def _calls() -> list[tuple[str, Callable[[], Any]]]:
-    """(name, thunk) for every kernel to compile, built from what the modules define."""
+
+def _kernels(module: ModuleType) -> list[tuple[str, Any]]:
+    """The numba dispatchers defined in ``module`` (not imported into it)."""
+    found = []
+    for name, obj in vars(module).items():
+        py_func = getattr(obj, "py_func", None)
+        if py_func is not None and getattr(py_func, "__module__", None) == module.__name__:
+            found.append((name, obj))
+    return found
+
+
+def _arguments() -> dict[str, list[Any]]:
+    """Candidate values per parameter name; each list holds the variants to compile."""
     import numpy as np
 
-    from . import model
     from .params import load_params
 
+    model = sys.modules[f"{__package__}.model"]
     params = load_params()
     arm = model.arm_model_from_params(params.model_dict())
-    law = model.planner_force_law(arm)
-    eps = float(params.planner["solver.smoothing_force"])
-    x = np.array([params.model["start.theta"], 0.0, 0.3])
+    period = float(params.model["model.control_period"])
+    width = float(params.planner["solver.smoothing_force"])
+    laws: list[Any] = []
+    for make in (lambda: model.planner_force_law(arm, width),
+                 lambda: model.plant_force_law(arm),
+                 lambda: model.planner_force_law(arm)):
+        try:
+            law = make()
+        except (AttributeError, TypeError):
+            continue
+        if all(law != other for other in laws):
+            laws.append(law)
+    x = np.array([float(params.model["start.theta"]), 0.0, 0.3])
     u = np.array([0.5, 0.1])
-    h = float(params.model["model.control_period"])
-    t_c = float(arm.tau_fill)
-    theta = np.full(3, float(x[0]))
-    pressure = np.full(3, 0.3)
-    calls: list[tuple[str, Callable[[], Any]]] = []
+    values: dict[str, list[Any]] = {
+        "x": [x], "x0": [x], "u": [u], "arm": [arm], "law": laws,
+        "h": [period], "period": [period], "dt": [period], "t_c": [float(arm.tau_fill)],
+        "substeps": [int(params.plant.get("substeps", 4))],
+        "eps": [width], "width": [width],
+        "pressure": [0.3], "theta": [float(x[0])], "p_ref": [0.5],
+        "k": [0], "is_final": [False],
+    }
+    throw = sys.modules.get(f"{__package__}.throw")
+    if throw is not None and hasattr(throw, "throw_spec"):
+        spec = throw.throw_spec(params)
+        values["data"] = [spec.data]
+        values["xs"] = [np.tile(spec.x0, (spec.horizon + 1, 1))]
+        values["us"] = [np.zeros((spec.horizon, 2))]
+    return values
 
-    def add(module: Any, name: str, *args: Any) -> None:
-        fn = getattr(module, name, None)
-        if fn is not None:
-            calls.append((f"{module.__name__.rsplit('.', 1)[-1]}.{name}", lambda: fn(*args)))
 
-    add(model, "contraction", x[0], arm)
-    add(model, "affine_force", x[2], x[0], arm)
-    for force_law in sorted({law, arm.force_law}):
-        add(model, "muscle_force", x[2], x[0], arm, force_law, eps)
-        add(model, "pam_torque", x[2], x[0], arm, force_law, eps)
-        add(model, "dynamics", x, u, t_c, arm, force_law, eps)
-        add(model, "dynamics_jacobians", x, u, t_c, arm, force_law, eps)
-        add(model, "rk4_step", x, u, h, arm, force_law, eps)
-        add(model, "rk4_step_jacobians", x, u, h, arm, force_law, eps)
-        add(model, "pam_torque_series", pressure, theta, arm, force_law, eps)
-    add(model, "threshold_pressure", x[0], arm)
-    add(model, "lag_time_constant", x[2], u[0], arm)
-    substeps = int(params.plant.get("substeps", 4))
-    add(model, "plant_step", x, u, h, substeps, arm)
+def _kernel_calls(module: ModuleType, values: dict[str, list[Any]]) -> list[tuple[str, Thunk]]:
+    """One call per kernel and argument variant; kernels with unknown parameters are skipped."""
+    import numpy as np
 
-    try:
-        from . import ilqg, throw
-    except ImportError as err:
-        print(f"warmup: skipping the planner kernels: {err}", file=sys.stderr)
-        return calls
-    if not hasattr(throw, "throw_spec"):
-        return calls
-    spec = throw.throw_spec(params)
-    data = spec.data
-    for name in ("throw_step", "throw_step_jacobians", "throw_running_cost",
-                 "throw_running_cost_derivatives"):
-        add(throw, name, spec.x0, u, 0, data)
-    add(throw, "throw_final_cost", spec.x0, data)
-    add(throw, "throw_final_cost_derivatives", spec.x0, data)
-    add(ilqg, "box_qp", np.eye(2), np.ones(2), np.zeros(2), np.ones(2), np.zeros(2))
-    if hasattr(throw, "make_problem") and hasattr(ilqg, "solve"):
-        # Two iterations of the real problem compile the solver's rollout,
-        # linearisation and backward pass for the throw's kernels.
-        problem = throw.make_problem(spec)
-        u_init = np.zeros((spec.horizon, 2))
-        options = ilqg.Options(max_iterations=2) if hasattr(ilqg, "Options") else None
-
-        def solve() -> Any:
-            solution = ilqg.solve(problem, u_init, options) if options else \
-                ilqg.solve(problem, u_init)
-            if hasattr(throw, "cost_terms"):
-                throw.cost_terms(solution.x, solution.u, data)
-            return solution
-
-        calls.append(("ilqg.solve", solve))
+    calls: list[tuple[str, Thunk]] = []
+    short = module.__name__.rsplit(".", 1)[-1]
+    for name, kernel in _kernels(module):
+        parameters = inspect.signature(kernel.py_func).parameters.values()
+        required = [p.name for p in parameters if p.default is inspect.Parameter.empty]
+        if not required or any(p not in values for p in required):
+            continue
+        variants: list[list[Any]] = [[]]
+        for p in required:
+            options = values[p]
+            if "series" in name and p in ("pressure", "theta"):
+                options = [np.full(3, float(options[0]))]  # the *_series take arrays
+            variants = [v + [o] for v in variants for o in options]
+        for args in variants:
+            calls.append((f"{short}.{name}", lambda kernel=kernel, args=args: kernel(*args)))
     return calls
 
 
+def _solver_call() -> list[tuple[str, Thunk]]:
+    """Two iterations of the real problem: the solver's rollout, linearisation and
+    backward pass compiled for the throw's kernels."""
+    import numpy as np
+
+    from . import ilqg, throw
+    from .params import load_params
+
+    spec = throw.throw_spec(load_params())
+
+    def solve() -> Any:
+        problem = throw.make_problem(spec)
+        solution = ilqg.solve(problem, np.zeros((spec.horizon, 2)),
+                              ilqg.Options(max_iterations=2))
+        if hasattr(throw, "cost_terms"):
+            throw.cost_terms(solution.x, solution.u, spec.data)
+        return solution
+
+    return [("ilqg.solve", solve)]
+
+
 def main() -> int:
-    """Compile (or load from the cache) every kernel; print one line per failure."""
+    """Compile (or load from the cache) every kernel; one stderr line per failure."""
     start = time.perf_counter()
     try:
-        calls = _calls()
+        from . import model
+    except Exception as err:  # the library itself is broken: say so, fail setup
+        print(f"warmup: cannot import the model: {type(err).__name__}: {err}", file=sys.stderr)
+        return 1
+    modules = [model]
+    try:
+        from . import ilqg, throw  # noqa: F401  (registers them in sys.modules)
+
+        modules.append(throw)
+    except Exception as err:  # keep the model's kernels even if the planner is broken
+        print(f"warmup: skipping the planner: {type(err).__name__}: {err}", file=sys.stderr)
+    calls: list[tuple[str, Thunk]] = []
+    try:
+        values = _arguments()
+        for module in modules:
+            calls += _kernel_calls(module, values)
+        if len(modules) > 1:
+            calls += _solver_call()
     except Exception as err:  # report, never block `make setup`
-        print(f"warmup: cannot prepare the kernels: {type(err).__name__}: {err}",
+        print(f"warmup: cannot prepare the inputs: {type(err).__name__}: {err}",
               file=sys.stderr)
-        return 1 if isinstance(err, ImportError) else 0
     failed = 0
     for name, thunk in calls:
         try:
             thunk()
         except Exception as err:  # one broken kernel must not hide the rest
             failed += 1
-            print(f"warmup: {name} failed: {type(err).__name__}: {err}", file=sys.stderr)
-    print(f"warmup: {len(calls) - failed}/{len(calls)} kernels ready in "
+            first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+            print(f"warmup: {name} failed: {type(err).__name__}: {first}", file=sys.stderr)
+    print(f"warmup: {len(calls) - failed}/{len(calls)} kernel calls done in "
           f"{time.perf_counter() - start:.1f} s")
     return 0
 

@@ -81,6 +81,10 @@ def test_installed_config_is_valid() -> None:
     from pam_hybrid_control.params import default_params_path, load_params
 
     installed = Path(get_package_share_directory(PACKAGE)) / "config" / "pam_hybrid.yaml"
+    source = Path(__file__).resolve().parent.parent / "config" / "pam_hybrid.yaml"
+    if source.is_file():  # a source checkout: the installed copy must be current
+        assert installed.read_bytes() == source.read_bytes(), (
+            f"{installed} differs from {source}: the install is stale, run `make setup`")
     params = load_params(installed)
     assert params.planner["task.mode"] in ("pressure", "torque")
     assert default_params_path().is_file()
