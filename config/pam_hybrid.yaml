@@ -74,6 +74,7 @@ pam_planner:
       max_iterations: 1000         # iLQG iterations per solve
       tolerance: 1.0e-7            # relative cost change that ends a final solve
       stage_tolerance: 1.0e-7      # relative cost change that ends an intermediate solve
+      ranking_tolerance: 1.0e-4    # relative cost change that ends a burst-ranking solve
       gradient_tolerance: 1.0e-5   # ends a solve when the feed-forward step is this small
       starts:                      # cold-start families, all solved, cheapest plan kept
         pressure: [motor_only, terminal_burst]

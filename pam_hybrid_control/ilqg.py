@@ -13,16 +13,18 @@ programming" (ICRA 2014):
 * stops on relative cost change, on a small feed-forward step (the gradient
   test) or on the iteration limit, with a status and a reason.
 
-A problem supplies numba-compiled functions with the signatures
+A problem supplies two trajectory functions (compiled or not; the driver only
+calls them from Python):
 
-* ``step(x, u, k, data) -> x_next``
-* ``step_jacobians(x, u, k, data) -> (x_next, A (n, n), B (n, m))``
-* ``running_cost(x, u, k, data) -> float``
-* ``running_cost_derivatives(x, u, k, data) -> (l, l_x, l_u, l_xx, l_uu, l_ux)``
-* ``final_cost(x, data) -> float``
-* ``final_cost_derivatives(x, data) -> (l, l_x, l_xx)``
+* ``rollout(x0, x_ref, u_ref, k_ff, gains, alpha, u_min, u_max, data)
+  -> (xs (N+1, n), us (N, m), cost)``: the closed-loop rollout, whose controls
+  are :func:`policy` of each step (so the control law lives here, once);
+* ``linearize(xs, us, data) -> (A (N, n, n), B (N, n, m), l_x (N, n), l_u (N, m),
+  l_xx (N, n, n), l_uu (N, m, m), l_ux (N, m, n), l_x_final (n,), l_xx_final (n, n))``
 
-where ``data`` is any numba-typable value (a named tuple of constants).
+where ``data`` is whatever constants the problem needs. Passing compiled
+functions into compiled code would defeat numba's on-disk cache, hence the
+split at trajectory level.
 """
 
 from __future__ import annotations
@@ -84,15 +86,20 @@ def box_qp(hessian: np.ndarray, gradient: np.ndarray, lower: np.ndarray,
     n = gradient.shape[0]
     x = np.minimum(np.maximum(x_init, lower), upper)
     value = _qp_value(hessian, gradient, x)
+    factored = np.zeros(n, dtype=np.bool_)  # the free set `chol` belongs to
+    chol = np.eye(n)
+    have_factor = False
     for _ in range(max_iter):
         grad = gradient + matvec(hessian, x)
         clamped = _clamped_set(x, grad, lower, upper)
         free = ~clamped
         if not free.any():
             break
-        chol, ok = cholesky(_masked(hessian, free))
-        if not ok:
-            return x, free, chol, False
+        if not have_factor or (free != factored).any():
+            chol, ok = cholesky(_masked(hessian, free))
+            if not ok:
+                return x, free, chol, False
+            factored, have_factor = free, True
         if np.sqrt(np.sum((grad * free) ** 2)) < 1e-10:
             break
         # Newton step on the free set, clamped controls held where they are.
@@ -115,6 +122,8 @@ def box_qp(hessian: np.ndarray, gradient: np.ndarray, lower: np.ndarray,
             break
     # Free set and factor at the solution: the feedback gains need them.
     free = ~_clamped_set(x, gradient + matvec(hessian, x), lower, upper)
+    if have_factor and not (free != factored).any():
+        return x, free, chol, True
     chol, ok = cholesky(_masked(hessian, free))
     return x, free, chol, ok
 
@@ -124,47 +133,13 @@ def box_qp(hessian: np.ndarray, gradient: np.ndarray, lower: np.ndarray,
 
 
 @njit(cache=True)
-def _rollout(step, running_cost, final_cost, data, x0, x_ref, u_ref, k_ff, gains,
-             alpha, u_min, u_max):
-    """Closed-loop rollout u_k = clip(u_ref + alpha k_ff + K (x_k - x_ref)).
-
-    Returns states (N+1, n), controls (N, m) and the total cost; the cost is
-    +inf if the trajectory leaves the finite numbers.
-    """
-    horizon, m = u_ref.shape
-    n = x0.shape[0]
-    xs = np.empty((horizon + 1, n))
-    us = np.empty((horizon, m))
-    xs[0] = x0
-    total = 0.0
-    for k in range(horizon):
-        u = u_ref[k] + alpha * k_ff[k] + matvec(gains[k], xs[k] - x_ref[k])
-        us[k] = np.minimum(np.maximum(u, u_min[k]), u_max[k])
-        total += running_cost(xs[k], us[k], k, data)
-        xs[k + 1] = step(xs[k], us[k], k, data)
-    total += final_cost(xs[horizon], data)
-    if not np.isfinite(total) or not np.all(np.isfinite(xs)):
-        total = np.inf
-    return xs, us, total
-
-
-@njit(cache=True)
-def _linearize(step_jacobians, cost_derivatives, final_derivatives, data, xs, us):
-    """Dynamics Jacobians and cost derivatives along a trajectory."""
-    horizon, m = us.shape
-    n = xs.shape[1]
-    a = np.empty((horizon, n, n))
-    b = np.empty((horizon, n, m))
-    lx = np.empty((horizon, n))
-    lu = np.empty((horizon, m))
-    lxx = np.empty((horizon, n, n))
-    luu = np.empty((horizon, m, m))
-    lux = np.empty((horizon, m, n))
-    for k in range(horizon):
-        _, a[k], b[k] = step_jacobians(xs[k], us[k], k, data)
-        _, lx[k], lu[k], lxx[k], luu[k], lux[k] = cost_derivatives(xs[k], us[k], k, data)
-    _, lx_final, lxx_final = final_derivatives(xs[horizon], data)
-    return a, b, lx, lu, lxx, luu, lux, lx_final, lxx_final
+def policy(u_ref: np.ndarray, alpha: float, k_ff: np.ndarray, gain: np.ndarray,
+           x: np.ndarray, x_ref: np.ndarray, u_min: np.ndarray,
+           u_max: np.ndarray) -> np.ndarray:
+    """The iLQG control law of one step, clipped to the box:
+    u = clip(u_ref + alpha k_ff + K (x - x_ref))."""
+    u = u_ref + alpha * k_ff + matvec(gain, x - x_ref)
+    return np.minimum(np.maximum(u, u_min), u_max)
 
 
 @njit(cache=True)
@@ -221,14 +196,13 @@ class Problem:
     x0: np.ndarray  # (n,)
     u_min: np.ndarray  # (N, m) lower control bounds per step
     u_max: np.ndarray  # (N, m)
-    horizon: int
-    step: Any
-    step_jacobians: Any
-    running_cost: Any
-    running_cost_derivatives: Any
-    final_cost: Any
-    final_cost_derivatives: Any
+    rollout: Callable[..., tuple[np.ndarray, np.ndarray, float]]
+    linearize: Callable[..., tuple[np.ndarray, ...]]
     data: Any
+
+    @property
+    def horizon(self) -> int:
+        return self.u_min.shape[0]
 
 
 @dataclass(frozen=True)
@@ -273,10 +247,10 @@ Progress = Callable[[int, float, float], None]  # (iteration, cost, mu)
 def rollout(problem: Problem, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Open-loop rollout of controls ``u`` (N, m), clipped to the box."""
     n, (horizon, m) = problem.x0.shape[0], u.shape
-    return _rollout(problem.step, problem.running_cost, problem.final_cost, problem.data,
-                    problem.x0, np.zeros((horizon + 1, n)), np.ascontiguousarray(u, float),
-                    np.zeros((horizon, m)), np.zeros((horizon, m, n)), 0.0,
-                    problem.u_min, problem.u_max)
+    return problem.rollout(problem.x0, np.zeros((horizon + 1, n)),
+                           np.ascontiguousarray(u, float), np.zeros((horizon, m)),
+                           np.zeros((horizon, m, n)), 0.0, problem.u_min, problem.u_max,
+                           problem.data)
 
 
 def solve(problem: Problem, u_init: np.ndarray, options: Options = Options(),
@@ -299,8 +273,7 @@ def solve(problem: Problem, u_init: np.ndarray, options: Options = Options(),
     iteration = 0
     for iteration in range(1, options.max_iterations + 1):
         t0 = time.perf_counter()
-        derivs = _linearize(problem.step_jacobians, problem.running_cost_derivatives,
-                            problem.final_cost_derivatives, problem.data, xs, us)
+        derivs = problem.linearize(xs, us, problem.data)
         timings["derivatives"] += time.perf_counter() - t0
         # Backward pass, raising mu until every Q_uu is positive definite.
         t0 = time.perf_counter()
@@ -325,9 +298,9 @@ def solve(problem: Problem, u_init: np.ndarray, options: Options = Options(),
         t0 = time.perf_counter()
         accepted = False
         for alpha in options.line_search:
-            new_x, new_u, new_cost = _rollout(
-                problem.step, problem.running_cost, problem.final_cost, problem.data,
-                problem.x0, xs, us, k_ff, gains, alpha, problem.u_min, problem.u_max)
+            new_x, new_u, new_cost = problem.rollout(
+                problem.x0, xs, us, k_ff, gains, alpha, problem.u_min, problem.u_max,
+                problem.data)
             predicted = -(alpha * expected[0] + alpha * alpha * expected[1])
             actual = cost - new_cost
             ratio = actual / predicted if predicted > 0 else np.sign(actual)

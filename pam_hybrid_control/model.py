@@ -210,16 +210,43 @@ def lag_time_constant(pressure: float, p_ref: float, arm: ArmModel) -> float:
 
 
 @njit(cache=True)
+def rates(theta: float, theta_dot: float, pressure: float, p_ref: float, tau_m: float,
+          t_c: float, arm: ArmModel, law: ForceLaw):
+    """f(x, u) as three scalars (theta_dot, theta_ddot, P_dot), t_c held fixed.
+
+    Scalar in, scalar out, so that the integrators allocate nothing per stage.
+    """
+    tau_p = pam_torque(pressure, theta, arm, law)[0]
+    theta_ddot = (tau_p + tau_m - arm.friction * theta_dot
+                  + arm.gravity_torque * math.sin(theta)) / arm.inertia
+    return theta_dot, theta_ddot, (p_ref - pressure) / t_c
+
+
+@njit(cache=True)
 def dynamics(x: np.ndarray, u: np.ndarray, t_c: float, arm: ArmModel,
              law: ForceLaw) -> np.ndarray:
     """x_dot = f(x, u) with the lag time constant t_c held fixed. Shapes (3,), (2,)."""
-    tau_p, _, _ = pam_torque(x[PRESSURE], x[THETA], arm, law)
     xdot = np.empty(N_STATE)
-    xdot[THETA] = x[THETA_DOT]
-    xdot[THETA_DOT] = (tau_p + u[TAU_MOTOR] - arm.friction * x[THETA_DOT]
-                       + arm.gravity_torque * math.sin(x[THETA])) / arm.inertia
-    xdot[PRESSURE] = (u[P_REF] - x[PRESSURE]) / t_c
+    xdot[THETA], xdot[THETA_DOT], xdot[PRESSURE] = rates(
+        x[THETA], x[THETA_DOT], x[PRESSURE], u[P_REF], u[TAU_MOTOR], t_c, arm, law)
     return xdot
+
+
+@njit(cache=True)
+def _rk4(theta: float, theta_dot: float, pressure: float, p_ref: float, tau_m: float,
+         t_c: float, h: float, arm: ArmModel, law: ForceLaw):
+    """One classical RK4 step of length h [s] on scalars, inputs and t_c held."""
+    a1, b1, c1 = rates(theta, theta_dot, pressure, p_ref, tau_m, t_c, arm, law)
+    a2, b2, c2 = rates(theta + 0.5 * h * a1, theta_dot + 0.5 * h * b1, pressure + 0.5 * h * c1,
+                       p_ref, tau_m, t_c, arm, law)
+    a3, b3, c3 = rates(theta + 0.5 * h * a2, theta_dot + 0.5 * h * b2, pressure + 0.5 * h * c2,
+                       p_ref, tau_m, t_c, arm, law)
+    a4, b4, c4 = rates(theta + h * a3, theta_dot + h * b3, pressure + h * c3,
+                       p_ref, tau_m, t_c, arm, law)
+    w = h / 6.0
+    return (theta + w * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
+            theta_dot + w * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
+            pressure + w * (c1 + 2.0 * c2 + 2.0 * c3 + c4))
 
 
 @njit(cache=True)
@@ -254,11 +281,10 @@ def rk4_step(x: np.ndarray, u: np.ndarray, h: float, arm: ArmModel,
              law: ForceLaw) -> np.ndarray:
     """The planner's step (MODEL.md 3): one RK4 step of length h [s], t_c fixed at start."""
     t_c = lag_time_constant(x[PRESSURE], u[P_REF], arm)
-    k1 = dynamics(x, u, t_c, arm, law)
-    k2 = dynamics(x + 0.5 * h * k1, u, t_c, arm, law)
-    k3 = dynamics(x + 0.5 * h * k2, u, t_c, arm, law)
-    k4 = dynamics(x + h * k3, u, t_c, arm, law)
-    return x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    out = np.empty(N_STATE)
+    out[THETA], out[THETA_DOT], out[PRESSURE] = _rk4(
+        x[THETA], x[THETA_DOT], x[PRESSURE], u[P_REF], u[TAU_MOTOR], t_c, h, arm, law)
+    return out
 
 
 @njit(cache=True)
@@ -296,14 +322,15 @@ def plant_step(x: np.ndarray, u: np.ndarray, period: float, substeps: int,
     t_c re-evaluated at every substep, the exact force law of ``arm``."""
     h = period / substeps
     law = ForceLaw(arm.force_law, 1.0, 0.0)
+    theta, theta_dot, pressure = x[THETA], x[THETA_DOT], x[PRESSURE]
+    p_ref, tau_m = u[P_REF], u[TAU_MOTOR]
     for _ in range(substeps):
-        t_c = lag_time_constant(x[PRESSURE], u[P_REF], arm)
-        k1 = dynamics(x, u, t_c, arm, law)
-        k2 = dynamics(x + 0.5 * h * k1, u, t_c, arm, law)
-        k3 = dynamics(x + 0.5 * h * k2, u, t_c, arm, law)
-        k4 = dynamics(x + h * k3, u, t_c, arm, law)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return x
+        t_c = lag_time_constant(pressure, p_ref, arm)
+        theta, theta_dot, pressure = _rk4(theta, theta_dot, pressure, p_ref, tau_m, t_c, h,
+                                          arm, law)
+    out = np.empty(N_STATE)
+    out[THETA], out[THETA_DOT], out[PRESSURE] = theta, theta_dot, pressure
+    return out
 
 
 @njit(cache=True)

@@ -133,6 +133,8 @@ PLANNER_SCHEMA: dict[str, Spec] = {
     "solver.gradient_tolerance": _pos("", "feed-forward step size that ends a stage"),
     "solver.stage_tolerance": _pos("", "relative cost change that ends an intermediate stage",
                                    high=1.0),
+    "solver.ranking_tolerance": _pos("", "relative cost change that ends a burst ranking "
+                                     "solve", high=1.0),
     "solver.starts.pressure": Spec(list, "", "cold-start families in pressure mode",
                                    item=str, choices=START_FAMILIES),
     "solver.starts.torque": Spec(list, "", "cold-start families in torque mode",

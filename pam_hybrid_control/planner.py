@@ -51,8 +51,9 @@ class Strategy:
     precharge_levels: tuple[float, ...]  # MPa
     burst_durations: tuple[float, ...]  # s
     burst_candidates: int
-    options: ilqg.Options
-    stage_options: ilqg.Options
+    options: ilqg.Options  # final solves
+    stage_options: ilqg.Options  # continuation stages
+    ranking_options: ilqg.Options  # ranking of the terminal bursts
 
     @classmethod
     def from_params(cls, params: Params, mode: str, dt: float) -> Strategy:
@@ -61,6 +62,7 @@ class Strategy:
                                tolerance=p["solver.tolerance"],
                                gradient_tolerance=p["solver.gradient_tolerance"])
         stage = dataclasses.replace(options, tolerance=p["solver.stage_tolerance"])
+        ranking = dataclasses.replace(options, tolerance=p["solver.ranking_tolerance"])
         lo, hi = p["solver.burst_min_duration"], p["solver.burst_max_duration"]
         stride = p["solver.burst_stride"]
         durations = tuple(dt * n for n in range(int(round(lo / dt)), int(round(hi / dt)) + 1,
@@ -72,7 +74,7 @@ class Strategy:
             precharge_levels=tuple(p["solver.precharge_levels_mpa"]),
             burst_durations=durations,
             burst_candidates=p["solver.burst_candidates"],
-            options=options, stage_options=stage,
+            options=options, stage_options=stage, ranking_options=ranking,
         )
 
 
@@ -231,7 +233,7 @@ def _terminal_burst(spec: ThrowSpec, strategy: Strategy, progress: Progress | No
         lower, upper = spec.u_min.copy(), spec.u_max.copy()
         lower[:, P_REF] = upper[:, P_REF] = u[:, P_REF] = valve
         motor_only = dataclasses.replace(problem, u_min=lower, u_max=upper)
-        solution = ilqg.solve(motor_only, u, strategy.stage_options)
+        solution = ilqg.solve(motor_only, u, strategy.ranking_options)
         u = solution.u.copy()  # the next duration starts from this motor plan
         spent += solution.iterations
         ranked.append((solution.cost, duration, u.copy()))

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from .ilqg import Problem
+from .ilqg import Problem, policy
 from .model import (
     PRESSURE,
     TAU_MOTOR,
@@ -92,6 +92,35 @@ def _effort(x, data):
 
 
 @njit(cache=True)
+def _effort_value(x, data) -> float:
+    if data.cost.mode == MODE_PRESSURE:
+        return x[PRESSURE]
+    return pam_torque(x[PRESSURE], x[THETA], data.arm, data.force)[0]
+
+
+@njit(cache=True)
+def _range_violation(theta, c) -> float:
+    """Signed distance [rad] outside the movable range (0 inside)."""
+    return max(0.0, theta - c.theta_upper) - max(0.0, c.theta_lower - theta)
+
+
+@njit(cache=True)
+def _state_cost_value(x, k, is_final, data) -> float:
+    """State part of the cost at step k (the rollout's; no derivatives)."""
+    c = data.cost
+    effort = _effort_value(x, data)
+    violation = _range_violation(x[THETA], c)
+    value = data.dt * (c.w_pam * effort * effort + c.w_range * violation * violation)
+    if k == c.via_index:
+        value += c.w_via_theta * (x[THETA] - c.via_theta) ** 2 + \
+            c.w_via_theta_dot * (x[THETA_DOT] - c.via_theta_dot) ** 2
+    if is_final:
+        value += c.w_final_theta * (x[THETA] - c.final_theta) ** 2 + \
+            c.w_final_theta_dot * (x[THETA_DOT] - c.final_theta_dot) ** 2
+    return value
+
+
+@njit(cache=True)
 def _state_cost(x, k, is_final, data):
     """State part of the cost at step k, with gradient (3,) and GN Hessian (3, 3)."""
     c = data.cost
@@ -101,7 +130,7 @@ def _state_cost(x, k, is_final, data):
     value = data.dt * c.w_pam * effort * effort
     lx += 2.0 * data.dt * c.w_pam * effort * d_effort
     lxx += 2.0 * data.dt * c.w_pam * np.outer(d_effort, d_effort)
-    violation = max(0.0, x[THETA] - c.theta_upper) - max(0.0, c.theta_lower - x[THETA])
+    violation = _range_violation(x[THETA], c)
     if violation != 0.0:
         value += data.dt * c.w_range * violation * violation
         lx[THETA] += 2.0 * data.dt * c.w_range * violation
@@ -126,7 +155,7 @@ def _state_cost(x, k, is_final, data):
 
 @njit(cache=True)
 def throw_running_cost(x, u, k, data):
-    value, _, _ = _state_cost(x, k, False, data)
+    value = _state_cost_value(x, k, False, data)
     return value + data.dt * data.cost.w_motor * u[TAU_MOTOR] ** 2
 
 
@@ -143,7 +172,7 @@ def throw_running_cost_derivatives(x, u, k, data):
 
 @njit(cache=True)
 def throw_final_cost(x, data):
-    return _state_cost(x, -1, True, data)[0]
+    return _state_cost_value(x, -1, True, data)
 
 
 @njit(cache=True)
@@ -158,10 +187,9 @@ def cost_terms(xs, us, data):
     horizon = us.shape[0]
     out = np.zeros(5)
     for k in range(horizon + 1):
-        effort, _ = _effort(xs[k], data)
+        effort = _effort_value(xs[k], data)
         out[0] += data.dt * c.w_pam * effort * effort
-        violation = max(0.0, xs[k, THETA] - c.theta_upper) - \
-            max(0.0, c.theta_lower - xs[k, THETA])
+        violation = _range_violation(xs[k, THETA], c)
         out[4] += data.dt * c.w_range * violation * violation
         if k < horizon:
             out[1] += data.dt * c.w_motor * us[k, TAU_MOTOR] ** 2
@@ -171,6 +199,44 @@ def cost_terms(xs, us, data):
     out[3] = c.w_final_theta * (xs[horizon, THETA] - c.final_theta) ** 2 + \
         c.w_final_theta_dot * (xs[horizon, THETA_DOT] - c.final_theta_dot) ** 2
     return out
+
+
+@njit(cache=True)
+def throw_rollout(x0, x_ref, u_ref, k_ff, gains, alpha, u_min, u_max, data):
+    """Closed-loop rollout of the iLQG policy (see ilqg.Problem); cost +inf if it
+    leaves the finite numbers."""
+    horizon = u_ref.shape[0]
+    xs = np.empty((horizon + 1, 3))
+    us = np.empty((horizon, 2))
+    xs[0] = x0
+    total = 0.0
+    for k in range(horizon):
+        us[k] = policy(u_ref[k], alpha, k_ff[k], gains[k], xs[k], x_ref[k], u_min[k], u_max[k])
+        total += throw_running_cost(xs[k], us[k], k, data)
+        xs[k + 1] = throw_step(xs[k], us[k], k, data)
+    total += throw_final_cost(xs[horizon], data)
+    if not np.isfinite(total) or not np.all(np.isfinite(xs)):
+        total = np.inf
+    return xs, us, total
+
+
+@njit(cache=True)
+def throw_linearize(xs, us, data):
+    """RK4 Jacobians and cost derivatives along a trajectory (see ilqg.Problem)."""
+    horizon = us.shape[0]
+    a = np.empty((horizon, 3, 3))
+    b = np.empty((horizon, 3, 2))
+    lx = np.empty((horizon, 3))
+    lu = np.empty((horizon, 2))
+    lxx = np.empty((horizon, 3, 3))
+    luu = np.empty((horizon, 2, 2))
+    lux = np.empty((horizon, 2, 3))
+    for k in range(horizon):
+        _, a[k], b[k] = throw_step_jacobians(xs[k], us[k], k, data)
+        _, lx[k], lu[k], lxx[k], luu[k], lux[k] = throw_running_cost_derivatives(
+            xs[k], us[k], k, data)
+    _, lx_final, lxx_final = throw_final_cost_derivatives(xs[horizon], data)
+    return a, b, lx, lu, lxx, luu, lux, lx_final, lxx_final
 
 
 COST_TERM_NAMES = ("effort_pam", "effort_motor", "via", "final", "range")
@@ -231,17 +297,11 @@ def make_problem(spec: ThrowSpec, eps: float | None = None,
     if eps is not None or affine_weight:
         width = data.force.width if eps is None else eps
         data = data._replace(force=planner_force_law(data.arm, width, affine_weight))
-    return Problem(
-        x0=spec.x0, u_min=spec.u_min, u_max=spec.u_max, horizon=spec.horizon,
-        step=throw_step, step_jacobians=throw_step_jacobians,
-        running_cost=throw_running_cost,
-        running_cost_derivatives=throw_running_cost_derivatives,
-        final_cost=throw_final_cost, final_cost_derivatives=throw_final_cost_derivatives,
-        data=data,
-    )
+    return Problem(x0=spec.x0, u_min=spec.u_min, u_max=spec.u_max,
+                   rollout=throw_rollout, linearize=throw_linearize, data=data)
 
 
 def effort_series(xs: np.ndarray, data: ThrowData) -> np.ndarray:
     """c(x_k) along a trajectory (N+1,)."""
-    return np.array([_effort(x, data)[0] for x in xs])
+    return np.array([_effort_value(x, data) for x in xs])
 
