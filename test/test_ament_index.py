@@ -10,17 +10,13 @@ process over real (localhost-only) DDS.
 
 from __future__ import annotations
 
-import fcntl
 import importlib.util
 import os
 import signal
 import subprocess
 import sys
-import tempfile
-import time
-from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import pytest
 
@@ -104,78 +100,7 @@ def test_console_script_is_installed(script: str) -> None:
 
 
 # --------------------------------------------------------------------------
-# Starting the executables
-
-
-def _reserve_domain() -> tuple[int, IO[Any]]:
-    """A ROS_DOMAIN_ID in 1..100 that no other test process on this machine holds.
-
-    Starts at a pid-derived id and takes the first one whose lock file can be
-    locked; the lock lives as long as the returned file stays open.
-    """
-    lock_dir = Path(tempfile.gettempdir()) / "pam_hybrid_ros_domains"
-    lock_dir.mkdir(exist_ok=True)
-    start = os.getpid() % 100
-    for i in range(100):
-        domain = 1 + (start + i) % 100
-        handle = open(lock_dir / f"{domain}.lock", "w")  # held open: it is the lock
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            handle.close()
-            continue
-        return domain, handle
-    raise RuntimeError("no free ROS_DOMAIN_ID in 1..100")
-
-
-class Probe:
-    """An in-process rclpy node that watches the graph of one domain."""
-
-    def __init__(self, domain: int) -> None:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-
-        self.domain = domain
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node("ament_index_probe", context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-
-    def wait_until(self, condition: Any, timeout: float,
-                   proc: subprocess.Popen | None = None) -> bool:
-        """Spin until ``condition()`` holds; False on timeout or if ``proc`` exits."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if condition():
-                return True
-            if proc is not None and proc.poll() is not None:
-                return bool(condition())
-            self.executor.spin_once(timeout_sec=0.2)
-        return bool(condition())
-
-    def has_node(self, name: str) -> bool:
-        return (name, "/") in self.node.get_node_names_and_namespaces()
-
-    def close(self) -> None:
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.context.try_shutdown()
-
-
-@pytest.fixture(scope="module")
-def probe() -> Iterator[Probe]:
-    domain, lock = _reserve_domain()
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-        patch.setenv("ROS_DOMAIN_ID", str(domain))
-        probe = Probe(domain)
-        try:
-            yield probe
-        finally:
-            probe.close()
-            lock.close()
+# Starting the executables (domain and test client from conftest.py / ros_harness.py)
 
 
 def _tail(log: Path, lines: int = 40) -> str:
@@ -184,7 +109,8 @@ def _tail(log: Path, lines: int = 40) -> str:
 
 
 @pytest.mark.parametrize("exe", sorted(EXECUTABLES))
-def test_executable_starts_its_node(exe: str, probe: Probe, tmp_path: Path) -> None:
+def test_executable_starts_its_node(exe: str, ros_client: Any, ros_domain: int,
+                                    tmp_path: Path) -> None:
     """Run ``lib/pam_hybrid/EXE`` as ros2 run would, with the installed params
     file: its node appears on the graph, and it exits 0 on SIGTERM and leaves."""
     module, node_name = EXECUTABLES[exe]
@@ -192,20 +118,25 @@ def test_executable_starts_its_node(exe: str, probe: Probe, tmp_path: Path) -> N
         pytest.skip(f"{module} does not exist yet (the {exe} node is being written)")
     from ament_index_python.packages import get_package_share_directory
 
+    def on_graph() -> bool:
+        return (node_name, "/") in ros_client.node.get_node_names_and_namespaces()
+
     params_file = Path(get_package_share_directory(PACKAGE)) / "config" / "pam_hybrid.yaml"
-    assert not probe.has_node(node_name), f"{node_name} already on domain {probe.domain}"
-    env = dict(os.environ, ROS_DOMAIN_ID=str(probe.domain),
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", AMENT_PREFIX_PATH=sys.prefix)
+    assert not on_graph(), f"{node_name} already on domain {ros_domain}"
+    env = dict(os.environ, ROS_DOMAIN_ID=str(ros_domain),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", AMENT_PREFIX_PATH=sys.prefix,
+               PYTHONUNBUFFERED="1")
+    env.pop("PYTHONPATH", None)  # the process must import the installed package ...
     log = tmp_path / f"{exe}.log"
-    # cwd outside the source tree: the process must import the installed package.
-    with open(log, "wb") as out:
+    with open(log, "wb") as out:  # ... so it also runs outside the source tree
         proc = subprocess.Popen([str(_executable(exe)), "--ros-args", "--params-file",
                                  str(params_file)], cwd=tmp_path, env=env,
                                 stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
     try:
-        up = probe.wait_until(lambda: probe.has_node(node_name), START_TIMEOUT_S, proc)
-        assert up, (f"{node_name} did not appear within {START_TIMEOUT_S:.0f} s "
-                    f"(exit code {proc.poll()}); output:\n{_tail(log)}")
+        ros_client.wait_until(lambda: on_graph() or proc.poll() is not None,
+                              START_TIMEOUT_S, f"node {node_name} on the graph")
+        assert on_graph(), (f"{exe} exited with {proc.poll()} before {node_name} appeared; "
+                            f"output:\n{_tail(log)}")
         proc.send_signal(signal.SIGTERM)
         try:
             code = proc.wait(timeout=STOP_TIMEOUT_S)
@@ -213,8 +144,8 @@ def test_executable_starts_its_node(exe: str, probe: Probe, tmp_path: Path) -> N
             pytest.fail(f"{exe} did not exit within {STOP_TIMEOUT_S:.0f} s of SIGTERM; "
                         f"output:\n{_tail(log)}")
         assert code == 0, f"{exe} exited with {code} on SIGTERM; output:\n{_tail(log)}"
-        gone = probe.wait_until(lambda: not probe.has_node(node_name), STOP_TIMEOUT_S)
-        assert gone, f"{node_name} still on the graph after its process exited"
+        ros_client.wait_until(lambda: not on_graph(), STOP_TIMEOUT_S,
+                              f"{node_name} to leave the graph after its process exited")
     finally:
         if proc.poll() is None:
             proc.kill()
