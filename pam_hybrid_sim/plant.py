@@ -1,0 +1,420 @@
+"""The simulated plant: executes stamped commands on the shared model (no ROS).
+
+The physics is :func:`pam_hybrid_control.model.plant_step` (RK4 at
+``substeps`` per control period, inputs held, the valve lag's time constant
+re-evaluated at every substep, the exact force clamp), plus what a real plant
+adds around it: hard joint stops, command limits, a command timeout and a
+deliberately mismatched model for experiments.
+
+Time. The plant keeps its own clock in integer nanoseconds,
+``time_ns = anchor_ns + ticks * period_ns``: a tick advances it by exactly one
+control period, never by a measured interval, so stamps are exact and a
+command stamped for a tick applies at that tick however late the caller runs.
+
+Commands carry the time they apply at. Per channel (P_ref, tau_m) the plant
+holds, zero-order, the newest command whose stamp has come
+(``stamp <= time - extra_delay_ticks * period``, within
+:data:`STAMP_TOLERANCE_NS` to absorb the float rounding of stamps). A sample
+stamped ``t`` reports the state at ``t`` and the inputs held from ``t`` on, so
+it lines up with the plan's ``(x_k, u_k)``.
+
+Units: rad, rad/s, N m, MPa (model units; the node converts to Pa on the wire).
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from pam_hybrid_control.model import (
+    FORCE_AFFINE,
+    FORCE_CLAMPED,
+    PRESSURE,
+    THETA,
+    THETA_DOT,
+    ArmModel,
+    arm_model_from_params,
+    pam_torque,
+    plant_force_law,
+    plant_step,
+)
+from pam_hybrid_control.params import ParameterError, Params
+
+__all__ = ["PlantConfig", "Sample", "Counters", "Plant", "STAMP_TOLERANCE_NS",
+           "plant_arm", "check_start_state"]
+
+# A command stamped this little after a tick still counts as due at that tick:
+# stamps pass through float seconds (about 0.25 us resolution at today's epoch).
+STAMP_TOLERANCE_NS = 10_000
+NS_PER_S = 1_000_000_000
+PA_PER_MPA = 1.0e6
+P_REF_CHANNEL, TAU_CHANNEL = 0, 1
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """The plant's constants besides the arm model (validated parameters)."""
+
+    period: float  # s, control period dt
+    substeps: int  # RK4 substeps per period
+    command_timeout: float  # s of plant time without a command -> safe state
+    extra_delay_ticks: int  # deliberate input delay, whole periods
+    p_ref_max: float  # MPa, valve command limit
+    tau_max: float  # N m, |tau_m| limit
+    theta_lower: float  # rad, hard stop
+    theta_upper: float  # rad, hard stop
+    pressure_noise_pa: float  # Pa, std of the measurement noise on P
+    seed: int  # noise RNG seed
+    start: tuple[float, float, float]  # x0 = (rad, rad/s, MPa)
+
+    @property
+    def period_ns(self) -> int:
+        return int(round(self.period * NS_PER_S))
+
+    @classmethod
+    def from_sections(cls, shared: dict[str, Any], plant: dict[str, Any]) -> PlantConfig:
+        """From the validated ``/**`` section (``model.*``, ``start.*``) and plant section."""
+        return cls(
+            period=float(shared["model.control_period"]),
+            substeps=int(plant["substeps"]),
+            command_timeout=float(plant["command_timeout"]),
+            extra_delay_ticks=int(plant["extra_delay_ticks"]),
+            p_ref_max=float(shared["model.p_ref_max_mpa"]),
+            tau_max=float(shared["model.tau_motor_max"]),
+            theta_lower=float(shared["model.theta_lower"]),
+            theta_upper=float(shared["model.theta_upper"]),
+            pressure_noise_pa=float(plant["mismatch.pressure_noise_pa"]),
+            seed=int(plant["seed"]),
+            start=(float(shared["start.theta"]), float(shared["start.theta_dot"]),
+                   float(shared["start.pressure_mpa"])),
+        )
+
+
+def plant_arm(shared: dict[str, Any], plant: dict[str, Any]) -> ArmModel:
+    """The plant's own ArmModel: the shared model with the mismatch scales applied."""
+    model = {k.removeprefix("model."): v for k, v in shared.items() if k.startswith("model.")}
+    arm = arm_model_from_params(model)
+    return arm._replace(inertia=arm.inertia * plant["mismatch.inertia_scale"],
+                        friction=arm.friction * plant["mismatch.friction_scale"],
+                        force_scale=float(plant["mismatch.force_scale"]))
+
+
+def check_start_state(values: dict[str, Any]) -> None:
+    """Raise ParameterError if ``start.theta`` lies outside the movable range
+    (the plant's hard stops would move it; the planner would plan from a state
+    the plant cannot hold)."""
+    theta = values["start.theta"]
+    low, high = values["model.theta_lower"], values["model.theta_upper"]
+    if not low <= theta <= high:
+        raise ParameterError(f"parameter 'start.theta': {theta:g} rad lies outside the "
+                             f"movable range [{low:g}, {high:g}] rad")
+
+
+class Sample(NamedTuple):
+    """One published sample: the state at ``stamp_ns`` and the inputs held from then on."""
+
+    stamp_ns: int  # plant time [ns]
+    theta: float  # rad
+    theta_dot: float  # rad/s
+    pressure: float  # MPa, measured (true + noise)
+    pressure_true: float  # MPa
+    p_ref: float  # MPa, held valve command
+    tau_m: float  # N m, held motor torque
+    tau_p: float  # N m, PAM torque at this state
+    effort: float  # N m, tau_m + tau_p
+
+    @property
+    def stamp(self) -> float:
+        """Plant time in s (float; use ``stamp_ns`` where exactness matters)."""
+        return self.stamp_ns / NS_PER_S
+
+
+@dataclass
+class Counters:
+    """What went wrong so far (cumulative over resets, so differences over a throw work)."""
+
+    saturations: int = 0  # commands clipped to their limits
+    rejected_commands: int = 0  # non-finite or malformed commands, never integrated
+    command_timeouts: int = 0  # times the command stream went silent mid-throw
+    ticks: int = 0  # control periods simulated
+    safe_state: bool = False  # holding P_ref = 0, tau_m = 0 after a timeout
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(saturations=self.saturations, rejected_commands=self.rejected_commands,
+                    command_timeouts=self.command_timeouts, ticks=self.ticks,
+                    safe_state=self.safe_state)
+
+
+class Plant:
+    """The one-DoF PE-hybrid arm as a plant that executes stamped commands.
+
+    Not thread-safe: the node calls it from one callback group.
+    """
+
+    def __init__(self, arm: ArmModel, config: PlantConfig, now_ns: int = 0) -> None:
+        if arm.force_law not in (FORCE_CLAMPED, FORCE_AFFINE):
+            raise ParameterError("the plant needs an exact force law (clamped or paper_affine)")
+        self.counters = Counters()
+        self._events: list[str] = []
+        self._arm = arm
+        self._config = config
+        self.reset(now_ns=now_ns)
+
+    @classmethod
+    def from_sections(cls, shared: dict[str, Any], plant: dict[str, Any],
+                      now_ns: int = 0) -> Plant:
+        """A plant from validated ``/**`` and plant sections (see :mod:`params`)."""
+        check_start_state(shared)
+        return cls(plant_arm(shared, plant), PlantConfig.from_sections(shared, plant), now_ns)
+
+    @classmethod
+    def from_params(cls, params: Params, now_ns: int = 0) -> Plant:
+        return cls.from_sections(params.model, params.plant, now_ns)
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def arm(self) -> ArmModel:
+        return self._arm
+
+    @property
+    def config(self) -> PlantConfig:
+        return self._config
+
+    @property
+    def time_ns(self) -> int:
+        """Plant time [ns]: anchor + ticks * period, exactly."""
+        return self._anchor_ns + self._ticks_since_anchor * self._period_ns
+
+    @property
+    def time(self) -> float:
+        return self.time_ns / NS_PER_S
+
+    @property
+    def state(self) -> np.ndarray:
+        """True state [theta rad, theta_dot rad/s, P MPa] (a copy)."""
+        return self._x.copy()
+
+    @property
+    def held(self) -> tuple[float, float]:
+        """(P_ref MPa, tau_m N m) currently held."""
+        return self._held[P_REF_CHANNEL], self._held[TAU_CHANNEL]
+
+    @property
+    def pending(self) -> int:
+        """Commands queued whose stamp has not come yet."""
+        return len(self._queues[0]) + len(self._queues[1])
+
+    @property
+    def throw_active(self) -> bool:
+        """True while commands are arriving (a throw is running)."""
+        return self._active
+
+    def pop_events(self) -> list[str]:
+        """Human-readable events since the last call (e.g. a command timeout), once each."""
+        events, self._events = self._events, []
+        return events
+
+    def reset(self, x0: tuple[float, float, float] | np.ndarray | None = None,
+              now_ns: int | None = None) -> Sample:
+        """Back to ``x0`` (default: the configured start state), inputs zero, no pending
+        commands, safe state cleared, noise re-seeded; re-anchor the clock at ``now_ns``
+        (default: keep the current plant time). Counters are kept (cumulative)."""
+        x = np.array(self._config.start if x0 is None else x0, dtype=float)
+        if x.shape != (3,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"x0 must be 3 finite numbers, got {x0!r}")
+        x[THETA] = min(max(x[THETA], self._config.theta_lower), self._config.theta_upper)
+        x[PRESSURE] = max(x[PRESSURE], 0.0)
+        self._x = x
+        if now_ns is None:
+            now_ns = self.time_ns if hasattr(self, "_anchor_ns") else 0
+        self._anchor_ns = int(now_ns)
+        self._ticks_since_anchor = 0
+        self._period_ns = self._config.period_ns
+        self._queues: tuple[list, list] = ([], [])
+        self._seq = 0
+        self._held = [0.0, 0.0]
+        self._held_stamp = [-math.inf, -math.inf]
+        self._active = False
+        self._last_activity_ns = self.time_ns
+        self.counters.safe_state = False
+        self._rng = np.random.default_rng(self._config.seed)
+        self._sample = self._make_sample()
+        return self._sample
+
+    def reanchor(self, now_ns: int) -> None:
+        """Move the plant clock to ``now_ns`` keeping the state (after a long stall)."""
+        self._anchor_ns = int(now_ns)
+        self._ticks_since_anchor = 0  # mid-throw, the jump ends the throw with a timeout
+
+    def reconfigure(self, arm: ArmModel, config: PlantConfig, now_ns: int | None = None) -> None:
+        """New model/constants, keeping state, held inputs and queue. A new period
+        re-anchors the clock at ``now_ns`` (ticks of the old period are kept in the
+        anchor); a new seed re-seeds the noise."""
+        old = self._config
+        time_ns = self.time_ns
+        self._arm, self._config = arm, config
+        if config.period_ns != old.period_ns:
+            self._anchor_ns = time_ns if now_ns is None else int(now_ns)
+            self._ticks_since_anchor = 0
+            self._period_ns = config.period_ns
+        if config.seed != old.seed:
+            self._rng = np.random.default_rng(config.seed)
+        x = self._x
+        x[THETA] = min(max(x[THETA], config.theta_lower), config.theta_upper)
+
+    # --------------------------------------------------------------- commands
+
+    def command_pressure(self, stamp: float | None, p_ref_mpa: float, *,
+                         stamp_ns: int | None = None) -> bool:
+        """Queue a valve command P_ref [MPa] that applies at ``stamp`` [s] (or exactly at
+        ``stamp_ns`` [ns] if given). Returns False if rejected (non-finite); a value
+        outside [0, p_ref_max] is clipped and counted."""
+        return self._command(P_REF_CHANNEL, _to_ns(stamp, stamp_ns), p_ref_mpa, 0.0,
+                             self._config.p_ref_max)
+
+    def command_torque(self, stamp: float | None, tau_m: float, *,
+                       stamp_ns: int | None = None) -> bool:
+        """Queue a motor torque tau_m [N m] that applies at ``stamp`` [s] (or at
+        ``stamp_ns`` [ns]). Returns False if rejected (non-finite); a value beyond
+        +-tau_motor_max is clipped and counted."""
+        return self._command(TAU_CHANNEL, _to_ns(stamp, stamp_ns), tau_m,
+                             -self._config.tau_max, self._config.tau_max)
+
+    def reject(self, reason: str = "") -> None:
+        """Count a command that could not even be parsed (malformed message)."""
+        self.counters.rejected_commands += 1
+
+    def _command(self, channel: int, stamp_ns: int | None, value: float,
+                 low: float, high: float) -> bool:
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            value = math.nan
+        if stamp_ns is None or not math.isfinite(value):
+            self.counters.rejected_commands += 1
+            return False
+        if value < low or value > high:
+            self.counters.saturations += 1
+            value = min(max(value, low), high)
+        heapq.heappush(self._queues[channel], (stamp_ns, self._seq, value))
+        self._seq += 1
+        # Silence is measured from the last moment a command covers: its arrival,
+        # or its stamp if it was sent ahead.
+        self._last_activity_ns = max(self._last_activity_ns, self.time_ns, stamp_ns)
+        self._active = True
+        if self.counters.safe_state:
+            # A new stream after a timeout is a new throw: leave the safe state.
+            self.counters.safe_state = False
+            self._events.append("commands resumed: leaving the safe state")
+        return True
+
+    def _select(self) -> None:
+        """Hold, per channel, the newest command whose (delayed) stamp has come."""
+        due = self.time_ns - self._config.extra_delay_ticks * self._period_ns \
+            + STAMP_TOLERANCE_NS
+        for channel, queue in enumerate(self._queues):
+            while queue and queue[0][0] <= due:
+                stamp_ns, _, value = heapq.heappop(queue)
+                if stamp_ns >= self._held_stamp[channel]:
+                    self._held[channel] = value
+                    self._held_stamp[channel] = stamp_ns
+
+    # ------------------------------------------------------------------ physics
+
+    def tick(self) -> Sample:
+        """Advance the physics by exactly one control period and return the new sample."""
+        cfg = self._config
+        self._select()  # late arrivals stamped for the current time still count
+        p_ref = min(max(self._held[P_REF_CHANNEL], 0.0), cfg.p_ref_max)
+        tau_m = min(max(self._held[TAU_CHANNEL], -cfg.tau_max), cfg.tau_max)
+        u = np.array([p_ref, tau_m])
+        h = cfg.period / cfg.substeps
+        x = self._x
+        for _ in range(cfg.substeps):
+            # One substep at a time so that the hard stops act within the period;
+            # plant_step(x, u, h, 1) is the same arithmetic as one pass of its loop.
+            x = plant_step(x, u, h, 1, self._arm)
+            x = self._stops(x)
+        self._x = x
+        self._ticks_since_anchor += 1
+        self.counters.ticks += 1
+        self._select()
+        self._check_timeout()
+        self._sample = self._make_sample()
+        return self._sample
+
+    def advance_to(self, now_ns: int, max_ticks: int | None = None,
+                   before_tick: Callable[[], None] | None = None) -> list[Sample]:
+        """Tick until the plant time has caught up with ``now_ns`` (a tick is due
+        once its end time has come); at most ``max_ticks`` ticks. ``before_tick()``
+        runs before each tick (the node takes the commands already delivered)."""
+        samples = []
+        while self.time_ns + self._period_ns <= now_ns:
+            if max_ticks is not None and len(samples) >= max_ticks:
+                break
+            if before_tick is not None:
+                before_tick()
+            samples.append(self.tick())
+        return samples
+
+    def _stops(self, x: np.ndarray) -> np.ndarray:
+        cfg = self._config
+        if x[THETA] <= cfg.theta_lower:
+            x[THETA] = cfg.theta_lower
+            x[THETA_DOT] = max(x[THETA_DOT], 0.0)
+        elif x[THETA] >= cfg.theta_upper:
+            x[THETA] = cfg.theta_upper
+            x[THETA_DOT] = min(x[THETA_DOT], 0.0)
+        return x
+
+    def _check_timeout(self) -> None:
+        if not self._active:
+            return
+        silence = self.time_ns - self._last_activity_ns
+        if silence < int(round(self._config.command_timeout * NS_PER_S)):
+            return
+        self._active = False
+        self._queues = ([], [])
+        if self._held == [0.0, 0.0]:
+            return  # the stream ended on the safe command: an orderly end
+        self._held = [0.0, 0.0]
+        self._held_stamp = [self.time_ns, self.time_ns]
+        self.counters.command_timeouts += 1
+        self.counters.safe_state = True
+        self._events.append(
+            f"no command for {silence / NS_PER_S:.3f} s during a throw (timeout "
+            f"{self._config.command_timeout:g} s): safe state, P_ref = 0 (vent), tau_m = 0")
+
+    def _make_sample(self) -> Sample:
+        x = self._x
+        tau_p = pam_torque(x[PRESSURE], x[THETA], self._arm, plant_force_law(self._arm))[0]
+        noise = self._config.pressure_noise_pa
+        measured = x[PRESSURE] + (self._rng.normal(0.0, noise) / PA_PER_MPA if noise > 0 else 0.0)
+        p_ref, tau_m = self._held
+        return Sample(self.time_ns, float(x[THETA]), float(x[THETA_DOT]), float(measured),
+                      float(x[PRESSURE]), float(p_ref), float(tau_m), float(tau_p),
+                      float(tau_m + tau_p))
+
+    @property
+    def sample(self) -> Sample:
+        """The latest sample (after the last tick or reset)."""
+        return self._sample
+
+
+def _to_ns(stamp: float | None, stamp_ns: int | None) -> int | None:
+    """Stamp in s (or exact ns) -> ns; None if not a finite number."""
+    if stamp_ns is not None:
+        return int(stamp_ns)
+    try:
+        stamp = float(stamp)
+    except (TypeError, ValueError):
+        return None
+    if not math.isfinite(stamp):
+        return None
+    return int(round(stamp * NS_PER_S))

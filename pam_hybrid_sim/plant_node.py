@@ -1,0 +1,246 @@
+"""The ``pam_plant`` node: the simulated arm on DDS (a thin wrapper of :class:`Plant`).
+
+Subscribes the stamped commands (``pam/pressure_command`` in Pa,
+``motor/torque_command`` in N m), ticks the plant at 1 / control_period with
+its clock locked to the ROS clock (catching up whole ticks when a callback
+runs late), publishes ``joint_states`` and ``pam/pressure`` every tick stamped
+with the plant time, the counters on ``diagnostics`` at 2 Hz and on every
+change, and serves ``~/reset``. Names, types, QoS and units come from
+:mod:`pam_hybrid_msgs_py`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.node import Node
+
+from pam_hybrid_control import params as P
+from pam_hybrid_control.ros_params import declare_node_parameters, run_node
+from pam_hybrid_msgs_py import (
+    DIAGNOSTICS,
+    JOINT_STATES,
+    MOTOR_COMMAND,
+    PAM_PRESSURE,
+    PLANT_NODE,
+    PRESSURE_COMMAND,
+    RESET,
+    MessageError,
+    joint_state_msg,
+    pa_from_mpa,
+    parse_motor_command,
+    parse_pressure,
+    pressure_msg,
+)
+
+from .plant import NS_PER_S, Plant, PlantConfig, Sample, check_start_state, plant_arm
+
+DIAGNOSTICS_PERIOD = 0.5  # s, 2 Hz
+# Catch-up bounds: at most this many ticks per timer callback (so command
+# callbacks get their turn), and beyond this lag the clock is re-anchored.
+MAX_TICKS_PER_CALLBACK = 50
+MAX_LAG_NS = NS_PER_S
+STREAM_DEPTH = 1000  # bound on the messages taken per topic before one tick
+
+
+def _time_msg(stamp_ns: int) -> Time:
+    """Exact builtin_interfaces/Time from integer ns (no float rounding)."""
+    return Time(sec=stamp_ns // NS_PER_S, nanosec=stamp_ns % NS_PER_S)
+
+
+def _stamp_ns(stamp: Time) -> int:
+    return stamp.sec * NS_PER_S + stamp.nanosec
+
+
+class PlantNode(Node):
+    """rclpy node ``pam_plant``."""
+
+    NODE_NAME = PLANT_NODE
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(PLANT_NODE, **kwargs)
+        self._store = declare_node_parameters(self, P.PLANT_NODE, extra_check=check_start_state)
+        self._plant = Plant.from_sections(self._store.shared, self._store.section,
+                                          now_ns=self._now_ns())
+        self._store.on_change(self._on_parameters)
+        self._pub_joint = self.create_publisher(JOINT_STATES.type, JOINT_STATES.name,
+                                                JOINT_STATES.qos)
+        self._pub_pressure = self.create_publisher(PAM_PRESSURE.type, PAM_PRESSURE.name,
+                                                   PAM_PRESSURE.qos)
+        self._pub_diag = self.create_publisher(DIAGNOSTICS.type, DIAGNOSTICS.name,
+                                               DIAGNOSTICS.qos)
+        self._command_subs = [
+            self.create_subscription(PRESSURE_COMMAND.type, PRESSURE_COMMAND.name,
+                                     self._on_pressure_command, PRESSURE_COMMAND.qos),
+            self.create_subscription(MOTOR_COMMAND.type, MOTOR_COMMAND.name,
+                                     self._on_motor_command, MOTOR_COMMAND.qos)]
+        self.create_service(RESET.type, RESET.name, self._on_reset)
+        self._timer = self.create_timer(self._plant.config.period, self._on_tick)
+        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
+        self._last_counters: dict[str, Any] = {}
+        self._publish_sample(self._plant.sample)
+        self._publish_diagnostics()
+        cfg = self._plant.config
+        self.get_logger().info(
+            f"plant up: {1.0 / cfg.period:g} Hz, {cfg.substeps} RK4 substeps, timeout "
+            f"{cfg.command_timeout:g} s, extra delay {cfg.extra_delay_ticks} ticks, mismatch "
+            f"inertia x{self._store.get('mismatch.inertia_scale'):g} friction "
+            f"x{self._store.get('mismatch.friction_scale'):g} force "
+            f"x{self._store.get('mismatch.force_scale'):g} noise "
+            f"{cfg.pressure_noise_pa:g} Pa")
+
+    @property
+    def plant(self) -> Plant:
+        return self._plant
+
+    def _now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    # ------------------------------------------------------------- callbacks
+
+    def _on_tick(self) -> None:
+        now = self._now_ns()
+        lag = now - self._plant.time_ns
+        if lag > MAX_LAG_NS:
+            self.get_logger().warning(f"plant fell {lag / NS_PER_S:.2f} s behind the clock; "
+                                      "re-anchoring its time")
+            self._plant.reanchor(now - self._plant.config.period_ns)
+        for sample in self._plant.advance_to(now, MAX_TICKS_PER_CALLBACK,
+                                             before_tick=self._take_delivered_commands):
+            self._publish_sample(sample)
+        self._after_change()
+
+    def _take_delivered_commands(self) -> None:
+        """Run the command callbacks for every message already delivered, before a tick.
+
+        After a late timer callback the executor would run the timer (it yields
+        timers first) before the queued command callbacks, one message per
+        wait; catching up then would apply commands stamped for the missed
+        ticks too late. Taking them here (same callback group, so never
+        concurrently with the executor's own take) keeps them on time.
+        """
+        for sub in self._command_subs:
+            for _ in range(STREAM_DEPTH):
+                try:
+                    with sub.handle:
+                        taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                except Exception:  # destroyed at shutdown, or an rclpy without this API
+                    return
+                if taken is None:
+                    break
+                sub.callback(taken[0])
+
+    def _on_pressure_command(self, msg) -> None:
+        try:
+            _, p_ref = parse_pressure(msg)
+        except (MessageError, TypeError, ValueError) as err:
+            self._reject(f"malformed pressure command: {err}")
+            return
+        if not self._plant.command_pressure(None, p_ref, stamp_ns=_stamp_ns(msg.header.stamp)):
+            self.get_logger().warning(f"rejected a non-finite pressure command ({p_ref!r} MPa)",
+                                      throttle_duration_sec=1.0)
+        self._after_change()
+
+    def _on_motor_command(self, msg) -> None:
+        try:
+            _, tau_m = parse_motor_command(msg)
+        except (MessageError, TypeError, ValueError) as err:
+            self._reject(f"malformed motor command: {err}")
+            return
+        if not self._plant.command_torque(None, tau_m, stamp_ns=_stamp_ns(msg.header.stamp)):
+            self.get_logger().warning(f"rejected a non-finite motor command ({tau_m!r} N m)",
+                                      throttle_duration_sec=1.0)
+        self._after_change()
+
+    def _reject(self, why: str) -> None:
+        self._plant.reject(why)
+        self.get_logger().warning(f"rejected {why}", throttle_duration_sec=1.0)
+        self._after_change()
+
+    def _on_reset(self, request, response):
+        # The plant clock stays on its grid (it is locked to the ROS clock already):
+        # stamps keep advancing by exactly dt across a reset.
+        self._plant.reset()  # published from the next tick on (never two samples per stamp)
+        theta, theta_dot, pressure = self._plant.config.start
+        response.success = True
+        response.message = (f"reset to theta={theta:g} rad, theta_dot={theta_dot:g} rad/s, "
+                            f"P={pressure:g} MPa at t={self._plant.time:.6f} s; "
+                            "pending commands cleared")
+        self.get_logger().info(response.message)
+        self._after_change(force=True)
+        return response
+
+    def _on_parameters(self, changed: list[str]) -> None:
+        old_period = self._plant.config.period
+        config = PlantConfig.from_sections(self._store.shared, self._store.section)
+        self._plant.reconfigure(plant_arm(self._store.shared, self._store.section), config,
+                                now_ns=self._now_ns())
+        if config.period != old_period:
+            self._timer.cancel()
+            self.destroy_timer(self._timer)
+            self._timer = self.create_timer(config.period, self._on_tick)
+        self.get_logger().info("plant model rebuilt after: " + ", ".join(changed))
+
+    # ------------------------------------------------------------ publishing
+
+    def _publish_sample(self, sample: Sample) -> None:
+        stamp = _time_msg(sample.stamp_ns)
+        joint = joint_state_msg(0.0, sample.theta, sample.theta_dot, sample.effort)
+        joint.header.stamp = stamp
+        pressure = pressure_msg(0.0, sample.pressure)
+        pressure.header.stamp = stamp
+        self._pub_joint.publish(joint)
+        self._pub_pressure.publish(pressure)
+
+    def _after_change(self, force: bool = False) -> None:
+        """Log the plant's events once and publish diagnostics if a counter changed."""
+        for event in self._plant.pop_events():
+            self.get_logger().warning(event)
+        counters = self._plant.counters.as_dict()
+        counters.pop("ticks")
+        if force or counters != self._last_counters:
+            self._publish_diagnostics()
+
+    def _publish_diagnostics(self) -> None:
+        plant = self._plant
+        counters = plant.counters.as_dict()
+        without_ticks = dict(counters)
+        without_ticks.pop("ticks")
+        self._last_counters = without_ticks
+        p_ref, tau_m = plant.held
+        status = DiagnosticStatus()
+        status.name = PLANT_NODE
+        status.hardware_id = "pam_hybrid_sim"
+        if counters["safe_state"]:
+            status.level = DiagnosticStatus.WARN
+            status.message = "safe state after a command timeout (P_ref = 0, tau_m = 0)"
+        else:
+            status.level = DiagnosticStatus.OK
+            status.message = "running a throw" if plant.throw_active else "idle"
+        values = {**counters, "throw_active": plant.throw_active,
+                  "pending_commands": plant.pending, "held_p_ref_pa": pa_from_mpa(p_ref),
+                  "held_tau_m_nm": tau_m, "plant_time_s": f"{plant.time:.6f}"}
+        status.values = [KeyValue(key=k, value=_text(v)) for k, v in values.items()]
+        array = DiagnosticArray()
+        array.header.stamp = _time_msg(plant.time_ns)
+        array.status = [status]
+        self._pub_diag.publish(array)
+
+
+def _text(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def main(args: list[str] | None = None) -> None:
+    """Entry point of ``pam-plant`` / ``ros2 run pam_hybrid plant``."""
+    run_node(PlantNode, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,441 @@
+"""Shared helpers for tests with real ROS nodes over real (localhost-only) DDS.
+
+* :func:`configure_environment`: one ``ROS_DOMAIN_ID`` per test run (held by a
+  lock file, so parallel runs on this machine never share a domain) and
+  ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, set in ``os.environ`` (so
+  in-process rclpy joins it) and in :func:`ros_env` for subprocesses.
+* :class:`NodeProcess`: a node as a real subprocess, output in a log file,
+  stopped with SIGTERM; the log tails of live processes are attached to a
+  failing test's report (see ``conftest.py``).
+* :class:`RosTestClient`: an in-process rclpy node with waiting helpers that
+  spin its executor until a condition holds or a timeout passes (never sleeps).
+
+Usage from a test module (``test/`` is on sys.path under pytest)::
+
+    from ros_harness import NodeProcess, RosTestClient
+"""
+
+from __future__ import annotations
+
+import fcntl
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import IO, Any
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_PARAMS_FILE = REPO / "config" / "pam_hybrid.yaml"
+# Generous: CI is slow and a first start may compile numba kernels (~30 s).
+START_TIMEOUT = 120.0
+STOP_TIMEOUT = 30.0
+DEFAULT_TIMEOUT = 20.0
+
+_DOMAIN: int | None = None
+_DOMAIN_LOCK: IO[Any] | None = None
+_LIVE: list[NodeProcess] = []
+
+
+# --------------------------------------------------------------------------
+# Environment
+
+
+def reserve_domain() -> tuple[int, IO[Any]]:
+    """A ROS_DOMAIN_ID in 1..100 that no other process on this machine holds.
+
+    Starts at a pid-derived id and takes the first whose lock file it can
+    flock (the same scheme as test_ament_index.py); the lock lives as long as
+    the returned file stays open, and dies with the process.
+    """
+    lock_dir = Path(tempfile.gettempdir()) / "pam_hybrid_ros_domains"
+    lock_dir.mkdir(exist_ok=True)
+    start = os.getpid() % 100
+    for i in range(100):
+        domain = 1 + (start + i) % 100
+        handle = open(lock_dir / f"{domain}.lock", "w")  # held open: it is the lock
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            handle.close()
+            continue
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        return domain, handle
+    raise RuntimeError("no free ROS_DOMAIN_ID in 1..100")
+
+
+def configure_environment() -> int:
+    """Reserve this run's domain (once) and export it; returns the domain id.
+
+    Must run before ``rclpy.init`` in this process (conftest.py does it at import).
+    """
+    global _DOMAIN, _DOMAIN_LOCK
+    if _DOMAIN is None:
+        _DOMAIN, _DOMAIN_LOCK = reserve_domain()
+    os.environ["ROS_DOMAIN_ID"] = str(_DOMAIN)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ.pop("ROS_STATIC_PEERS", None)
+    return _DOMAIN
+
+
+def ros_env(extra: dict[str, str] | None = None) -> dict[str, str]:
+    """Environment for a node subprocess: this run's domain, localhost-only
+    discovery, the repo importable, unbuffered and uncoloured output."""
+    domain = configure_environment()
+    env = dict(os.environ)
+    path = [str(REPO)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+    env.update({
+        "ROS_DOMAIN_ID": str(domain),
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+        "PYTHONPATH": os.pathsep.join(path),
+        "PYTHONUNBUFFERED": "1",
+        "RCUTILS_COLORIZED_OUTPUT": "0",
+        "RCUTILS_LOGGING_BUFFERED_STREAM": "0",
+    })
+    env.update(extra or {})
+    return env
+
+
+# --------------------------------------------------------------------------
+# Node subprocesses
+
+
+def _param_text(value: Any) -> str:
+    """A value as ``-p name:=VALUE`` wants it (YAML)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else str(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_param_text(v) for v in value) + "]"
+    return str(value)
+
+
+class NodeProcess:
+    """A node run as a real subprocess: ``python -m MODULE --ros-args ...``.
+
+    ``params`` become ``-p name:=value``; ``params_file`` defaults to the
+    repo's YAML (None: no params file). Output (stdout and stderr) goes to
+    ``log_path``. Use as a context manager or call :meth:`start`/:meth:`stop`.
+    """
+
+    def __init__(self, module: str, log_dir: Path | str, *, name: str | None = None,
+                 params_file: Path | str | None = DEFAULT_PARAMS_FILE,
+                 params: dict[str, Any] | None = None, ros_args: Iterable[str] = (),
+                 args: Iterable[str] = (), env: dict[str, str] | None = None,
+                 cwd: Path | str = REPO) -> None:
+        self.module = module
+        self.name = name or module.rsplit(".", 1)[-1]
+        self.log_path = Path(log_dir) / f"{self.name}-{time.monotonic_ns()}.log"
+        cmd = [sys.executable, "-m", module, *args, "--ros-args"]
+        if params_file is not None:
+            cmd += ["--params-file", str(params_file)]
+        for key, value in (params or {}).items():
+            cmd += ["-p", f"{key}:={_param_text(value)}"]
+        cmd += list(ros_args)
+        self.cmd = cmd
+        self.env = ros_env(env)
+        self.cwd = Path(cwd)
+        self.proc: subprocess.Popen | None = None
+        self._log: IO[bytes] | None = None
+
+    def start(self) -> NodeProcess:
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen(self.cmd, cwd=self.cwd, env=self.env,
+                                     stdin=subprocess.DEVNULL, stdout=self._log,
+                                     stderr=subprocess.STDOUT)
+        _LIVE.append(self)
+        return self
+
+    @property
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.proc is None else self.proc.poll()
+
+    def wait(self, timeout: float = STOP_TIMEOUT) -> int:
+        """Wait for the process to exit by itself; its exit code."""
+        assert self.proc is not None, "not started"
+        try:
+            return self.proc.wait(timeout)
+        finally:
+            if self.proc.poll() is not None:
+                self._closed()
+
+    def stop(self, timeout: float = STOP_TIMEOUT) -> int:
+        """SIGTERM, wait up to ``timeout`` s (then SIGKILL); the exit code
+        (negative: killed by that signal)."""
+        if self.proc is None:
+            raise RuntimeError("not started")
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        self._closed()
+        return self.proc.returncode
+
+    def _closed(self) -> None:
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+        if self in _LIVE:
+            _LIVE.remove(self)
+
+    def log_text(self) -> str:
+        if self._log is not None:
+            self._log.flush()
+        try:
+            return self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def log_tail(self, lines: int = 60) -> str:
+        return "\n".join(self.log_text().splitlines()[-lines:])
+
+    def __enter__(self) -> NodeProcess:
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.proc is not None:
+            self.stop()
+
+    def __repr__(self) -> str:
+        return f"NodeProcess({self.name!r}, pid={self.proc.pid if self.proc else None})"
+
+
+def live_processes() -> list[NodeProcess]:
+    """Node processes started and not yet stopped (for failure reports)."""
+    return list(_LIVE)
+
+
+# --------------------------------------------------------------------------
+# In-process test client
+
+
+class TimeoutError_(AssertionError):
+    """A wait ran out of time (an AssertionError, so pytest shows it as a failure)."""
+
+
+class Collector:
+    """Messages of one topic: the last ``keep`` in ``items``, ``total`` ever received."""
+
+    def __init__(self, keep: int) -> None:
+        self.items: deque = deque(maxlen=keep)
+        self.total = 0
+
+    def append(self, msg: Any) -> None:
+        self.items.append(msg)
+        self.total += 1
+
+    def since(self, mark: int) -> list:
+        """Messages received after ``total`` was ``mark`` (as many as are kept)."""
+        new = self.total - mark
+        if new <= 0:
+            return []
+        items = list(self.items)
+        return items[-new:] if new <= len(items) else items
+
+
+class RosTestClient:
+    """An rclpy node in the test process with helpers that spin while waiting.
+
+    Topics are the :class:`pam_hybrid_msgs_py.Topic` objects (name, type, QoS);
+    services the :class:`pam_hybrid_msgs_py.Service` objects or a
+    ``(srv_type, absolute_name)`` pair. Every wait spins this client's executor
+    until the condition holds and raises :class:`TimeoutError_` (an
+    AssertionError naming what was awaited) when ``timeout`` s pass.
+    """
+
+    def __init__(self, name: str = "pam_test_client", context: Any = None,
+                 keep: int = 20000) -> None:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        self._rclpy = rclpy
+        self.node = rclpy.create_node(f"{name}_{os.getpid()}", context=context)
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+        self._keep = keep
+        self._messages: dict[str, Collector] = {}
+        self._subscriptions: dict[str, Any] = {}
+        self._publishers: dict[str, Any] = {}
+        self._clients: dict[str, Any] = {}
+
+    # -- spinning ------------------------------------------------------------
+
+    def spin_once(self, timeout: float = 0.05) -> None:
+        self.executor.spin_once(timeout_sec=timeout)
+
+    def wait_until(self, predicate: Callable[[], Any], timeout: float = DEFAULT_TIMEOUT,
+                   what: str = "a condition", process: NodeProcess | None = None) -> Any:
+        """Spin until ``predicate()`` is truthy; return its value. Fails early
+        if ``process`` (a node the condition depends on) has exited."""
+        deadline = time.monotonic() + timeout
+        while True:
+            value = predicate()
+            if value:
+                return value
+            if process is not None and process.proc is not None and not process.running:
+                raise TimeoutError_(f"{process.name} exited with {process.returncode} while "
+                                    f"waiting for {what}:\n{process.log_tail()}")
+            if time.monotonic() > deadline:
+                raise TimeoutError_(f"timed out after {timeout:g} s waiting for {what}")
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def spin_for(self, duration: float) -> None:
+        """Keep processing callbacks for ``duration`` s (to observe that something
+        does NOT happen, or to collect a window of messages)."""
+        deadline = time.monotonic() + duration
+        while time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=min(0.02, max(0.0, deadline - time.monotonic())))
+
+    # -- topics ----------------------------------------------------------------
+
+    def subscribe(self, topic: Any) -> Collector:
+        """Start collecting ``topic``'s messages (idempotent); its :class:`Collector`."""
+        if topic.name not in self._subscriptions:
+            store = Collector(self._keep)
+            self._messages[topic.name] = store
+            self._subscriptions[topic.name] = self.node.create_subscription(
+                topic.type, topic.name, store.append, topic.qos)
+        return self._messages[topic.name]
+
+    def messages(self, topic: Any) -> list:
+        """All messages kept on ``topic`` so far (subscribing if needed)."""
+        return list(self.subscribe(topic).items)
+
+    def clear(self, topic: Any) -> None:
+        self.subscribe(topic).items.clear()
+
+    def wait_for_messages(self, topic: Any, count: int = 1, timeout: float = DEFAULT_TIMEOUT,
+                          predicate: Callable[[Any], bool] | None = None,
+                          process: NodeProcess | None = None) -> list:
+        """Spin until ``count`` messages (those matching ``predicate``, if given)
+        arrived on ``topic`` after this call; returns them in arrival order."""
+        store = self.subscribe(topic)
+        mark = store.total
+        got: list = []
+
+        def collect() -> bool:
+            nonlocal mark
+            for msg in store.since(mark):
+                if predicate is None or predicate(msg):
+                    got.append(msg)
+            mark = store.total
+            return len(got) >= count
+
+        self.wait_until(collect, timeout, f"{count} message(s) on '{topic.name}'", process)
+        return got[:count]
+
+    def latest(self, topic: Any, timeout: float = DEFAULT_TIMEOUT) -> Any:
+        """The next message to arrive on ``topic``."""
+        return self.wait_for_messages(topic, 1, timeout)[0]
+
+    def publisher(self, topic: Any) -> Any:
+        if topic.name not in self._publishers:
+            self._publishers[topic.name] = self.node.create_publisher(
+                topic.type, topic.name, topic.qos)
+        return self._publishers[topic.name]
+
+    def publish(self, topic: Any, msg: Any) -> None:
+        self.publisher(topic).publish(msg)
+
+    def wait_for_subscribers(self, topic: Any, count: int = 1,
+                             timeout: float = DEFAULT_TIMEOUT) -> None:
+        """Wait until ``count`` subscriptions matched our publisher of ``topic``
+        (discovery done: what we publish next is received)."""
+        pub = self.publisher(topic)
+        self.wait_until(lambda: pub.get_subscription_count() >= count, timeout,
+                        f"{count} subscriber(s) of '{topic.name}'")
+
+    def wait_for_publishers(self, topic: Any, count: int = 1,
+                            timeout: float = DEFAULT_TIMEOUT) -> None:
+        self.subscribe(topic)
+        sub = self._subscriptions[topic.name]
+        self.wait_until(lambda: sub.get_publisher_count() >= count, timeout,
+                        f"{count} publisher(s) of '{topic.name}'")
+
+    def wait_for_node(self, name: str, timeout: float = DEFAULT_TIMEOUT,
+                      namespace: str = "/", process: NodeProcess | None = None) -> None:
+        """Wait until node ``name`` is on the graph."""
+        self.wait_until(lambda: (name, namespace) in self.node.get_node_names_and_namespaces(),
+                        timeout, f"node '{name}' on the graph", process)
+
+    # -- services ------------------------------------------------------------
+
+    @staticmethod
+    def _service(service: Any) -> tuple[Any, str]:
+        if isinstance(service, tuple):
+            return service
+        return service.type, service.full_name
+
+    def client(self, service: Any) -> Any:
+        srv_type, name = self._service(service)
+        if name not in self._clients:
+            self._clients[name] = self.node.create_client(srv_type, name)
+        return self._clients[name]
+
+    def wait_for_service(self, service: Any, timeout: float = DEFAULT_TIMEOUT,
+                         process: NodeProcess | None = None) -> Any:
+        """Wait until ``service`` is available; returns its client."""
+        client = self.client(service)
+        self.wait_until(client.service_is_ready, timeout,
+                        f"service '{self._service(service)[1]}'", process)
+        return client
+
+    def call(self, service: Any, request: Any = None, timeout: float = DEFAULT_TIMEOUT,
+             process: NodeProcess | None = None) -> Any:
+        """Call ``service`` (waiting for it first) and return the response."""
+        srv_type, name = self._service(service)
+        client = self.wait_for_service(service, timeout, process)
+        future = client.call_async(request if request is not None else srv_type.Request())
+        self.wait_until(future.done, timeout, f"the answer of '{name}'", process)
+        if future.exception() is not None:
+            raise future.exception()
+        return future.result()
+
+    def set_parameters(self, node_name: str, values: dict[str, Any],
+                       timeout: float = DEFAULT_TIMEOUT) -> list:
+        """Set parameters of ``node_name`` through its real ``set_parameters``
+        service; the list of ``rcl_interfaces/msg/SetParametersResult``."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        request = SetParameters.Request()
+        request.parameters = [Parameter(k, value=v).to_parameter_msg()
+                              for k, v in values.items()]
+        response = self.call((SetParameters, f"/{node_name}/set_parameters"), request, timeout)
+        return list(response.results)
+
+    def get_parameters(self, node_name: str, names: Iterable[str],
+                       timeout: float = DEFAULT_TIMEOUT) -> dict[str, Any]:
+        """Current values of ``names`` on ``node_name`` (Python values; arrays as lists)."""
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.parameter import parameter_value_to_python
+
+        names = list(names)
+        response = self.call((GetParameters, f"/{node_name}/get_parameters"),
+                             GetParameters.Request(names=names), timeout)
+        out = {}
+        for name, value in zip(names, response.values, strict=True):
+            v = parameter_value_to_python(value)
+            out[name] = list(v) if hasattr(v, "__len__") and not isinstance(v, str) else v
+        return out
+
+    def destroy(self) -> None:
+        for client in self._clients.values():
+            self.node.destroy_client(client)
+        self.executor.shutdown()
+        self.node.destroy_node()
