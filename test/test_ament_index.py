@@ -16,7 +16,6 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -109,13 +108,16 @@ def _tail(log: Path, lines: int = 40) -> str:
 
 
 @pytest.mark.parametrize("exe", sorted(EXECUTABLES))
-def test_executable_starts_its_node(exe: str, ros_client: Any, ros_domain: int,
+def test_executable_starts_its_node(exe: str, request: pytest.FixtureRequest,
                                     tmp_path: Path) -> None:
     """Run ``lib/pam_hybrid/EXE`` as ros2 run would, with the installed params
     file: its node appears on the graph, and it exits 0 on SIGTERM and leaves."""
     module, node_name = EXECUTABLES[exe]
     if importlib.util.find_spec(module) is None:
         pytest.skip(f"{module} does not exist yet (the {exe} node is being written)")
+    # Looked up only now, so that a node not written yet skips rather than errors.
+    ros_client = request.getfixturevalue("ros_client")
+    ros_domain = request.getfixturevalue("ros_domain")
     from ament_index_python.packages import get_package_share_directory
 
     def on_graph() -> bool:
