@@ -87,6 +87,11 @@ pam_planner:
       continuation_widths: [300.0, 100.0, 30.0, 10.0, 3.0]  # N, eps_F stages before the last
     execution:
       lead_time: 0.004             # s, commands are sent this far ahead of the time they apply at
+      start_delay: 0.2             # s, first command applies this long after planning ends
+      measurement_timeout: 0.2     # s, no joint state this long: refuse to start / abort a throw
+      start_tolerance_theta: 0.01          # rad, the arm must rest this close to start.theta
+      start_tolerance_theta_dot: 0.02      # rad/s
+      start_tolerance_pressure_mpa: 0.01   # MPa
 
 pam_plant:
   ros__parameters:

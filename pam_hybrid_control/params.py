@@ -152,6 +152,13 @@ PLANNER_SCHEMA: dict[str, Spec] = {
     "task.tolerance_theta_dot": _pos("rad/s", "largest planned target velocity error of a "
                                      "usable plan"),
     "execution.lead_time": _nonneg("s", "how far ahead of its time a command is sent"),
+    "execution.start_delay": _nonneg("s", "from the end of planning to the first command's time"),
+    "execution.measurement_timeout": _pos("s", "measurement silence that refuses or aborts "
+                                          "a throw"),
+    "execution.start_tolerance_theta": _pos("rad", "allowed angle offset from the start state"),
+    "execution.start_tolerance_theta_dot": _pos("rad/s", "allowed velocity at the start"),
+    "execution.start_tolerance_pressure_mpa": _pos("MPa", "allowed pressure offset at the "
+                                                   "start"),
 }
 
 PLANT_SCHEMA: dict[str, Spec] = {

@@ -1,0 +1,297 @@
+"""``pam_planner``: plans a throw on request and streams it to the plant at 250 Hz.
+
+Service ``~/plan_throw`` (std_srvs/Trigger): checks that the arm rests at the
+start state, plans with the current parameters (pure library:
+:func:`pam_hybrid_control.planner.plan_throw`), publishes the plan, then
+streams time-stamped P_ref and tau_m commands from the plan's start time and
+ends with the safe command. The answer's message is one JSON object.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from typing import Any
+
+import numpy as np
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.node import Node
+
+from pam_hybrid_msgs_py import (
+    JOINT_NAME,
+    JOINT_STATES,
+    MOTOR_COMMAND,
+    PAM_CHANNELS,
+    PAM_PRESSURE,
+    PLAN_EVENTS,
+    PLAN_PAM,
+    PLAN_REFERENCE,
+    PLAN_THROW,
+    PLANNER_NODE,
+    PRESSURE_COMMAND,
+    MessageError,
+    event_msg,
+    motor_command_msg,
+    pa_from_mpa,
+    parse_joint_state,
+    parse_pressure,
+    pressure_msg,
+    trajectory_msg,
+)
+
+from . import params as P
+from .execution import SAFE_COMMAND, CommandStream
+from .model import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT
+from .planner import Plan, plan_throw
+from .ros_params import declare_node_parameters, run_node
+
+
+@dataclass
+class Measurement:
+    """The latest measured state and when it arrived (monotonic clock)."""
+
+    theta: float = float("nan")
+    theta_dot: float = float("nan")
+    pressure: float = float("nan")  # MPa
+    joint_stamp_ns: int = 0  # the plant's time of the latest joint state
+    joint_received: float = -np.inf
+    pressure_received: float = -np.inf
+
+
+class PlannerNode(Node):
+    """Thin wiring of the planner library to ROS (see module doc)."""
+
+    NODE_NAME = PLANNER_NODE
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(PLANNER_NODE, **kwargs)
+        self.store = declare_node_parameters(self, P.PLANNER_NODE)
+        self._busy_lock = threading.Lock()
+        self._busy = ""  # "" | "planning" | "executing"
+        self._measured = Measurement()
+        self._stream: CommandStream | None = None
+        self._throw_id = ""
+        self._stream_timer = None
+        self._stream_group = MutuallyExclusiveCallbackGroup()
+        sensors = ReentrantCallbackGroup()
+        self.create_subscription(JOINT_STATES.type, JOINT_STATES.name, self._on_joint_state,
+                                 JOINT_STATES.qos, callback_group=sensors)
+        self.create_subscription(PAM_PRESSURE.type, PAM_PRESSURE.name, self._on_pressure,
+                                 PAM_PRESSURE.qos, callback_group=sensors)
+        self._pub_pressure = self.create_publisher(PRESSURE_COMMAND.type, PRESSURE_COMMAND.name,
+                                                   PRESSURE_COMMAND.qos)
+        self._pub_motor = self.create_publisher(MOTOR_COMMAND.type, MOTOR_COMMAND.name,
+                                                MOTOR_COMMAND.qos)
+        self._pub_reference = self.create_publisher(PLAN_REFERENCE.type, PLAN_REFERENCE.name,
+                                                    PLAN_REFERENCE.qos)
+        self._pub_pam = self.create_publisher(PLAN_PAM.type, PLAN_PAM.name, PLAN_PAM.qos)
+        self._pub_events = self.create_publisher(PLAN_EVENTS.type, PLAN_EVENTS.name,
+                                                 PLAN_EVENTS.qos)
+        self.create_service(PLAN_THROW.type, PLAN_THROW.name, self._on_plan_throw,
+                            callback_group=ReentrantCallbackGroup())
+        self.get_logger().info(f"ready: call {PLAN_THROW.full_name} "
+                               f"(mode {self.store.get('task.mode')})")
+
+    # -- measurements -------------------------------------------------------
+
+    def _on_joint_state(self, msg: Any) -> None:
+        try:
+            _, theta, theta_dot = parse_joint_state(msg)
+        except MessageError:
+            return
+        m = self._measured
+        m.theta, m.theta_dot, m.joint_received = theta, theta_dot, time.monotonic()
+        m.joint_stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+    def _on_pressure(self, msg: Any) -> None:
+        _, pressure = parse_pressure(msg)
+        self._measured.pressure, self._measured.pressure_received = pressure, time.monotonic()
+
+    def _start_state_problem(self) -> str:
+        """Why the arm is not ready for a throw, or "" if it is."""
+        v, m, now = self.store.values, self._measured, time.monotonic()
+        timeout = v["execution.measurement_timeout"]
+        if now - m.joint_received > timeout or now - m.pressure_received > timeout:
+            return (f"no fresh measurement of the arm ({JOINT_STATES.name}, {PAM_PRESSURE.name}) "
+                    f"within {timeout:g} s: is the plant running?")
+        errors = {"theta": (m.theta - v["start.theta"], v["execution.start_tolerance_theta"]),
+                  "theta_dot": (m.theta_dot - v["start.theta_dot"],
+                                v["execution.start_tolerance_theta_dot"]),
+                  "pressure": (m.pressure - v["start.pressure_mpa"],
+                               v["execution.start_tolerance_pressure_mpa"])}
+        for name, (error, tolerance) in errors.items():
+            if not abs(error) <= tolerance:
+                return (f"arm is not at the start state ({name} off by {error:+.4g}, allowed "
+                        f"{tolerance:g}); call /pam_plant/reset")
+        return ""
+
+    # -- the service ----------------------------------------------------------
+
+    def _on_plan_throw(self, request: Any, response: Any) -> Any:
+        with self._busy_lock:
+            if self._busy:
+                response.success = False
+                response.message = f"busy: a throw is {self._busy}; try again when it ends"
+                return response
+            self._busy = "planning"
+        try:
+            ok, message = self._plan_and_start()
+        except Exception as err:  # never leave the node busy on a bug
+            self.get_logger().error(f"planning failed: {err!r}")
+            ok, message = False, f"planning failed: {err}"
+        if not ok:
+            with self._busy_lock:
+                self._busy = ""
+        response.success, response.message = ok, message
+        return response
+
+    def _plan_and_start(self) -> tuple[bool, str]:
+        problem = self._start_state_problem()
+        if problem:
+            return False, problem
+        params = self.store.as_params()
+        mode = params.planner["task.mode"]
+        self.get_logger().info(f"planning a {mode}-mode throw ...")
+        last_log = [time.monotonic()]
+
+        def progress(stage: str, iteration: int, cost: float) -> None:
+            if time.monotonic() - last_log[0] > 2.0:
+                last_log[0] = time.monotonic()
+                self.get_logger().info(f"  {stage}: iteration {iteration}, J = {cost:.4f}")
+
+        plan = plan_throw(params, mode, progress)
+        summary = plan.summary()
+        refusal = self._refusal(plan, summary)
+        if refusal:
+            self.get_logger().warning(f"plan refused, nothing streamed: {refusal}")
+            return False, json.dumps({"error": refusal, **_brief(summary)})
+        problem = self._start_state_problem()  # the arm may have moved while we planned
+        if problem:
+            return False, problem
+        start = self._start_time(plan.period)
+        throw_id = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")[:-4] + "Z_" + mode
+        self._publish_plan(plan, start, throw_id, summary)
+        self._begin_stream(plan, start, throw_id)
+        self.get_logger().info(f"throw {throw_id}: J = {plan.solution.cost:.4f}, "
+                               f"streaming from t = {start:.3f}")
+        return True, json.dumps({**_brief(summary), "throw_id": throw_id, "start_time": start})
+
+    def _start_time(self, period: float) -> float:
+        """The first command's time [s]: at least start_delay (and the lead time) from
+        now, on the plant's tick grid (its joint-state stamps), so that command k
+        applies exactly at a tick instead of up to one period late."""
+        delay = max(self.store.get("execution.start_delay"), self.store.get("execution.lead_time"))
+        period_ns = int(round(period * 1e9))
+        grid_ns = self._measured.joint_stamp_ns
+        earliest_ns = self.get_clock().now().nanoseconds + int(delay * 1e9)
+        ticks = max(0, -(-(earliest_ns - grid_ns) // period_ns))  # ceiling division
+        return (grid_ns + ticks * period_ns) * 1e-9
+
+    def _refusal(self, plan: Plan, summary: dict[str, Any]) -> str:
+        if not np.isfinite(plan.solution.cost) or plan.solution.status == "failed":
+            return f"solver failed: {plan.solution.reason}"
+        v = self.store.values
+        for when in ("via_error", "final_error"):
+            e = summary[when]
+            if abs(e["theta"]) > v["task.tolerance_theta"] or \
+                    abs(e["theta_dot"]) > v["task.tolerance_theta_dot"]:
+                return (f"the targets are out of reach: the best plan found misses the "
+                        f"{when.split('_')[0]} target by {e['theta']:+.4f} rad, "
+                        f"{e['theta_dot']:+.4f} rad/s (J = {plan.solution.cost:.3f})")
+        return ""
+
+    # -- publishing and streaming ---------------------------------------------
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _publish_plan(self, plan: Plan, start: float, throw_id: str,
+                      summary: dict[str, Any]) -> None:
+        dt, x = plan.period, plan.x
+        tau_m = np.append(plan.u[:, TAU_MOTOR], SAFE_COMMAND[1])
+        p_ref = np.append(plan.u[:, P_REF], SAFE_COMMAND[0])
+        self._pub_reference.publish(trajectory_msg(
+            start, dt, [JOINT_NAME], x[:, THETA:THETA + 1], x[:, THETA_DOT:THETA_DOT + 1],
+            tau_m[:, None]))
+        channels = np.column_stack([pa_from_mpa(x[:, PRESSURE]), pa_from_mpa(p_ref),
+                                    plan.pam_torque()])
+        self._pub_pam.publish(trajectory_msg(start, dt, PAM_CHANNELS, channels))
+        c = plan.spec.data.cost
+        self._pub_events.publish(event_msg({
+            "event": "started", "throw_id": throw_id, "mode": plan.mode,
+            "execution": "feedforward", "start_time": start, "period": dt,
+            "horizon": plan.horizon, "via_index": c.via_index,
+            "targets": {"via": {"theta": c.via_theta, "theta_dot": c.via_theta_dot},
+                        "final": {"theta": c.final_theta, "theta_dot": c.final_theta_dot}},
+            "plan": _brief(summary),
+        }))
+
+    def _begin_stream(self, plan: Plan, start: float, throw_id: str) -> None:
+        with self._busy_lock:
+            self._stream = CommandStream(plan.u, start, plan.period,
+                                         self.store.get("execution.lead_time"))
+            self._throw_id = throw_id
+            self._busy = "executing"
+        self._stream_timer = self.create_timer(plan.period, self._on_stream_tick,
+                                               callback_group=self._stream_group)
+
+    def _on_stream_tick(self) -> None:
+        stream = self._stream
+        if stream is None:
+            return
+        now = self._now()
+        silent = time.monotonic() - self._measured.joint_received
+        if silent > self.store.get("execution.measurement_timeout") and now > stream.start:
+            self._end_stream("aborted", f"no joint state for {silent:.3f} s (plant lost?)")
+            return
+        for command in stream.due(now):
+            self._send(command.stamp, command.p_ref, command.tau_m)
+        if stream.done:
+            self._end_stream("finished", "")
+
+    def _send(self, stamp: float, p_ref: float, tau_m: float) -> None:
+        self._pub_pressure.publish(pressure_msg(stamp, p_ref))
+        self._pub_motor.publish(motor_command_msg(stamp, tau_m))
+
+    def _end_stream(self, event: str, reason: str) -> None:
+        if self._stream_timer is not None:
+            self._stream_timer.cancel()
+            self.destroy_timer(self._stream_timer)
+            self._stream_timer = None
+        now = self._now()
+        if event == "aborted":
+            self._send(now, *SAFE_COMMAND)
+            self.get_logger().error(f"throw {self._throw_id} aborted: {reason}")
+        else:
+            self.get_logger().info(f"throw {self._throw_id} finished")
+        body = {"event": event, "throw_id": self._throw_id, "end_time": now}
+        if reason:
+            body["reason"] = reason
+        self._pub_events.publish(event_msg(body))
+        with self._busy_lock:
+            self._stream = None
+            self._busy = ""
+
+    def close(self) -> None:
+        """On shutdown mid-throw: vent and zero the torque, and say so."""
+        if self._stream is not None:
+            self._end_stream("aborted", "planner shutting down")
+
+
+def _brief(summary: dict[str, Any]) -> dict[str, Any]:
+    keys = ("mode", "status", "converged", "iterations", "solve_time_s", "cost", "sum_P_MPa",
+            "sum_abs_tau_m_Nm", "max_tau_p_Nm", "via_error", "final_error")
+    out = {k: summary[k] for k in keys}
+    out["strategy"] = summary["strategy"]["chosen"]
+    return out
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(PlannerNode, args)
+
+
+if __name__ == "__main__":
+    main()
