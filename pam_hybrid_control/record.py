@@ -298,6 +298,11 @@ class _Bag:
         self.end_ns = max(self.end_ns, log_time_ns)
         self.count += 1
 
+    def flush(self) -> None:
+        """Write the chunk in progress to the file (a killed writer loses only what came
+        after the last flush)."""
+        self._writer.flush()
+
     def close(self) -> None:
         """Finish the MCAP (summary, footer), fsync it and write metadata.yaml."""
         if self.closed:
@@ -338,6 +343,7 @@ class ThrowRecord:
         self._log = log or (lambda text: print(text, file=sys.stderr))
         self.error: str | None = None
         self.final_path: Path | None = None
+        self.written_summary: dict[str, Any] | None = None  # summary.json as written
         self._bag: _Bag | None = None
         self._created = False  # only a folder this record made is ever removed
         base = record_name(mode, when)
@@ -411,6 +417,15 @@ class ThrowRecord:
         except (OSError, ValueError) as err:
             self._fail("cannot write the bag", err)
 
+    def flush(self) -> None:
+        """Hand the messages written so far to the OS (see :func:`recover_partials`)."""
+        if not self.ok or self._bag is None:
+            return
+        try:
+            self._bag.flush()
+        except (OSError, ValueError) as err:
+            self._fail("cannot write the bag", err)
+
     def finalise(self, summary: dict[str, Any],
                  rows: Iterable[dict[str, Any]] | None = None) -> Path | None:
         """Close the bag, write summary.json (with ``record_path``), tracking.csv and
@@ -444,6 +459,7 @@ class ThrowRecord:
             self._fail("cannot finalise the record", err)
             return None
         self.final_path = final
+        self.written_summary = json_safe(summary)
         return final
 
     def abandon(self) -> None:

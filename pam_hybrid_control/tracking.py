@@ -314,6 +314,10 @@ class ThrowTracker:
     def samples(self) -> int:
         return int(np.count_nonzero(~np.isnan(self._stamp)))
 
+    def has_step(self, k: int) -> bool:
+        """Step k has a measured state."""
+        return 0 <= k <= self.plan.horizon and not math.isnan(self._stamp[k])
+
     def all_seen(self) -> bool:
         """Every plan step (0..N) has a measured state."""
         return self.samples == self.plan.horizon + 1

@@ -197,10 +197,11 @@ CRASH = textwrap.dedent("""
     record = ThrowRecord(root, "pressure", started={"throw_id": "killed", "mode": "pressure"})
     for t in TOPICS:
         record.add_topic("/" + t.name, t.type_name)
-    for k in range(20000):  # several 256 KiB chunks
+    for k in range(3500):
         msg = joint_state_msg(1.0 + 0.004 * k, 0.001 * k, 0.0, 0.0)
         record.write("/joint_states", serialize_message(msg), 10**18 + k)
-    print("written", flush=True)
+        if k == 2999:
+            record.flush()  # as the monitor does periodically; the last 500 stay buffered
     os.kill(os.getpid(), 9)
 """)
 
@@ -234,8 +235,8 @@ def test_a_killed_writer_leaves_a_partial_folder_that_recovery_finalises(tmp_pat
     assert summary["complete"] is False and summary["end_reason"] == "killed"
     assert summary["throw_id"] == "killed" and summary["mode"] == "pressure"
     messages = list(read_ros2_messages(str(next((recovered[0] / "bag").glob("*.mcap")))))
-    # Every complete chunk survives (the last, unflushed one is lost).
-    assert 5000 < len(messages) < 20000 and summary["recovered_messages"] == len(messages)
+    # Everything flushed survives; what was still buffered in the writer is lost.
+    assert len(messages) == 3000 and summary["recovered_messages"] == 3000
     assert [m.ros_msg.position[0] for m in messages[:3]] == [0.0, 0.001, 0.002]
     meta = yaml.safe_load((recovered[0] / "bag" / "metadata.yaml").read_text())
     assert meta["rosbag2_bagfile_information"]["message_count"] == len(messages)
