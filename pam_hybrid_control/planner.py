@@ -186,21 +186,34 @@ def plan_throw(params: Params, mode: str | None = None, progress: Progress | Non
     spec = spec or throw_spec(params, mode)
     strategy = Strategy.from_params(params, mode, spec.data.dt)
     started = time.perf_counter()
+    tally = _Tally()
     if warm_start is not None:
         u0 = np.clip(np.asarray(warm_start, float), spec.u_min, spec.u_max)
-        candidates = [_solve("warm_start", spec, u0, strategy, progress)]
+        candidates = [_solve("warm_start", spec, u0, strategy, progress, tally)]
     else:
         candidates = []
         for family in strategy.starts:
-            candidates += _STARTS[family](spec, strategy, progress)
+            candidates += _STARTS[family](spec, strategy, progress, tally)
     best = min(candidates, key=lambda c: c.cost if np.isfinite(c.cost) else np.inf)
-    timings = {"derivatives": 0.0, "backward": 0.0, "forward": 0.0}
-    for c in candidates:
-        for key, value in c.solution.timings.items():
-            timings[key] = timings.get(key, 0.0) + value
     return Plan(mode=mode, spec=spec, solution=best.solution, candidates=candidates,
-                chosen=best.name, iterations=sum(c.iterations for c in candidates),
-                solve_time_s=time.perf_counter() - started, timings=timings)
+                chosen=best.name, iterations=tally.iterations,
+                solve_time_s=time.perf_counter() - started, timings=tally.timings)
+
+
+class _Tally:
+    """Iterations and per-phase time of every solve of one plan."""
+
+    def __init__(self) -> None:
+        self.iterations = 0
+        self.timings = {"derivatives": 0.0, "backward": 0.0, "forward": 0.0}
+
+    def solve(self, problem: ilqg.Problem, u0: np.ndarray, options: ilqg.Options,
+              progress: ilqg.Progress | None = None) -> ilqg.Solution:
+        solution = ilqg.solve(problem, u0, options, progress)
+        self.iterations += solution.iterations
+        for key, value in solution.timings.items():
+            self.timings[key] += value
+        return solution
 
 
 def _report(progress: Progress | None, stage: str) -> ilqg.Progress | None:
@@ -210,17 +223,18 @@ def _report(progress: Progress | None, stage: str) -> ilqg.Progress | None:
 
 
 def _solve(name: str, spec: ThrowSpec, u0: np.ndarray, strategy: Strategy,
-           progress: Progress | None, iterations: int = 0) -> Candidate:
+           progress: Progress | None, tally: _Tally, iterations: int = 0) -> Candidate:
     problem = make_problem(spec, strategy.final_width)
-    solution = ilqg.solve(problem, u0, strategy.options, _report(progress, name))
+    solution = tally.solve(problem, u0, strategy.options, _report(progress, name))
     return Candidate(name, solution, iterations + solution.iterations)
 
 
-def _motor_only(spec: ThrowSpec, strategy: Strategy, progress: Progress | None):
-    return [_solve("motor_only", spec, np.zeros((spec.horizon, 2)), strategy, progress)]
+def _motor_only(spec: ThrowSpec, strategy: Strategy, progress: Progress | None, tally: _Tally):
+    return [_solve("motor_only", spec, np.zeros((spec.horizon, 2)), strategy, progress, tally)]
 
 
-def _terminal_burst(spec: ThrowSpec, strategy: Strategy, progress: Progress | None):
+def _terminal_burst(spec: ThrowSpec, strategy: Strategy, progress: Progress | None,
+                    tally: _Tally):
     """Rank valve bursts that end with the horizon, then solve the best in full."""
     problem = make_problem(spec, strategy.final_width)
     n, p_max = spec.horizon, float(spec.u_max[0, P_REF])
@@ -233,7 +247,7 @@ def _terminal_burst(spec: ThrowSpec, strategy: Strategy, progress: Progress | No
         lower, upper = spec.u_min.copy(), spec.u_max.copy()
         lower[:, P_REF] = upper[:, P_REF] = u[:, P_REF] = valve
         motor_only = dataclasses.replace(problem, u_min=lower, u_max=upper)
-        solution = ilqg.solve(motor_only, u, strategy.ranking_options)
+        solution = tally.solve(motor_only, u, strategy.ranking_options)
         u = solution.u.copy()  # the next duration starts from this motor plan
         spent += solution.iterations
         ranked.append((solution.cost, duration, u.copy()))
@@ -241,11 +255,12 @@ def _terminal_burst(spec: ThrowSpec, strategy: Strategy, progress: Progress | No
     out = []
     for rank, (_, duration, u0) in enumerate(ranked[:strategy.burst_candidates]):
         out.append(_solve(f"terminal_burst_{duration:.3f}s", spec, u0, strategy, progress,
-                          spent if rank == 0 else 0))
+                          tally, spent if rank == 0 else 0))
     return out
 
 
-def _precharge(spec: ThrowSpec, strategy: Strategy, progress: Progress | None):
+def _precharge(spec: ThrowSpec, strategy: Strategy, progress: Progress | None,
+               tally: _Tally):
     """Constant valve level below the threshold, continuation on eps_F."""
     out = []
     for level in strategy.precharge_levels:
@@ -254,10 +269,10 @@ def _precharge(spec: ThrowSpec, strategy: Strategy, progress: Progress | None):
         spent = 0
         name = f"precharge_{level:.3f}MPa"
         for width in strategy.continuation_widths:
-            stage = ilqg.solve(make_problem(spec, width), u, strategy.stage_options,
-                               _report(progress, f"{name} eps={width:g}N"))
+            stage = tally.solve(make_problem(spec, width), u, strategy.stage_options,
+                                _report(progress, f"{name} eps={width:g}N"))
             u, spent = stage.u, spent + stage.iterations
-        out.append(_solve(name, spec, u, strategy, progress, spent))
+        out.append(_solve(name, spec, u, strategy, progress, tally, spent))
     return out
 
 
