@@ -163,7 +163,10 @@ class Plant:
         self._events: list[str] = []
         self._arm = arm
         self._config = config
-        self.reset(now_ns=now_ns)
+        self._anchor_ns = int(now_ns)
+        self._ticks_since_anchor = 0
+        self._period_ns = config.period_ns
+        self.reset()
 
     @classmethod
     def from_sections(cls, shared: dict[str, Any], plant: dict[str, Any],
@@ -222,26 +225,26 @@ class Plant:
 
     def reset(self, x0: tuple[float, float, float] | np.ndarray | None = None,
               now_ns: int | None = None) -> Sample:
-        """Back to ``x0`` (default: the configured start state), inputs zero, no pending
-        commands, safe state cleared, noise re-seeded; re-anchor the clock at ``now_ns``
-        (default: keep the current plant time). Counters are kept (cumulative)."""
+        """Back to ``x0`` (default: the configured start state; an angle outside the
+        movable range is clamped to it), inputs zero, no pending commands, safe state
+        cleared, noise re-seeded; re-anchor the clock at ``now_ns`` (default: keep the
+        plant time and its grid). Counters are kept (cumulative)."""
         x = np.array(self._config.start if x0 is None else x0, dtype=float)
         if x.shape != (3,) or not np.all(np.isfinite(x)):
             raise ValueError(f"x0 must be 3 finite numbers, got {x0!r}")
         x[THETA] = min(max(x[THETA], self._config.theta_lower), self._config.theta_upper)
         x[PRESSURE] = max(x[PRESSURE], 0.0)
         self._x = x
-        if now_ns is None:
-            now_ns = self.time_ns if hasattr(self, "_anchor_ns") else 0
-        self._anchor_ns = int(now_ns)
-        self._ticks_since_anchor = 0
-        self._period_ns = self._config.period_ns
+        if now_ns is not None:
+            self._anchor_ns = int(now_ns)
+            self._ticks_since_anchor = 0
         self._queues: tuple[list, list] = ([], [])
         self._seq = 0
         self._held = [0.0, 0.0]
         self._held_stamp = [-math.inf, -math.inf]
         self._active = False
         self._last_activity_ns = self.time_ns
+        self._safe_since_ns = self.time_ns
         self.counters.safe_state = False
         self._rng = np.random.default_rng(self._config.seed)
         self._sample = self._make_sample()
@@ -298,6 +301,12 @@ class Plant:
             value = math.nan
         if stamp_ns is None or not math.isfinite(value):
             self.counters.rejected_commands += 1
+            return False
+        if self.counters.safe_state and stamp_ns < self._safe_since_ns:
+            # Delivered after the timeout it should have prevented: stale, and no
+            # sign that a new throw started. Never applied, so counted as rejected.
+            self.counters.rejected_commands += 1
+            self._events.append("ignored a command stamped before the safe state began")
             return False
         if value < low or value > high:
             self.counters.saturations += 1
@@ -385,6 +394,7 @@ class Plant:
             return  # the stream ended on the safe command: an orderly end
         self._held = [0.0, 0.0]
         self._held_stamp = [self.time_ns, self.time_ns]
+        self._safe_since_ns = self.time_ns
         self.counters.command_timeouts += 1
         self.counters.safe_state = True
         self._events.append(

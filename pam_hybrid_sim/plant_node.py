@@ -80,7 +80,7 @@ class PlantNode(Node):
         self._timer = self.create_timer(self._plant.config.period, self._on_tick)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
         self._last_counters: dict[str, Any] = {}
-        self._publish_sample(self._plant.sample)
+        self._anchored = False
         self._publish_diagnostics()
         cfg = self._plant.config
         self.get_logger().info(
@@ -102,6 +102,12 @@ class PlantNode(Node):
 
     def _on_tick(self) -> None:
         now = self._now_ns()
+        if not self._anchored:
+            # Anchor at the first tick, not at construction: the executor may start
+            # spinning a while after the node was built.
+            self._plant.reanchor(now)
+            self._anchored = True
+            return
         lag = now - self._plant.time_ns
         if lag > MAX_LAG_NS:
             self.get_logger().warning(f"plant fell {lag / NS_PER_S:.2f} s behind the clock; "

@@ -340,8 +340,25 @@ class RosTestClient:
         return got[:count]
 
     def latest(self, topic: Any, timeout: float = DEFAULT_TIMEOUT) -> Any:
-        """The next message to arrive on ``topic``."""
+        """The next message to arrive on ``topic`` (may be one queued a while ago
+        if this client has not spun lately; see :meth:`newest`)."""
         return self.wait_for_messages(topic, 1, timeout)[0]
+
+    def drain(self, max_spins: int = 10000) -> None:
+        """Process every message already delivered to this client (without waiting)."""
+        for _ in range(max_spins):
+            before = sum(c.total for c in self._messages.values())
+            self.executor.spin_once(timeout_sec=0.0)
+            if sum(c.total for c in self._messages.values()) == before:
+                return
+
+    def newest(self, topic: Any, timeout: float = DEFAULT_TIMEOUT,
+               process: NodeProcess | None = None) -> Any:
+        """The most recent message on ``topic``: waits for one new message, then
+        drains the backlog (a reader queue can hold samples hundreds of ms old)."""
+        self.wait_for_messages(topic, 1, timeout, process=process)
+        self.drain()
+        return self.subscribe(topic).items[-1]
 
     def publisher(self, topic: Any) -> Any:
         if topic.name not in self._publishers:

@@ -207,6 +207,9 @@ def test_silence_mid_throw_goes_to_the_safe_state_once(base: P.Params) -> None:
     assert plant.sample.p_ref == 0.0 and plant.sample.tau_m == 0.0
     assert plant.sample.pressure < 0.3  # venting
 
+    # A command delivered after the timeout but stamped before it is stale: ignored.
+    assert not plant.command_torque(None, 1.0, stamp_ns=safe_at.stamp_ns - dt_ns(plant))
+    assert plant.counters.safe_state and plant.counters.rejected_commands == 1
     # A new stream is a new throw: the safe state is left.
     _stream(plant, 3, 0.1, 0.1)
     assert not plant.counters.safe_state and plant.held == (0.1, 0.1)
@@ -334,3 +337,18 @@ def test_advance_to_takes_commands_before_each_tick(base: P.Params) -> None:
     # Same physics: every command was applied from its own tick, none late.
     assert [(s.theta, s.theta_dot) for s in got] == [(s.theta, s.theta_dot) for s in expected]
     assert got[-1].theta_dot > 0.0
+
+
+def test_reconfigure_keeps_state_and_time_and_changes_the_model(base: P.Params) -> None:
+    from pam_hybrid_sim.plant import PlantConfig, plant_arm
+
+    plant = make_plant(base)
+    _stream(plant, 20, 0.2, 1.0)
+    state, time_ns = plant.state, plant.time_ns
+    heavy = P.apply_overrides(base, {"mismatch.inertia_scale": 2.0, "extra_delay_ticks": 2})
+    plant.reconfigure(plant_arm(heavy.model, heavy.plant),
+                      PlantConfig.from_sections(heavy.model, heavy.plant))
+    np.testing.assert_array_equal(plant.state, state)
+    assert plant.time_ns == time_ns and plant.held == (0.2, 1.0)
+    assert plant.arm.inertia == 2.0 * base.model["model.inertia"]
+    assert plant.config.extra_delay_ticks == 2

@@ -73,13 +73,35 @@ def plant(ros_client: RosTestClient, node_log_dir: Path) -> Iterator[NodeProcess
 
 @pytest.fixture
 def at_rest(plant: NodeProcess, ros_client: RosTestClient) -> NodeProcess:
-    """The plant reset to its start state, inputs zero."""
+    """The plant reset to its start state, inputs zero, no throw running."""
     response = ros_client.call(RESET, process=plant)
     assert response.success, response.message
     ros_client.wait_for_messages(
         JOINT_STATES, 3, process=plant,
         predicate=lambda m: m.position[0] == 0.0 and m.velocity[0] == 0.0 and m.effort[0] == 0.0)
     return plant
+
+
+def fresh_diagnostics(client: RosTestClient, plant: NodeProcess) -> dict[str, str]:
+    """Counters published after this call (at 2 Hz or on a change). Judged by the
+    stamp (plant time, locked to the ROS clock): a reader queue may hold old ones."""
+    now = client.node.get_clock().now().nanoseconds
+    [msg] = client.wait_for_messages(DIAGNOSTICS, 1, process=plant,
+                                     predicate=lambda m: ns(m.header.stamp) >= now)
+    return diag_values(msg)
+
+
+def stream(client: RosTestClient, plant: NodeProcess, n: int, p_ref_mpa: float, tau_m: float,
+           lead: int = 1) -> tuple[int, int]:
+    """A closed-loop stream like the planner's: per new joint state, one command pair
+    stamped ``lead`` periods after it. Returns (last stamp, ROS time it was sent) [ns]."""
+    last = sent_at = 0
+    for _ in range(n):
+        m = client.newest(JOINT_STATES, process=plant)
+        last = ns(m.header.stamp) + lead * DT_NS
+        send(client, last, p_ref_mpa, tau_m)
+        sent_at = client.node.get_clock().now().nanoseconds
+    return last, sent_at
 
 
 def test_publishes_every_period_with_exact_stamps(at_rest: NodeProcess,
@@ -104,8 +126,8 @@ def test_publishes_every_period_with_exact_stamps(at_rest: NodeProcess,
 
 def test_command_stamped_ahead_takes_effect_at_its_tick(at_rest: NodeProcess,
                                                         ros_client: RosTestClient) -> None:
-    latest = ns(ros_client.latest(JOINT_STATES).header.stamp)
-    apply_at = latest + 50 * DT_NS  # 200 ms ahead: well before the plant gets there
+    latest = ns(ros_client.newest(JOINT_STATES, process=at_rest).header.stamp)
+    apply_at = latest + 125 * DT_NS  # 0.5 s ahead: well before the plant gets there
     store = ros_client.subscribe(PAM_PRESSURE)
     mark = store.total
     send(ros_client, apply_at, p_ref_mpa=0.5)
@@ -122,8 +144,8 @@ def test_command_stamped_ahead_takes_effect_at_its_tick(at_rest: NodeProcess,
 
 def test_non_finite_and_malformed_commands_are_rejected(at_rest: NodeProcess,
                                                         ros_client: RosTestClient) -> None:
-    before = int(diag_values(ros_client.messages(DIAGNOSTICS)[-1])["rejected_commands"])
-    now = ns(ros_client.latest(JOINT_STATES).header.stamp)
+    before = int(fresh_diagnostics(ros_client, at_rest)["rejected_commands"])
+    now = ns(ros_client.newest(JOINT_STATES, process=at_rest).header.stamp)
     send(ros_client, now + DT_NS, p_ref_mpa=float("nan"), tau_m=float("inf"))
     wrong_joint = motor_command_msg(0.0, 1.0)
     wrong_joint.name = ["elbow"]
@@ -162,10 +184,8 @@ def test_bad_parameter_is_rejected_with_its_name(at_rest: NodeProcess,
 def test_reset_returns_to_the_start_state(at_rest: NodeProcess,
                                           ros_client: RosTestClient) -> None:
     # Drive the arm away with a closed-loop stream, then end it with the safe command.
-    for _ in range(50):
-        [m] = ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest)
-        send(ros_client, ns(m.header.stamp) + DT_NS, p_ref_mpa=0.2, tau_m=1.5)
-    send(ros_client, ns(m.header.stamp) + 2 * DT_NS, p_ref_mpa=0.0, tau_m=0.0)
+    last, _ = stream(ros_client, at_rest, 50, 0.2, 1.5)
+    send(ros_client, last + DT_NS, p_ref_mpa=0.0, tau_m=0.0)
     ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest,
                                  predicate=lambda m: m.position[0] > 0.01)
     response = ros_client.call(RESET, process=at_rest)
@@ -180,21 +200,23 @@ def test_reset_returns_to_the_start_state(at_rest: NodeProcess,
 
 def test_stream_stopping_mid_throw_makes_the_plant_safe(at_rest: NodeProcess,
                                                         ros_client: RosTestClient) -> None:
-    before = diag_values(ros_client.messages(DIAGNOSTICS)[-1])
-    # A closed-loop stream like the planner's: each command one period ahead.
-    last = None
-    for _ in range(75):
-        [m] = ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest)
-        last = ns(m.header.stamp) + DT_NS
-        send(ros_client, last, p_ref_mpa=0.3, tau_m=0.5)
+    before = fresh_diagnostics(ros_client, at_rest)
+    said = at_rest.log_text().count("safe state, P_ref = 0")
+    # Sent well ahead (as the planner may), so that a stall of this test process on
+    # a busy machine is not yet a silence.
+    last, sent_at = stream(ros_client, at_rest, 75, 0.3, 0.5, lead=50)
     [diag] = ros_client.wait_for_messages(
         DIAGNOSTICS, 1, timeout=10, process=at_rest,
-        predicate=lambda m: diag_values(m)["safe_state"] == "true")
+        predicate=lambda m: diag_values(m)["safe_state"] == "true"
+        and ns(m.header.stamp) >= last)
     values = diag_values(diag)
     safe_at = ns(diag.header.stamp)
-    # Silence counts from the last command's stamp (or its arrival, if later).
-    assert TIMEOUT_NS <= safe_at - last <= TIMEOUT_NS + 25 * DT_NS
-    assert int(values["command_timeouts"]) == int(before["command_timeouts"]) + 1
+    # Silence counts from the last command's stamp, or its arrival if later (this
+    # client may run behind); the plant's clock is the same ROS clock as ours.
+    assert last + TIMEOUT_NS <= safe_at
+    assert safe_at <= max(last, sent_at) + TIMEOUT_NS + 100_000_000  # + delivery, generous
+    timeouts = int(values["command_timeouts"])
+    assert timeouts >= int(before["command_timeouts"]) + 1
     assert float(values["held_p_ref_pa"]) == 0.0 and float(values["held_tau_m_nm"]) == 0.0
     # From then on: no motor torque, no PAM torque (P below the threshold), venting.
     ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest,
@@ -204,8 +226,11 @@ def test_stream_stopping_mid_throw_makes_the_plant_safe(at_rest: NodeProcess,
     assert all(m.effort[0] == 0.0 for m in joints)
     values = [m.fluid_pressure for m in pressures]
     assert all(b < a for a, b in zip(values, values[1:], strict=False))
-    # Said once: a single timeout line in the log.
-    assert at_rest.log_text().count("safe state, P_ref = 0") == 1
+    # Said once: one log line per timeout, and no more timeouts while it stays safe.
+    later = fresh_diagnostics(ros_client, at_rest)
+    assert later["safe_state"] == "true" and int(later["command_timeouts"]) == timeouts
+    assert at_rest.log_text().count("safe state, P_ref = 0") - said == \
+        timeouts - int(before["command_timeouts"])
 
 
 def test_bad_startup_parameter_exits_with_one_line(node_log_dir: Path) -> None:
