@@ -151,14 +151,21 @@ def format_throw(result: dict[str, Any]) -> str:
 def start_nodes(record_dir: str, params_file: str | None, env: dict[str, str],
                 log_dir: Path) -> dict[str, subprocess.Popen]:
     """The three nodes as separate processes, output in ``log_dir``."""
+    from pam_hybrid_msgs_py import MONITOR_NODE
+
     log_dir.mkdir(parents=True, exist_ok=True)
+    # A node's own section in a params file beats `-p` (which ROS applies to all
+    # nodes as /**), so the record folder goes in a second, later params file.
+    overlay = log_dir / "monitor_overlay.yaml"
+    overlay.write_text(f"{MONITOR_NODE}:\n  ros__parameters:\n"
+                       f"    record_dir: {json.dumps(str(Path(record_dir).resolve()))}\n")
     processes = {}
     for name, module in PROCESS_MODULES.items():
         args = [sys.executable, "-m", module, "--ros-args"]
         if params_file:
             args += ["--params-file", params_file]
         if name == "monitor":
-            args += ["-p", f"record_dir:={record_dir}"]
+            args += ["--params-file", str(overlay)]
         log = open(log_dir / f"{name}.log", "w")
         processes[name] = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT,
                                            stdin=subprocess.DEVNULL)
