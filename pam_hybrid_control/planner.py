@@ -157,7 +157,7 @@ class Plan:
             "iterations": self.iterations,
             "solve_time_s": self.solve_time_s,
             "cost": float(self.solution.cost),
-            "cost_terms": {name: float(v) for name, v in zip(COST_TERM_NAMES, terms)},
+            "cost_terms": {name: float(v) for name, v in zip(COST_TERM_NAMES, terms, strict=True)},
             "sum_P_MPa": float(np.sum(self.x[:n, PRESSURE])),
             "sum_P_ref_MPa": float(np.sum(self.u[:, P_REF])),
             "sum_abs_tau_m_Nm": float(np.sum(np.abs(self.u[:, TAU_MOTOR]))),

@@ -13,7 +13,7 @@ import json
 import threading
 import time
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
@@ -172,7 +172,7 @@ class PlannerNode(Node):
         if problem:
             return False, problem
         start = self._start_time(plan.period)
-        throw_id = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")[:-4] + "Z_" + mode
+        throw_id = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")[:-4] + "Z_" + mode
         self._publish_plan(plan, start, throw_id, summary)
         self._begin_stream(plan, start, throw_id)
         self.get_logger().info(f"throw {throw_id}: J = {plan.solution.cost:.4f}, "

@@ -37,7 +37,7 @@ def plot_plans(plans: list[Plan], path: str | Path, title: str = "") -> Path:
         axes[0].plot([c.via_index * dt], [c.via_theta], "k^", label="via target")
         axes[0].plot([plans[0].horizon * dt], [c.final_theta], "kv", label="final target")
     labels = ("angle θ [rad]", "pressure [MPa]", "PAM torque τ_p [N·m]", "motor torque τ_m [N·m]")
-    for ax, label in zip(axes, labels):
+    for ax, label in zip(axes, labels, strict=True):
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="best")

@@ -115,7 +115,7 @@ def test_box_qp_respects_bounds_and_optimality():
     x, free, _, ok = ilqg.box_qp(hessian, gradient, lower, upper, np.zeros(2))
     assert ok
     reference = scipy.optimize.minimize(lambda z: 0.5 * z @ hessian @ z + gradient @ z,
-                                        np.zeros(2), bounds=list(zip(lower, upper)))
+                                        np.zeros(2), bounds=list(zip(lower, upper, strict=True)))
     np.testing.assert_allclose(x, reference.x, atol=1e-6)
     assert x[0] == 1.0 and not free[0]  # clamped at the upper bound
 
@@ -141,7 +141,7 @@ def test_short_horizon_matches_scipy_single_shooting():
     def cost(flat):
         return ilqg.rollout(problem, flat.reshape(-1, 2))[2]
 
-    bounds = [(lo, hi) for lo, hi in zip(spec.u_min.ravel(), spec.u_max.ravel())]
+    bounds = [(lo, hi) for lo, hi in zip(spec.u_min.ravel(), spec.u_max.ravel(), strict=True)]
     reference = scipy.optimize.minimize(cost, u0.ravel(), method="L-BFGS-B", bounds=bounds,
                                         options={"maxiter": 20000, "maxfun": 10**6,
                                                  "ftol": 1e-15, "gtol": 1e-12})

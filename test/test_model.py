@@ -80,11 +80,11 @@ def test_lag_time_constant_follows_the_command():
 @pytest.mark.parametrize("law", LAWS)
 def test_dynamics_jacobians_match_finite_differences(law):
     xs, us = random_states(20)
-    for x, u in zip(xs, us):
+    for x, u in zip(xs, us, strict=True):
         t_c = lag_time_constant(x[2], u[0], ARM)
         _, fx, fu = dynamics_jacobians(x, u, t_c, ARM, law)
-        fx_num = central_difference(lambda z: dynamics(z, u, t_c, ARM, law), x)
-        fu_num = central_difference(lambda v: dynamics(x, v, t_c, ARM, law), u)
+        fx_num = central_difference(lambda z, u=u, t_c=t_c: dynamics(z, u, t_c, ARM, law), x)
+        fu_num = central_difference(lambda v, x=x, t_c=t_c: dynamics(x, v, t_c, ARM, law), u)
         np.testing.assert_allclose(fx, fx_num, rtol=1e-5, atol=1e-4)
         np.testing.assert_allclose(fu, fu_num, rtol=1e-5, atol=1e-6)
 
@@ -93,13 +93,13 @@ def test_dynamics_jacobians_match_finite_differences(law):
 def test_rk4_step_jacobians_match_finite_differences(law):
     xs, us = random_states(20, seed=1)
     h = 0.004
-    for x, u in zip(xs, us):
+    for x, u in zip(xs, us, strict=True):
         if abs(u[0] - x[2]) < 1e-3:  # away from the t_c switch
             continue
         x_next, a, b = rk4_step_jacobians(x, u, h, ARM, law)
         np.testing.assert_allclose(x_next, rk4_step(x, u, h, ARM, law), rtol=1e-12)
-        a_num = central_difference(lambda z: rk4_step(z, u, h, ARM, law), x)
-        b_num = central_difference(lambda v: rk4_step(x, v, h, ARM, law), u)
+        a_num = central_difference(lambda z, u=u: rk4_step(z, u, h, ARM, law), x)
+        b_num = central_difference(lambda v, x=x: rk4_step(x, v, h, ARM, law), u)
         np.testing.assert_allclose(a, a_num, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(b, b_num, rtol=1e-5, atol=1e-7)
 

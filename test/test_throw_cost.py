@@ -39,9 +39,9 @@ def test_running_cost_gradients(mode, k):
         # Round-off of a central difference scales with the cost (1e4 at the via point).
         atol = 1e-6 + 1e-9 * abs(value)
         np.testing.assert_allclose(lx, numeric_gradient(
-            lambda z: throw_running_cost(z, u, k, data), x), rtol=1e-5, atol=atol)
+            lambda z, u=u: throw_running_cost(z, u, k, data), x), rtol=1e-5, atol=atol)
         np.testing.assert_allclose(lu, numeric_gradient(
-            lambda v: throw_running_cost(x, v, k, data), u), rtol=1e-5, atol=atol)
+            lambda v, x=x: throw_running_cost(x, v, k, data), u), rtol=1e-5, atol=atol)
         assert np.all(np.linalg.eigvalsh(lxx) >= -1e-9)  # Gauss-Newton: never indefinite
         assert luu[1, 1] == pytest.approx(2 * data.dt * data.cost.w_motor)
         assert not lux.any()
