@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message, serialize_message
 
@@ -88,6 +89,9 @@ FLUSH_PERIOD = 0.5  # s
 # the pressure side of the plan (if the reference is there) or dropped.
 PLAN_WAIT = 1.0  # s
 NO_SUMMARY = "no throw recorded yet"
+# Topics decoded as they arrive (they change the monitor's state); the streams are
+# decoded only when a throw uses them.
+_CONTROL_TOPICS = frozenset(t.name for t in (PLAN_REFERENCE, PLAN_PAM, PLAN_EVENTS, DIAGNOSTICS))
 
 
 @dataclass
@@ -99,7 +103,15 @@ class _Item:
     data: bytes
     received_ns: int
     published_ns: int
-    msg: Any
+    _msg: Any = None
+
+    @property
+    def msg(self) -> Any:
+        """The decoded message, decoded on first use: most stream messages between
+        throws only pass through the pre-roll buffer and never need it."""
+        if self._msg is None:
+            self._msg = deserialize_message(self.data, self.topic.type)
+        return self._msg
 
 
 @dataclass
@@ -183,7 +195,10 @@ class MonitorNode(Node):
             self.create_subscription(
                 topic.type, topic.name,
                 lambda data, info, t=topic, n=resolved: self._on_message(t, n, data, info),
-                topic.qos, raw=True, callback_group=data_group)
+                topic.qos, raw=True, callback_group=data_group,
+                # No QoS-event handlers: each is one more entity in every wait of the
+                # executor, which wakes ~500 times a second for the plant's streams.
+                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
         self.create_timer(TIMER_PERIOD, self._on_timer, callback_group=data_group)
         self.create_service(LAST_SUMMARY.type, LAST_SUMMARY.name, self._on_last_summary,
                             callback_group=MutuallyExclusiveCallbackGroup())
@@ -211,22 +226,23 @@ class MonitorNode(Node):
     def _on_message(self, topic: Topic, name: str, data: bytes, info: dict[str, Any]) -> None:
         received = int(info.get("received_timestamp") or time.time_ns())
         published = int(info.get("source_timestamp") or received)
-        try:
-            msg = deserialize_message(data, topic.type)
-        except Exception as err:  # a torn message must not stop the monitor
-            self._malformed += 1
-            self.get_logger().warning(f"cannot decode a message on {name}: {err}",
-                                      throttle_duration_sec=5.0)
-            return
-        item = _Item(topic, name, bytes(data), received, published, msg)
+        item = _Item(topic, name, bytes(data), received, published)
+        if topic.name in _CONTROL_TOPICS:
+            try:
+                item.msg  # noqa: B018 - decode now: a torn control message is dropped here
+            except Exception as err:  # a torn message must not stop the monitor
+                self._malformed += 1
+                self.get_logger().warning(f"cannot decode a message on {name}: {err}",
+                                          throttle_duration_sec=5.0)
+                return
         with self._lock:
             if topic is PLAN_REFERENCE or topic is PLAN_PAM:
                 try:
-                    self._latest_plan[topic.name] = (item, parse_trajectory(msg))
+                    self._latest_plan[topic.name] = (item, parse_trajectory(item.msg))
                 except (TypeError, ValueError) as err:
                     self.get_logger().warning(f"bad trajectory on {name}: {err}")
             elif topic is DIAGNOSTICS:
-                counters = parse_counters(msg)
+                counters = parse_counters(item.msg)
                 if counters is not None:
                     self._latest_counters = counters
             if topic is PLAN_EVENTS:
@@ -250,8 +266,9 @@ class MonitorNode(Node):
         assert throw is not None
         throw.record.write(item.name, item.data, item.received_ns, item.published_ns)
         tracker = throw.tracker
-        topic, msg = item.topic, item.msg
+        topic = item.topic
         try:
+            msg = item.msg
             if topic is JOINT_STATES:
                 stamp, theta, theta_dot = parse_joint_state(msg)
                 i = list(msg.name).index(JOINT_NAME)
@@ -274,7 +291,7 @@ class MonitorNode(Node):
                 counters = parse_counters(msg)
                 if counters is not None:
                     tracker.add_counters(counters)
-        except (MessageError, TypeError, ValueError, IndexError) as err:
+        except Exception as err:  # undecodable or malformed: counted, never fatal
             self._malformed += 1
             self.get_logger().warning(f"ignored a malformed message on {item.name}: {err}",
                                       throttle_duration_sec=5.0)
