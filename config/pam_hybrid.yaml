@@ -98,6 +98,9 @@ pam_plant:
     substeps: 4                    # RK4 substeps per control period (1 ms)
     command_timeout: 0.1           # s, no command this long during a throw -> safe state
     extra_delay_ticks: 0           # deliberate input delay for experiments, whole periods
+    stop_margin: 0.05              # rad, hard stops this far outside the movable range: the cost's
+                                   #   range term is soft (the paper's), and the optimal throw
+                                   #   dips 9.5 mrad below -0.6 rad
     seed: 0                        # seed of the pressure-sensor noise RNG, re-seeded at every reset
     mismatch:                      # deliberate plant-vs-model mismatch; defaults = none
       inertia_scale: 1.0           # [-], plant inertia = scale * model.inertia

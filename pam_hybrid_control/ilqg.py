@@ -142,7 +142,7 @@ def policy(u_ref: np.ndarray, alpha: float, k_ff: np.ndarray, gain: np.ndarray,
     return np.minimum(np.maximum(u, u_min), u_max)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # the planner node plans in a worker thread
 def _backward_pass(a, b, lx, lu, lxx, luu, lux, lx_final, lxx_final, u_ref,
                    u_min, u_max, mu, k_prev):
     """Riccati recursion with a box QP per step.

@@ -165,6 +165,8 @@ PLANT_SCHEMA: dict[str, Spec] = {
     "substeps": Spec(int, "", "RK4 substeps per control period", low=1, high=1000),
     "command_timeout": _pos("s", "command silence that triggers the safe state"),
     "extra_delay_ticks": Spec(int, "ticks", "deliberate input delay", low=0, high=1000),
+    "stop_margin": Spec(float, "rad", "hard joint stops sit this far outside the movable range",
+                        low=0.0, high=1.0),
     "seed": Spec(int, "", "seed of the pressure-sensor noise (re-seeded at every reset)",
                  low=0, high=2**31 - 1),
     "mismatch.inertia_scale": _pos("", "plant inertia = scale * model.inertia", high=100.0),

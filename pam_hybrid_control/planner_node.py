@@ -12,13 +12,15 @@ from __future__ import annotations
 import json
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
+from rclpy.task import Future
 
 from pam_hybrid_msgs_py import (
     JOINT_NAME,
@@ -75,12 +77,13 @@ class PlannerNode(Node):
         self._stream: CommandStream | None = None
         self._throw_id = ""
         self._stream_timer = None
-        self._stream_group = MutuallyExclusiveCallbackGroup()
-        sensors = ReentrantCallbackGroup()
+        # Planning takes seconds: it runs here, off the executor's thread, so that
+        # measurements, parameters and refusals of a second request go on meanwhile.
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planning")
         self.create_subscription(JOINT_STATES.type, JOINT_STATES.name, self._on_joint_state,
-                                 JOINT_STATES.qos, callback_group=sensors)
+                                 JOINT_STATES.qos)
         self.create_subscription(PAM_PRESSURE.type, PAM_PRESSURE.name, self._on_pressure,
-                                 PAM_PRESSURE.qos, callback_group=sensors)
+                                 PAM_PRESSURE.qos)
         self._pub_pressure = self.create_publisher(PRESSURE_COMMAND.type, PRESSURE_COMMAND.name,
                                                    PRESSURE_COMMAND.qos)
         self._pub_motor = self.create_publisher(MOTOR_COMMAND.type, MOTOR_COMMAND.name,
@@ -90,6 +93,8 @@ class PlannerNode(Node):
         self._pub_pam = self.create_publisher(PLAN_PAM.type, PLAN_PAM.name, PLAN_PAM.qos)
         self._pub_events = self.create_publisher(PLAN_EVENTS.type, PLAN_EVENTS.name,
                                                  PLAN_EVENTS.qos)
+        # Reentrant: while a request awaits its plan, the node's default (mutually
+        # exclusive) group stays free for measurements, timers, and a second request.
         self.create_service(PLAN_THROW.type, PLAN_THROW.name, self._on_plan_throw,
                             callback_group=ReentrantCallbackGroup())
         self.get_logger().info(f"ready: call {PLAN_THROW.full_name} "
@@ -114,9 +119,10 @@ class PlannerNode(Node):
         """Why the arm is not ready for a throw, or "" if it is."""
         v, m, now = self.store.values, self._measured, time.monotonic()
         timeout = v["execution.measurement_timeout"]
-        if now - m.joint_received > timeout or now - m.pressure_received > timeout:
+        age = now - min(m.joint_received, m.pressure_received)
+        if age > timeout:
             return (f"no fresh measurement of the arm ({JOINT_STATES.name}, {PAM_PRESSURE.name}) "
-                    f"within {timeout:g} s: is the plant running?")
+                    f"for {age:.3g} s (allowed {timeout:g} s): is the plant running?")
         errors = {"theta": (m.theta - v["start.theta"], v["execution.start_tolerance_theta"]),
                   "theta_dot": (m.theta_dot - v["start.theta_dot"],
                                 v["execution.start_tolerance_theta_dot"]),
@@ -130,7 +136,7 @@ class PlannerNode(Node):
 
     # -- the service ----------------------------------------------------------
 
-    def _on_plan_throw(self, request: Any, response: Any) -> Any:
+    async def _on_plan_throw(self, request: Any, response: Any) -> Any:
         with self._busy_lock:
             if self._busy:
                 response.success = False
@@ -138,7 +144,7 @@ class PlannerNode(Node):
                 return response
             self._busy = "planning"
         try:
-            ok, message = self._plan_and_start()
+            ok, message = await self._plan_and_start()
         except Exception as err:  # never leave the node busy on a bug
             self.get_logger().error(f"planning failed: {err!r}")
             ok, message = False, f"planning failed: {err}"
@@ -148,7 +154,15 @@ class PlannerNode(Node):
         response.success, response.message = ok, message
         return response
 
-    def _plan_and_start(self) -> tuple[bool, str]:
+    async def _in_worker(self, function: Any, *args: Any) -> Any:
+        """Run ``function(*args)`` in the planning thread; the executor goes on."""
+        done = Future(executor=self.executor)
+        done.add_done_callback(lambda _: None)  # completing it then wakes the executor
+        job = self._worker.submit(function, *args)
+        job.add_done_callback(done.set_result)
+        return (await done).result()
+
+    async def _plan_and_start(self) -> tuple[bool, str]:
         problem = self._start_state_problem()
         if problem:
             return False, problem
@@ -162,7 +176,7 @@ class PlannerNode(Node):
                 last_log[0] = time.monotonic()
                 self.get_logger().info(f"  {stage}: iteration {iteration}, J = {cost:.4f}")
 
-        plan = plan_throw(params, mode, progress)
+        plan = await self._in_worker(plan_throw, params, mode, progress)
         summary = plan.summary()
         refusal = self._refusal(plan, summary)
         if refusal:
@@ -235,8 +249,7 @@ class PlannerNode(Node):
                                          self.store.get("execution.lead_time"))
             self._throw_id = throw_id
             self._busy = "executing"
-        self._stream_timer = self.create_timer(plan.period, self._on_stream_tick,
-                                               callback_group=self._stream_group)
+        self._stream_timer = self.create_timer(plan.period, self._on_stream_tick)
 
     def _on_stream_tick(self) -> None:
         stream = self._stream
@@ -279,6 +292,7 @@ class PlannerNode(Node):
         """On shutdown mid-throw: vent and zero the torque, and say so."""
         if self._stream is not None:
             self._end_stream("aborted", "planner shutting down")
+        self._worker.shutdown(wait=False, cancel_futures=True)
 
 
 def _brief(summary: dict[str, Any]) -> dict[str, Any]:

@@ -26,7 +26,7 @@ from typing import Any, NoReturn
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
@@ -230,7 +230,9 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
     code = 0
     try:
         node = node_factory()
-        executor = MultiThreadedExecutor()
+        # One thread: rclpy's MultiThreadedExecutor costs ~5x the CPU per message and
+        # drops samples at 250 Hz; long work (planning) runs in a worker thread.
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)

@@ -201,7 +201,7 @@ def cost_terms(xs, us, data):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # the planner node plans in a worker thread
 def throw_rollout(x0, x_ref, u_ref, k_ff, gains, alpha, u_min, u_max, data):
     """Closed-loop rollout of the iLQG policy (see ilqg.Problem); cost +inf if it
     leaves the finite numbers."""
@@ -220,7 +220,7 @@ def throw_rollout(x0, x_ref, u_ref, k_ff, gains, alpha, u_min, u_max, data):
     return xs, us, total
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # the planner node plans in a worker thread
 def throw_linearize(xs, us, data):
     """RK4 Jacobians and cost derivatives along a trajectory (see ilqg.Problem)."""
     horizon = us.shape[0]

@@ -66,8 +66,8 @@ class PlantConfig:
     extra_delay_ticks: int  # deliberate input delay, whole periods
     p_ref_max: float  # MPa, valve command limit
     tau_max: float  # N m, |tau_m| limit
-    theta_lower: float  # rad, hard stop
-    theta_upper: float  # rad, hard stop
+    theta_lower: float  # rad, hard stop: the movable range less stop_margin
+    theta_upper: float  # rad, hard stop: the movable range plus stop_margin
     pressure_noise_pa: float  # Pa, std of the measurement noise on P
     seed: int  # noise RNG seed
     start: tuple[float, float, float]  # x0 = (rad, rad/s, MPa)
@@ -86,8 +86,8 @@ class PlantConfig:
             extra_delay_ticks=int(plant["extra_delay_ticks"]),
             p_ref_max=float(shared["model.p_ref_max_mpa"]),
             tau_max=float(shared["model.tau_motor_max"]),
-            theta_lower=float(shared["model.theta_lower"]),
-            theta_upper=float(shared["model.theta_upper"]),
+            theta_lower=float(shared["model.theta_lower"]) - float(plant["stop_margin"]),
+            theta_upper=float(shared["model.theta_upper"]) + float(plant["stop_margin"]),
             pressure_noise_pa=float(plant["mismatch.pressure_noise_pa"]),
             seed=int(plant["seed"]),
             start=(float(shared["start.theta"]), float(shared["start.theta_dot"]),

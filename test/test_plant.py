@@ -165,7 +165,9 @@ def _stream(plant: Plant, n: int, p_ref: float, tau: float, samples: list | None
 
 
 def test_hard_stops_hold(base: P.Params) -> None:
-    low, high = base.model["model.theta_lower"], base.model["model.theta_upper"]
+    margin = base.plant["stop_margin"]
+    low = base.model["model.theta_lower"] - margin
+    high = base.model["model.theta_upper"] + margin
     plant = make_plant(base)
     samples: list = []
     _stream(plant, 200, 0.8, 2.0, samples)  # tens of N m of PAM torque: into the upper stop
@@ -174,12 +176,12 @@ def test_hard_stops_hold(base: P.Params) -> None:
     assert len(pinned) > 50 and all(s.theta_dot == 0.0 for s in pinned)
 
     # Moving fast towards the lower stop: clamped there, then gravity lifts it back.
-    plant.reset(x0=(-0.5, -4.0, 0.0))
+    plant.reset(x0=(-0.5, -5.0, 0.0))
     samples = [plant.tick() for _ in range(100)]
-    assert min(s.theta for s in samples) >= low
+    assert min(s.theta for s in samples) == low
     assert samples[-1].theta > low
     # Without the stop the same motion would have left the range.
-    x = np.array([-0.5, -4.0, 0.0])
+    x = np.array([-0.5, -5.0, 0.0])
     free = [x := plant_step(x, np.zeros(2), 0.004, 4, plant.arm) for _ in range(20)]
     assert min(f[0] for f in free) < low
 
