@@ -74,6 +74,7 @@ class PlannerNode(Node):
         self._busy_lock = threading.Lock()
         self._busy = ""  # "" | "planning" | "executing"
         self._measured = Measurement()
+        self._fresh = threading.Event()  # set by every joint state
         self._stream: CommandStream | None = None
         self._throw_id = ""
         self._stream_timer = None
@@ -110,6 +111,7 @@ class PlannerNode(Node):
         m = self._measured
         m.theta, m.theta_dot, m.joint_received = theta, theta_dot, time.monotonic()
         m.joint_stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        self._fresh.set()
 
     def _on_pressure(self, msg: Any) -> None:
         _, pressure = parse_pressure(msg)
@@ -162,7 +164,14 @@ class PlannerNode(Node):
         job.add_done_callback(done.set_result)
         return (await done).result()
 
+    async def _fresh_measurement(self) -> None:
+        """Wait (off the executor) for a joint state that arrived after this call, so
+        that a reset just before the request is seen."""
+        self._fresh.clear()
+        await self._in_worker(self._fresh.wait, self.store.get("execution.measurement_timeout"))
+
     async def _plan_and_start(self) -> tuple[bool, str]:
+        await self._fresh_measurement()
         problem = self._start_state_problem()
         if problem:
             return False, problem
@@ -182,6 +191,7 @@ class PlannerNode(Node):
         if refusal:
             self.get_logger().warning(f"plan refused, nothing streamed: {refusal}")
             return False, json.dumps({"error": refusal, **_brief(summary)})
+        await self._fresh_measurement()
         problem = self._start_state_problem()  # the arm may have moved while we planned
         if problem:
             return False, problem

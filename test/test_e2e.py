@@ -96,12 +96,16 @@ def monitor_summary(client, throw_id, process):
     return client.wait_until(done, 60.0, f"the monitor's record of {throw_id}", process)
 
 
-def throw(client, nodes, mode):
-    procs, _ = nodes
-    assert set_planner_param(client, "task.mode", mode).successful
+def reset(client):
     assert client.call(RESET).success
     client.wait_until(lambda: client.newest(JOINT_STATES).velocity[0] == 0.0, 10.0,
                       "the arm at rest after reset")
+
+
+def throw(client, nodes, mode):
+    procs, _ = nodes
+    assert set_planner_param(client, "task.mode", mode).successful
+    reset(client)
     joints = client.subscribe(JOINT_STATES)
     mark = joints.total
     response = client.call(PLAN_THROW, timeout=PLAN_TIMEOUT, process=procs["planner"])
