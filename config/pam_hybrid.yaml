@@ -102,11 +102,26 @@ pam_plant:
                                    #   range term is soft (the paper's), and the optimal throw
                                    #   dips 9.5 mrad below -0.6 rad
     seed: 0                        # seed of the pressure-sensor noise RNG, re-seeded at every reset
-    mismatch:                      # deliberate plant-vs-model mismatch; defaults = none
+    mismatch:                      # deliberate plant-vs-model mismatch (docs/experiment.md)
+      preset: nominal              # nominal | hardware_like: a named preset below; custom: these values
       inertia_scale: 1.0           # [-], plant inertia = scale * model.inertia
       friction_scale: 1.0          # [-], plant viscous friction = scale * model.friction
       force_scale: 1.0             # [-], plant PAM force = scale * the modelled force
       pressure_noise_pa: 0.0       # Pa, std of Gaussian noise on the measured pressure (physics uses the true P)
+      static_friction: 0.0         # N m, Coulomb friction torque of the joint (the model has none)
+    presets:
+      nominal:                     # the plant is the model
+        inertia_scale: 1.0
+        friction_scale: 1.0
+        force_scale: 1.0
+        pressure_noise_pa: 0.0
+        static_friction: 0.0
+      hardware_like:               # errors of the paper's hardware size open loop (50-90 mrad):
+        inertia_scale: 1.2         #   inertia and friction misidentified, a weaker muscle
+        friction_scale: 1.5        #   (wire slack, fit error), a noisy pressure sensor and
+        force_scale: 0.9           #   some stiction (MODEL.md 6, the paper's section V.B)
+        pressure_noise_pa: 2000.0
+        static_friction: 0.05
 
 pam_monitor:
   ros__parameters:

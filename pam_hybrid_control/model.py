@@ -78,7 +78,12 @@ class ArmModel(NamedTuple):
     theta_upper: float  # rad
     force_law: int  # FORCE_* used by the plant (clamped or affine)
     force_scale: float = 1.0  # [-], a plant's deliberate mismatch of the PAM force
+    coulomb_friction: float = 0.0  # N m, a plant's deliberate static friction (the model has none)
 
+
+# Velocity [rad/s] over which the Coulomb friction torque reaches its full value (a smooth
+# tanh instead of a sign, so that the integrator need not resolve stick-slip events).
+COULOMB_VELOCITY = 0.01
 
 def arm_model_from_params(model: dict) -> ArmModel:
     """Build the compiled-kernel constants from validated ``model.*`` parameters."""
@@ -217,9 +222,17 @@ def rates(theta: float, theta_dot: float, pressure: float, p_ref: float, tau_m: 
     Scalar in, scalar out, so that the integrators allocate nothing per stage.
     """
     tau_p = pam_torque(pressure, theta, arm, law)[0]
-    theta_ddot = (tau_p + tau_m - arm.friction * theta_dot
+    theta_ddot = (tau_p + tau_m - arm.friction * theta_dot - _coulomb(theta_dot, arm)
                   + arm.gravity_torque * math.sin(theta)) / arm.inertia
     return theta_dot, theta_ddot, (p_ref - pressure) / t_c
+
+
+@njit(cache=True)
+def _coulomb(theta_dot: float, arm: ArmModel) -> float:
+    """Static (Coulomb) friction torque [N m], smoothed over COULOMB_VELOCITY."""
+    if arm.coulomb_friction == 0.0:
+        return 0.0
+    return arm.coulomb_friction * math.tanh(theta_dot / COULOMB_VELOCITY)
 
 
 @njit(cache=True)
@@ -258,12 +271,17 @@ def dynamics_jacobians(x: np.ndarray, u: np.ndarray, t_c: float, arm: ArmModel,
     xdot = np.empty(N_STATE)
     xdot[THETA] = x[THETA_DOT]
     xdot[THETA_DOT] = (tau_p + u[TAU_MOTOR] - arm.friction * x[THETA_DOT]
+                       - _coulomb(x[THETA_DOT], arm)
                        + arm.gravity_torque * math.sin(x[THETA])) * inv_i
     xdot[PRESSURE] = (u[P_REF] - x[PRESSURE]) / t_c
+    d_coulomb = 0.0
+    if arm.coulomb_friction != 0.0:
+        slope = math.tanh(x[THETA_DOT] / COULOMB_VELOCITY)
+        d_coulomb = arm.coulomb_friction * (1.0 - slope * slope) / COULOMB_VELOCITY
     fx = np.zeros((N_STATE, N_STATE))
     fx[THETA, THETA_DOT] = 1.0
     fx[THETA_DOT, THETA] = (dtau_dth + arm.gravity_torque * math.cos(x[THETA])) * inv_i
-    fx[THETA_DOT, THETA_DOT] = -arm.friction * inv_i
+    fx[THETA_DOT, THETA_DOT] = -(arm.friction + d_coulomb) * inv_i
     fx[THETA_DOT, PRESSURE] = dtau_dp * inv_i
     fx[PRESSURE, PRESSURE] = -1.0 / t_c
     fu = np.zeros((N_STATE, N_INPUT))

@@ -88,6 +88,18 @@ def _weights() -> dict[str, Spec]:
     }
 
 
+def _mismatch() -> dict[str, Spec]:
+    return {
+        "inertia_scale": _pos("", "plant inertia = scale * model.inertia", high=100.0),
+        "friction_scale": _nonneg("", "plant viscous friction = scale * model.friction"),
+        "force_scale": _nonneg("", "plant PAM force = scale * modelled force"),
+        "pressure_noise_pa": _nonneg("Pa", "std of Gaussian noise on the measured pressure "
+                                     "(physics uses the true pressure)"),
+        "static_friction": _nonneg("N m", "Coulomb friction torque of the plant's joint "
+                                   "(the model has none)"),
+    }
+
+
 MODEL_SCHEMA: dict[str, Spec] = {
     "model.mass": _pos("kg", "arm mass m"),
     "model.com_length": _pos("m", "centre-of-mass length l"),
@@ -169,11 +181,11 @@ PLANT_SCHEMA: dict[str, Spec] = {
                         low=0.0, high=1.0),
     "seed": Spec(int, "", "seed of the pressure-sensor noise (re-seeded at every reset)",
                  low=0, high=2**31 - 1),
-    "mismatch.inertia_scale": _pos("", "plant inertia = scale * model.inertia", high=100.0),
-    "mismatch.friction_scale": _nonneg("", "plant friction = scale * model.friction"),
-    "mismatch.force_scale": _nonneg("", "plant PAM force = scale * modelled force"),
-    "mismatch.pressure_noise_pa": _nonneg("Pa", "std of Gaussian noise on the measured "
-                                          "pressure (physics uses the true pressure)"),
+    "mismatch.preset": Spec(str, "", "the mismatch in force: a named preset, or custom "
+                            "(the mismatch.* values)", choices=("custom", "nominal",
+                                                                "hardware_like")),
+    **{f"{prefix}.{k}": v for prefix in ("mismatch", "presets.nominal", "presets.hardware_like")
+       for k, v in _mismatch().items()},
 }
 
 MONITOR_SCHEMA: dict[str, Spec] = {

@@ -88,20 +88,33 @@ class PlantConfig:
             tau_max=float(shared["model.tau_motor_max"]),
             theta_lower=float(shared["model.theta_lower"]) - float(plant["stop_margin"]),
             theta_upper=float(shared["model.theta_upper"]) + float(plant["stop_margin"]),
-            pressure_noise_pa=float(plant["mismatch.pressure_noise_pa"]),
+            pressure_noise_pa=float(effective_mismatch(plant)["pressure_noise_pa"]),
             seed=int(plant["seed"]),
             start=(float(shared["start.theta"]), float(shared["start.theta_dot"]),
                    float(shared["start.pressure_mpa"])),
         )
 
 
+MISMATCH_FIELDS = ("inertia_scale", "friction_scale", "force_scale", "pressure_noise_pa",
+                   "static_friction")
+
+
+def effective_mismatch(plant: dict[str, Any]) -> dict[str, float]:
+    """The mismatch in force: the named preset's values (``presets.<name>.*``), or the
+    individual ``mismatch.*`` values when ``mismatch.preset`` is ``custom``."""
+    preset = plant["mismatch.preset"]
+    prefix = "mismatch." if preset == "custom" else f"presets.{preset}."
+    return {field: float(plant[prefix + field]) for field in MISMATCH_FIELDS}
+
+
 def plant_arm(shared: dict[str, Any], plant: dict[str, Any]) -> ArmModel:
-    """The plant's own ArmModel: the shared model with the mismatch scales applied."""
+    """The plant's own ArmModel: the shared model with the mismatch applied."""
     model = {k.removeprefix("model."): v for k, v in shared.items() if k.startswith("model.")}
     arm = arm_model_from_params(model)
-    return arm._replace(inertia=arm.inertia * plant["mismatch.inertia_scale"],
-                        friction=arm.friction * plant["mismatch.friction_scale"],
-                        force_scale=float(plant["mismatch.force_scale"]))
+    m = effective_mismatch(plant)
+    return arm._replace(inertia=arm.inertia * m["inertia_scale"],
+                        friction=arm.friction * m["friction_scale"],
+                        force_scale=m["force_scale"], coulomb_friction=m["static_friction"])
 
 
 def check_start_state(values: dict[str, Any]) -> None:

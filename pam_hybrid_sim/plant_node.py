@@ -35,7 +35,15 @@ from pam_hybrid_msgs_py import (
     pressure_msg,
 )
 
-from .plant import NS_PER_S, Plant, PlantConfig, Sample, check_start_state, plant_arm
+from .plant import (
+    NS_PER_S,
+    Plant,
+    PlantConfig,
+    Sample,
+    check_start_state,
+    effective_mismatch,
+    plant_arm,
+)
 
 DIAGNOSTICS_PERIOD = 0.5  # s, 2 Hz
 # Catch-up bounds: at most this many ticks per timer callback (so command
@@ -86,10 +94,8 @@ class PlantNode(Node):
         self.get_logger().info(
             f"plant up: {1.0 / cfg.period:g} Hz, {cfg.substeps} RK4 substeps, timeout "
             f"{cfg.command_timeout:g} s, extra delay {cfg.extra_delay_ticks} ticks, mismatch "
-            f"inertia x{self._store.get('mismatch.inertia_scale'):g} friction "
-            f"x{self._store.get('mismatch.friction_scale'):g} force "
-            f"x{self._store.get('mismatch.force_scale'):g} noise "
-            f"{cfg.pressure_noise_pa:g} Pa")
+            f"{self._store.get('mismatch.preset')}: " + ", ".join(
+                f"{k} {v:g}" for k, v in effective_mismatch(self._store.section).items()))
 
     @property
     def plant(self) -> Plant:

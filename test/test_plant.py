@@ -18,6 +18,8 @@ def base() -> P.Params:
 
 
 def make_plant(base: P.Params, **overrides) -> Plant:
+    if any(k.startswith("mismatch.") for k in overrides):
+        overrides.setdefault("mismatch.preset", "custom")  # the individual values count
     params = P.apply_overrides(base, overrides) if overrides else base
     return Plant.from_params(params, now_ns=T0)
 
@@ -347,10 +349,36 @@ def test_reconfigure_keeps_state_and_time_and_changes_the_model(base: P.Params) 
     plant = make_plant(base)
     _stream(plant, 20, 0.2, 1.0)
     state, time_ns = plant.state, plant.time_ns
-    heavy = P.apply_overrides(base, {"mismatch.inertia_scale": 2.0, "extra_delay_ticks": 2})
+    heavy = P.apply_overrides(base, {"mismatch.preset": "custom", "mismatch.inertia_scale": 2.0,
+                                     "extra_delay_ticks": 2})
     plant.reconfigure(plant_arm(heavy.model, heavy.plant),
                       PlantConfig.from_sections(heavy.model, heavy.plant))
     np.testing.assert_array_equal(plant.state, state)
     assert plant.time_ns == time_ns and plant.held == (0.2, 1.0)
     assert plant.arm.inertia == 2.0 * base.model["model.inertia"]
     assert plant.config.extra_delay_ticks == 2
+
+
+def test_presets_select_the_mismatch(base: P.Params) -> None:
+    hardware = make_plant(base, **{"mismatch.preset": "hardware_like"})
+    preset = {k.split(".")[-1]: v for k, v in base.plant.items()
+              if k.startswith("presets.hardware_like.")}
+    assert hardware.arm.inertia == pytest.approx(preset["inertia_scale"] * 0.272)
+    assert hardware.arm.force_scale == preset["force_scale"]
+    assert hardware.arm.coulomb_friction == preset["static_friction"] > 0.0
+    assert hardware.config.pressure_noise_pa == preset["pressure_noise_pa"]
+    # A preset wins over the individual values; custom uses them.
+    ignored = make_plant(base, **{"mismatch.preset": "nominal", "mismatch.inertia_scale": 3.0})
+    assert ignored.arm.inertia == pytest.approx(0.272)
+    custom = make_plant(base, **{"mismatch.inertia_scale": 3.0})
+    assert custom.arm.inertia == pytest.approx(3 * 0.272)
+
+
+def test_static_friction_holds_a_small_torque(base: P.Params) -> None:
+    def drift(**overrides) -> float:
+        plant = make_plant(base, **overrides)
+        plant.reset(x0=(0.0, 0.0, 0.0))
+        plant.command_torque(None, 0.04, stamp_ns=plant.time_ns)  # below the stiction
+        return max(abs(plant.tick().theta) for _ in range(100))
+
+    assert drift(**{"mismatch.static_friction": 0.05}) < 0.5 * drift()
