@@ -316,6 +316,8 @@ class MonitorNode(Node):
             return
         if throw is not None and throw.tracker.plan.throw_id == throw_id:
             self._take(item)
+            if isinstance(event.get("execution_stats"), dict):
+                throw.tracker.execution_stats = event["execution_stats"]
             if kind == "finished":
                 throw.finished = True
                 self._check_end(self._now())

@@ -229,6 +229,7 @@ class ThrowTracker:
         self.end_reason: str | None = None
         self.end_detail: str = ""
         self.ignored_samples = 0  # outside 0..N or non-finite
+        self.execution_stats: dict[str, int] | None = None  # the planner's, at the end
 
     # -- input ---------------------------------------------------------------------------
     def _step(self, stamp: float) -> int | None:
@@ -393,6 +394,9 @@ class ThrowTracker:
             else None,
             "incomplete_reason": incomplete_reason,
             "finished_event": end_reason == END_FINISHED,
+            # What the planner's feedback did (feedback corrections, saturations of the
+            # commands, stale-measurement fallbacks), from its finished/aborted event.
+            "execution_stats": self.execution_stats,
             "start_time": plan.start_time,
             "period": plan.period,
             "horizon": n,
