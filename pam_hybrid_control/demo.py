@@ -51,6 +51,7 @@ class ThrowClient:
         self.last_summary = self.node.create_client(LAST_SUMMARY.type, LAST_SUMMARY.full_name)
         self.set_planner_params = self.node.create_client(
             SetParameters, f"/{PLAN_THROW.node}/set_parameters")
+        self._param_clients: dict[str, Any] = {PLAN_THROW.node: self.set_planner_params}
 
     def wait_for_nodes(self, timeout: float) -> None:
         """Block until every service is discovered (raises TimeoutError)."""
@@ -81,6 +82,30 @@ class ThrowClient:
         result = self.call(self.set_planner_params, request, timeout).results[0]
         if not result.successful:
             raise RuntimeError(f"the planner refused task.mode={mode}: {result.reason}")
+
+    def set_parameters(self, node_name: str, values: dict[str, Any],
+                       timeout: float = 10.0) -> None:
+        """Set ``values`` ({name: bool/int/float/str/list}) on ``node_name`` through its
+        ``set_parameters`` service, all in one request (raises RuntimeError naming the
+        parameters the node refused, TimeoutError if it does not answer)."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        client = self._param_clients.get(node_name)
+        if client is None:
+            client = self.node.create_client(SetParameters, f"/{node_name}/set_parameters")
+            self._param_clients[node_name] = client
+        if not client.wait_for_service(timeout_sec=timeout):
+            raise TimeoutError(f"service {client.srv_name} not found within {timeout:g} s")
+        request = SetParameters.Request(
+            parameters=[Parameter(name, value=value).to_parameter_msg()
+                        for name, value in values.items()])
+        results = self.call(client, request, timeout).results
+        refused = [f"{name}={value!r} ({result.reason or 'refused'})"
+                   for (name, value), result in zip(values.items(), results, strict=True)
+                   if not result.successful]
+        if refused:
+            raise RuntimeError(f"{node_name} refused " + "; ".join(refused))
 
     def throw(self, mode: str | None, timeout: float) -> dict[str, Any]:
         """Reset the arm, request a throw, wait for the monitor's record of it."""
