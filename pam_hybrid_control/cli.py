@@ -5,6 +5,8 @@
     pam-hybrid compare [--plot FILE.png] [--json] [--quiet]
     pam-hybrid throw [--mode MODE]       (needs the three nodes running)
     pam-hybrid demo                      (starts the nodes, throws in each mode)
+    pam-hybrid experiment [--trials N] [--preset ...] [--mode ...] [--execution ...]
+                          [--seed S] [--json] [--record-dir runs]
 
 Bad input exits with status 2 and one line on stderr.
 """
@@ -67,7 +69,35 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="start the nodes, throw in each mode, stop them")
     demo.add_argument("--record-dir", default="runs", help="where the records go")
     demo.add_argument("--params", metavar="FILE", help="params file for the nodes")
+    experiment = sub.add_parser("experiment", help="the paper's hardware experiment in "
+                                "simulation: execution modes x plant presets x cost modes")
+    _experiment_arguments(experiment)
     return parser
+
+
+def _experiment_arguments(p: argparse.ArgumentParser) -> None:
+    from .experiment import DEFAULT_EXECUTIONS, EXECUTIONS, PRESETS
+
+    p.add_argument("--trials", type=int, default=1, help="throws per cell (default 1)")
+    p.add_argument("--mode", nargs="+", choices=COST_MODES, default=list(COST_MODES),
+                   help="cost modes (default: both)")
+    p.add_argument("--preset", nargs="+", choices=PRESETS, default=list(PRESETS),
+                   help="plant mismatch presets (default: both)")
+    p.add_argument("--execution", nargs="+", choices=EXECUTIONS,
+                   default=list(DEFAULT_EXECUTIONS),
+                   help="execution modes (default: " + " ".join(DEFAULT_EXECUTIONS) + ")")
+    p.add_argument("--seed", type=int, default=0, help="noise seed of trial 0; trial i uses "
+                   "seed + i (default 0)")
+    p.add_argument("--ff-gains", type=float, nargs=2, metavar=("K_P", "K_M"),
+                   help="gains of feedforward_scaled (default: the planner's parameters)")
+    p.add_argument("--extra-delay-ticks", type=int, metavar="N",
+                   help="the plant's extra input delay in periods (default: its parameter)")
+    p.add_argument("--json", action="store_true", help="print the table as a JSON list of "
+                   "rows, nothing else")
+    p.add_argument("--record-dir", default="runs", help="where the experiment folder goes")
+    p.add_argument("--params", metavar="FILE", help="params file for the nodes")
+    p.add_argument("--timeout", type=float, default=900.0, help="seconds per throw, "
+                   "planning included (default 900)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -161,7 +191,25 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(args.record_dir, args.params)
 
 
-_COMMANDS = {"plan": cmd_plan, "compare": cmd_compare, "throw": cmd_throw, "demo": cmd_demo}
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from .experiment import ExperimentConfig, run_experiment
+
+    config = ExperimentConfig(
+        trials=args.trials, modes=tuple(args.mode), presets=tuple(args.preset),
+        executions=tuple(args.execution), seed=args.seed, record_dir=args.record_dir,
+        params_file=args.params, ff_gains=tuple(args.ff_gains) if args.ff_gains else None,
+        extra_delay_ticks=args.extra_delay_ticks, timeout=args.timeout)
+    try:
+        config.validate()
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    if args.params:
+        load_params(args.params)  # a bad file: one line, exit 2, before any node starts
+    return run_experiment(config, as_json=args.json)
+
+
+_COMMANDS = {"plan": cmd_plan, "compare": cmd_compare, "throw": cmd_throw, "demo": cmd_demo,
+             "experiment": cmd_experiment}
 
 
 def _check_output(path: str | None, suffixes: tuple[str, ...]) -> None:
