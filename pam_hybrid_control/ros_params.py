@@ -33,7 +33,8 @@ from rclpy.signals import SignalHandlerOptions
 
 from . import params as P
 
-__all__ = ["ParameterStore", "declare_node_parameters", "run_node", "describe"]
+__all__ = ["ParameterStore", "declare_node_parameters", "guard_parameter_services", "run_node",
+           "describe"]
 
 # Parameters rclpy declares on every node by itself; never "unknown".
 _RCLPY_OWN = frozenset({"use_sim_time", "start_type_description_service"})
@@ -195,7 +196,61 @@ def declare_node_parameters(
 
     node.add_on_set_parameters_callback(on_set)
     node.add_post_set_parameters_callback(post_set)
+    guard_parameter_services(node)
     return store
+
+
+_VALID_TYPES = frozenset(t.value for t in Parameter.Type)
+
+
+def guard_parameter_services(node: Node) -> None:
+    """Answer a set request holding a ParameterValue of an unknown type with a
+    failed result instead of dying.
+
+    rclpy's ``set_parameters`` / ``set_parameters_atomically`` services turn each
+    request into ``Parameter`` objects; a type byte outside ``Parameter.Type``
+    raises ValueError in the service callback, which ends the executor's spin
+    and so the node: any client could kill the plant with one request.
+    """
+    for service in node.services:
+        name = service.srv_name.rsplit("/", 1)[-1]
+        if name == "set_parameters":
+            service.callback = _guard_each(service.callback)
+        elif name == "set_parameters_atomically":
+            service.callback = _guard_atomic(service.callback)
+
+
+def _type_problem(parameters: Iterable[Any]) -> str:
+    for p in parameters:
+        if p.value.type not in _VALID_TYPES:
+            return f"parameter '{p.name}': unknown parameter type {p.value.type}"
+    return ""
+
+
+def _guard_each(callback: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
+    def guarded(request: Any, response: Any) -> Any:
+        if not _type_problem(request.parameters):
+            return callback(request, response)
+        # One result per parameter, as the service promises: the good ones set as usual.
+        for p in request.parameters:
+            problem = _type_problem([p])
+            if problem:
+                response.results.append(SetParametersResult(successful=False, reason=problem))
+            else:
+                single = type(request)(parameters=[p])
+                response.results.extend(callback(single, type(response)()).results)
+        return response
+    return guarded
+
+
+def _guard_atomic(callback: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
+    def guarded(request: Any, response: Any) -> Any:
+        problem = _type_problem(request.parameters)
+        if not problem:
+            return callback(request, response)
+        response.result = SetParametersResult(successful=False, reason=problem)
+        return response
+    return guarded
 
 
 _FIELD = {P.PLANNER_NODE: "planner", P.PLANT_NODE: "plant", P.MONITOR_NODE: "monitor"}
