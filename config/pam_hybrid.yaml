@@ -86,6 +86,12 @@ pam_planner:
       precharge_levels_mpa: [0.6, 0.62, 0.64, 0.66, 0.67]  # MPa, constant valve starts
       continuation_widths: [300.0, 100.0, 30.0, 10.0, 3.0]  # N, eps_F stages before the last
     execution:
+      mode: feedforward            # feedforward | feedforward_scaled (x ff_gain_*) | feedback (iLQG gains)
+      ff_gain_pressure: 1.0        # [-], P_ref multiplier of feedforward_scaled (paper's Fig. 6: 1.3)
+      ff_gain_motor: 1.0           # [-], tau_m multiplier of feedforward_scaled (paper's Fig. 6: 1.4)
+      feedback_prediction: true    # feedback predicts x over the command delay; false: plain gains
+      feedback_valve: false        # feedback on P_ref too (its gains reach 1e4-1e5 at the dead zone)
+      max_measurement_age: 0.02    # s, an older measurement: that feedback tick is feed-forward
       lead_time: 0.004             # s, commands are sent this far ahead of the time they apply at
       start_delay: 0.2             # s, first command applies this long after planning ends
       measurement_timeout: 0.2     # s, no joint state this long: refuse to start / abort a throw
@@ -116,12 +122,12 @@ pam_plant:
         force_scale: 1.0
         pressure_noise_pa: 0.0
         static_friction: 0.0
-      hardware_like:               # errors of the paper's hardware size open loop (50-90 mrad):
+      hardware_like:               # errors of the paper's hardware size open loop (~80-90 mrad):
         inertia_scale: 1.2         #   inertia and friction misidentified, a weaker muscle
-        friction_scale: 1.5        #   (wire slack, fit error), a noisy pressure sensor and
-        force_scale: 0.9           #   some stiction (MODEL.md 6, the paper's section V.B)
+        friction_scale: 1.5        #   (wire slack, fit error) and a noisy pressure sensor
+        force_scale: 0.9           #   (MODEL.md 6, the paper's section V.B)
         pressure_noise_pa: 2000.0
-        static_friction: 0.05
+        static_friction: 0.0
 
 pam_monitor:
   ros__parameters:

@@ -1,4 +1,4 @@
-"""Streaming a plan as time-stamped commands (pure Python, no ROS).
+"""Executing a plan: time-stamped commands and the feedback law (pure Python, no ROS).
 
 Every command carries the time it is meant to take effect, ``start + k dt``,
 and is sent ``lead`` seconds before it: transport and timer jitter then no
@@ -6,16 +6,135 @@ longer delay the feed-forward, which matters because the best plans are sharp
 (shared/MODEL.md section 6). The plant holds, at each instant, the newest
 command whose stamp has come. After the last planned command the stream ends
 with the safe command (valve vented, no torque), stamped at the horizon.
+
+Execution modes (``execution.mode``):
+
+* ``feedforward``: the planned P_ref and tau_m;
+* ``feedforward_scaled``: the paper's practice, planned inputs times
+  ``ff_gain_pressure`` and ``ff_gain_motor`` (its Fig. 6: 1.3 and 1.4);
+* ``feedback``: ``u_k = u_plan,k + K_k (x_k - x_plan,k)`` with the iLQG gains,
+  saturated to the box. Command k is computed before it applies, from a
+  measurement at least one period old. Plain gains would use that old error as
+  if it were now; with ``feedback_prediction`` the law first predicts x_k from
+  the measurement with the model and the commands already sent (the delay is
+  then compensated, not ignored). A measurement older than
+  ``max_measurement_age`` falls back to feed-forward for that tick. By default
+  only the motor takes feedback: across the dead-zone edge the gains on P_ref
+  reach 1e4-1e5 MPa per rad, and valve feedback then bangs the muscle between
+  zero and tens of N m (``feedback_valve`` turns it on).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import params as P
+
 SAFE_COMMAND = (0.0, 0.0)  # P_ref [MPa], tau_m [N m]
+EXECUTION_MODES = P.EXECUTION_MODES
+
+Step = Callable[[np.ndarray, np.ndarray], np.ndarray]  # x_k, u_k -> x_k+1 (the model)
+
+
+@dataclass(frozen=True)
+class ExecutionConfig:
+    """How a plan is executed (the ``execution.*`` parameters)."""
+
+    mode: str = "feedforward"
+    ff_gain_pressure: float = 1.0
+    ff_gain_motor: float = 1.0
+    predict: bool = True  # delay-aware feedback
+    valve_feedback: bool = False  # feedback on P_ref too (its gains explode at the dead zone)
+    max_measurement_age: float = 0.02  # s
+
+    @classmethod
+    def from_values(cls, values: dict) -> ExecutionConfig:
+        """From validated planner parameters (flat dotted names)."""
+        return cls(mode=values["execution.mode"],
+                   ff_gain_pressure=values["execution.ff_gain_pressure"],
+                   ff_gain_motor=values["execution.ff_gain_motor"],
+                   predict=values["execution.feedback_prediction"],
+                   valve_feedback=values["execution.feedback_valve"],
+                   max_measurement_age=values["execution.max_measurement_age"])
+
+
+@dataclass
+class ExecutionStats:
+    """What the feedback did during one throw."""
+
+    commands: int = 0
+    feedback: int = 0  # commands with a feedback correction
+    saturations: int = 0  # commands clipped to the box
+    stale_measurements: int = 0  # feedback ticks that fell back to feed-forward
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class Controller:
+    """Command k of a plan: states ``x_plan`` (N+1, 3), controls ``u_plan`` (N, 2),
+    gains (N, 2, 3), box ``u_min``/``u_max`` (N, 2), the model's ``step`` of one
+    ``period`` [s]."""
+
+    x_plan: np.ndarray
+    u_plan: np.ndarray
+    gains: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+    step: Step
+    period: float  # s
+    config: ExecutionConfig = ExecutionConfig()
+    stats: ExecutionStats = field(default_factory=ExecutionStats)
+
+    def __post_init__(self) -> None:
+        self.sent = np.array(self.u_plan, float)  # commands as sent, for the prediction
+
+    @property
+    def horizon(self) -> int:
+        return self.u_plan.shape[0]
+
+    def command(self, k: int, measured: tuple[int, np.ndarray] | None) -> tuple[float, float]:
+        """Command k [MPa, N m]; ``measured`` = (step index j of the measurement, x_j)."""
+        if k >= self.horizon:
+            return SAFE_COMMAND
+        cfg = self.config
+        u = self.u_plan[k].copy()
+        if cfg.mode == "feedforward_scaled":
+            u *= (cfg.ff_gain_pressure, cfg.ff_gain_motor)
+        elif cfg.mode == "feedback":
+            u += self._correction(k, measured)
+        clipped = np.minimum(np.maximum(u, self.u_min[k]), self.u_max[k])
+        if np.any(np.abs(clipped - u) > 1e-9):
+            self.stats.saturations += 1
+        self.sent[k] = clipped
+        self.stats.commands += 1
+        return float(clipped[0]), float(clipped[1])
+
+    def _correction(self, k: int, measured: tuple[int, np.ndarray] | None) -> np.ndarray:
+        if measured is None or not np.all(np.isfinite(measured[1])):
+            self.stats.stale_measurements += 1
+            return np.zeros(2)
+        j, x = measured
+        j = min(max(j, 0), k)  # before the start the arm rests at x_plan[0]
+        if (k - j) * self.period > self.config.max_measurement_age + 1e-9:
+            self.stats.stale_measurements += 1
+            return np.zeros(2)
+        if self.config.predict:
+            for i in range(j, k):  # the commands already on their way
+                x = self.step(x, self.sent[i])
+            error = x - self.x_plan[k]
+        else:
+            error = x - self.x_plan[j]
+        self.stats.feedback += 1
+        correction = self.gains[k] @ error
+        if not self.config.valve_feedback:
+            correction[0] = 0.0
+        return correction
 
 
 @dataclass(frozen=True)
@@ -30,19 +149,19 @@ class Command:
 
 
 class CommandStream:
-    """The commands of a plan ``u`` (N, 2) [MPa, N m] applying from ``start`` [s]
-    every ``period`` [s], each released ``lead`` [s] ahead of its stamp."""
+    """The N commands of a plan applying from ``start`` [s] every ``period`` [s],
+    each released ``lead`` [s] ahead of its stamp, then the safe command.
+    ``source(k)`` gives command k [MPa, N m] at its release."""
 
-    def __init__(self, u: np.ndarray, start: float, period: float, lead: float) -> None:
-        if not np.all(np.isfinite(u)):
-            raise ValueError("the plan holds non-finite controls")
-        self.u = np.asarray(u, float)
+    def __init__(self, horizon: int, start: float, period: float, lead: float,
+                 source: Callable[[int], tuple[float, float]]) -> None:
+        self._horizon, self.source = horizon, source
         self.start, self.period, self.lead = start, period, lead
         self.next_index = 0
 
     @property
     def horizon(self) -> int:
-        return self.u.shape[0]
+        return self._horizon
 
     @property
     def end_time(self) -> float:
@@ -62,7 +181,9 @@ class CommandStream:
         last = min(self.horizon, math.floor((now + self.lead - self.start) / self.period + 1e-9))
         while self.next_index <= last:
             k = self.next_index
-            p_ref, tau_m = SAFE_COMMAND if k == self.horizon else self.u[k]
+            p_ref, tau_m = SAFE_COMMAND if k == self.horizon else self.source(k)
+            if not (math.isfinite(p_ref) and math.isfinite(tau_m)):
+                p_ref, tau_m = SAFE_COMMAND  # never send a non-finite command
             out.append(Command(k, self.stamp(k), float(p_ref), float(tau_m)))
             self.next_index += 1
         return out

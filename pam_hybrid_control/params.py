@@ -24,6 +24,7 @@ MONITOR_NODE = "pam_monitor"
 NODE_KEYS = (ALL_NODES, PLANNER_NODE, PLANT_NODE, MONITOR_NODE)
 COST_MODES = ("pressure", "torque")
 START_FAMILIES = ("motor_only", "terminal_burst", "precharge")
+EXECUTION_MODES = ("feedforward", "feedforward_scaled", "feedback")
 
 
 class ParameterError(ValueError):
@@ -57,6 +58,8 @@ class Spec:
             bounds = "" if self.low is None else f" >= {self.low:g}" if not self.open_low \
                 else f" > {self.low:g}"
             return f"a list of {count} finite numbers{bounds} [{self.unit}]"
+        if self.kind is bool:
+            return "true or false"
         parts = [{float: "a finite number", int: "an integer", str: "a string"}[self.kind]]
         if self.low is not None:
             parts.append(f"{'>' if self.open_low else '>='} {self.low:g}")
@@ -164,6 +167,15 @@ PLANNER_SCHEMA: dict[str, Spec] = {
     "task.tolerance_theta_dot": _pos("rad/s", "largest planned target velocity error of a "
                                      "usable plan"),
     "execution.lead_time": _nonneg("s", "how far ahead of its time a command is sent"),
+    "execution.mode": Spec(str, "", "how a plan is executed", choices=EXECUTION_MODES),
+    "execution.ff_gain_pressure": _nonneg("", "P_ref multiplier of feedforward_scaled"),
+    "execution.ff_gain_motor": _nonneg("", "tau_m multiplier of feedforward_scaled"),
+    "execution.feedback_prediction": Spec(bool, "", "feedback predicts the state over the "
+                                          "command delay (false: plain iLQG gains)"),
+    "execution.feedback_valve": Spec(bool, "", "feedback acts on P_ref too, not only on the "
+                                     "motor"),
+    "execution.max_measurement_age": _pos("s", "older measurements make a feedback tick fall "
+                                          "back to feed-forward"),
     "execution.start_delay": _nonneg("s", "from the end of planning to the first command's time"),
     "execution.measurement_timeout": _pos("s", "measurement silence that refuses or aborts "
                                           "a throw"),
@@ -258,6 +270,10 @@ def check_value(name: str, value: Any, spec: Spec) -> Any:
     def bad(why: str) -> ParameterError:
         return ParameterError(f"parameter '{name}': {why}; allowed: {spec.allowed()}")
 
+    if spec.kind is bool:
+        if not isinstance(value, bool):
+            raise bad(f"expected true or false, got {value!r}")
+        return value
     if spec.kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise bad(f"expected a number, got {type(value).__name__} {value!r}")

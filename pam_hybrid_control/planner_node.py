@@ -45,8 +45,8 @@ from pam_hybrid_msgs_py import (
 )
 
 from . import params as P
-from .execution import SAFE_COMMAND, CommandStream
-from .model import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT
+from .execution import SAFE_COMMAND, CommandStream, Controller, ExecutionConfig
+from .model import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT, rk4_step
 from .planner import Plan, plan_throw
 from .ros_params import declare_node_parameters, run_node
 
@@ -76,6 +76,8 @@ class PlannerNode(Node):
         self._measured = Measurement()
         self._fresh = threading.Event()  # set by every joint state
         self._stream: CommandStream | None = None
+        self._controller: Controller | None = None
+        self._cache: tuple[str, Plan] | None = None  # (what it was planned for, the plan)
         self._throw_id = ""
         self._stream_timer = None
         # Planning takes seconds: it runs here, off the executor's thread, so that
@@ -185,23 +187,32 @@ class PlannerNode(Node):
                 last_log[0] = time.monotonic()
                 self.get_logger().info(f"  {stage}: iteration {iteration}, J = {cost:.4f}")
 
-        plan = await self._in_worker(plan_throw, params, mode, progress)
+        key = _plan_key(params)
+        cached = self._cache is not None and self._cache[0] == key
+        if cached:
+            plan = self._cache[1]
+            self.get_logger().info("parameters unchanged since the last plan: reusing it")
+        else:
+            plan = await self._in_worker(plan_throw, params, mode, progress)
         summary = plan.summary()
         refusal = self._refusal(plan, summary)
         if refusal:
             self.get_logger().warning(f"plan refused, nothing streamed: {refusal}")
             return False, json.dumps({"error": refusal, **_brief(summary)})
+        self._cache = (key, plan)
         await self._fresh_measurement()
         problem = self._start_state_problem()  # the arm may have moved while we planned
         if problem:
             return False, problem
         start = self._start_time(plan.period)
         throw_id = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")[:-4] + "Z_" + mode
-        self._publish_plan(plan, start, throw_id, summary)
-        self._begin_stream(plan, start, throw_id)
+        execution = ExecutionConfig.from_values(self.store.values)
+        self._publish_plan(plan, start, throw_id, summary, execution.mode)
+        self._begin_stream(plan, start, throw_id, execution)
         self.get_logger().info(f"throw {throw_id}: J = {plan.solution.cost:.4f}, "
-                               f"streaming from t = {start:.3f}")
-        return True, json.dumps({**_brief(summary), "throw_id": throw_id, "start_time": start})
+                               f"{execution.mode}, streaming from t = {start:.3f}")
+        return True, json.dumps({**_brief(summary), "throw_id": throw_id, "start_time": start,
+                                 "execution": execution.mode, "cached": cached})
 
     def _start_time(self, period: float) -> float:
         """The first command's time [s]: at least start_delay (and the lead time) from
@@ -233,7 +244,7 @@ class PlannerNode(Node):
         return self.get_clock().now().nanoseconds * 1e-9
 
     def _publish_plan(self, plan: Plan, start: float, throw_id: str,
-                      summary: dict[str, Any]) -> None:
+                      summary: dict[str, Any], execution: str) -> None:
         dt, x = plan.period, plan.x
         tau_m = np.append(plan.u[:, TAU_MOTOR], SAFE_COMMAND[1])
         p_ref = np.append(plan.u[:, P_REF], SAFE_COMMAND[0])
@@ -246,20 +257,36 @@ class PlannerNode(Node):
         c = plan.spec.data.cost
         self._pub_events.publish(event_msg({
             "event": "started", "throw_id": throw_id, "mode": plan.mode,
-            "execution": "feedforward", "start_time": start, "period": dt,
+            "execution": execution, "start_time": start, "period": dt,
             "horizon": plan.horizon, "via_index": c.via_index,
             "targets": {"via": {"theta": c.via_theta, "theta_dot": c.via_theta_dot},
                         "final": {"theta": c.final_theta, "theta_dot": c.final_theta_dot}},
             "plan": _brief(summary),
         }))
 
-    def _begin_stream(self, plan: Plan, start: float, throw_id: str) -> None:
+    def _begin_stream(self, plan: Plan, start: float, throw_id: str,
+                      execution: ExecutionConfig) -> None:
+        data = plan.spec.data
+        controller = Controller(
+            x_plan=plan.x, u_plan=plan.u, gains=plan.gains, u_min=plan.spec.u_min,
+            u_max=plan.spec.u_max, period=plan.period, config=execution,
+            step=lambda x, u: rk4_step(x, u, data.dt, data.arm, data.force))
         with self._busy_lock:
-            self._stream = CommandStream(plan.u, start, plan.period,
-                                         self.store.get("execution.lead_time"))
+            self._controller = controller
+            self._stream = CommandStream(plan.horizon, start, plan.period,
+                                         self.store.get("execution.lead_time"),
+                                         lambda k: controller.command(k, self._measured_step()))
             self._throw_id = throw_id
             self._busy = "executing"
         self._stream_timer = self.create_timer(plan.period, self._on_stream_tick)
+
+    def _measured_step(self) -> tuple[int, np.ndarray] | None:
+        """The latest measured state and its step index in the running throw."""
+        m, stream = self._measured, self._stream
+        if stream is None or m.joint_stamp_ns == 0:
+            return None
+        j = int(round((m.joint_stamp_ns * 1e-9 - stream.start) / stream.period))
+        return j, np.array([m.theta, m.theta_dot, m.pressure])
 
     def _on_stream_tick(self) -> None:
         stream = self._stream
@@ -291,11 +318,14 @@ class PlannerNode(Node):
         else:
             self.get_logger().info(f"throw {self._throw_id} finished")
         body = {"event": event, "throw_id": self._throw_id, "end_time": now}
+        if self._controller is not None:
+            body["execution_stats"] = self._controller.stats.as_dict()
         if reason:
             body["reason"] = reason
         self._pub_events.publish(event_msg(body))
         with self._busy_lock:
             self._stream = None
+            self._controller = None
             self._busy = ""
 
     def close(self) -> None:
@@ -303,6 +333,13 @@ class PlannerNode(Node):
         if self._stream is not None:
             self._end_stream("aborted", "planner shutting down")
         self._worker.shutdown(wait=False, cancel_futures=True)
+
+
+def _plan_key(params: P.Params) -> str:
+    """What a plan depends on: the model, the start, the task, the cost and the solver
+    (not how it is executed)."""
+    relevant = {k: v for k, v in params.planner.items() if not k.startswith("execution.")}
+    return json.dumps([params.model, relevant], sort_keys=True)
 
 
 def _brief(summary: dict[str, Any]) -> dict[str, Any]:

@@ -365,7 +365,7 @@ def test_presets_select_the_mismatch(base: P.Params) -> None:
               if k.startswith("presets.hardware_like.")}
     assert hardware.arm.inertia == pytest.approx(preset["inertia_scale"] * 0.272)
     assert hardware.arm.force_scale == preset["force_scale"]
-    assert hardware.arm.coulomb_friction == preset["static_friction"] > 0.0
+    assert hardware.arm.coulomb_friction == preset["static_friction"]
     assert hardware.config.pressure_noise_pa == preset["pressure_noise_pa"]
     # A preset wins over the individual values; custom uses them.
     ignored = make_plant(base, **{"mismatch.preset": "nominal", "mismatch.inertia_scale": 3.0})
