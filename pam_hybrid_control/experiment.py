@@ -60,13 +60,10 @@ PAPER_FF_GAINS = {"pressure": (1.3, 1.4), "torque": (1.0, 1.0)}
 SEED_MAX = 2**31 - 1  # the plant's seed parameter range
 FOLDER_SUFFIX = ".tmp"  # not the monitor's ".partial": its salvage must not touch ours
 
-# Counters the planner reports for a feedback throw (finished event / summary);
-# the first name present wins, so a rename on the planner side stays readable.
-_FEEDBACK_COUNTERS = {
-    "feedback_saturations": ("feedback_saturations", "saturated_ticks", "feedback_saturated"),
-    "stale_fallbacks": ("stale_fallbacks", "stale_measurements", "stale_ticks",
-                        "feedback_stale"),
-}
+# The planner's execution counters (``execution_stats`` of its finished event, which
+# the monitor copies into the summary) under the names of the table.
+_EXECUTION_STATS = {"feedback_saturations": "saturations",
+                    "stale_fallbacks": "stale_measurements"}
 # Per-throw numbers averaged over trials (nested: via/final errors).
 _NUMERIC = ("mean_abs_error_theta_rad", "max_abs_error_theta_rad", "sum_P_MPa",
             "sum_abs_tau_m_Nm", "saturations", "feedback_saturations", "stale_fallbacks",
@@ -160,18 +157,11 @@ def trial_result(mode: str, preset: str, execution: str, trial: int, seed: int,
     for when in ("via_error", "final_error"):
         err = summary.get(when) or {}
         result[when] = {"theta": err.get("theta"), "theta_dot": err.get("theta_dot")}
-    for key, names in _FEEDBACK_COUNTERS.items():
-        result[key] = _first(names, summary, finished, answer)
+    stats = summary.get("execution_stats") or finished.get("execution_stats") or {}
+    for key, name in _EXECUTION_STATS.items():
+        result[key] = stats.get(name)
     result["record"] = record if record is not None else summary.get("record_path")
     return json_safe(result)
-
-
-def _first(names: Sequence[str], *sources: dict[str, Any]) -> Any:
-    for source in sources:
-        for name in names:
-            if source.get(name) is not None:
-                return source[name]
-    return None
 
 
 def _mean(values: Iterable[Any]) -> float | None:
@@ -224,12 +214,14 @@ def aggregate(trials: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 
 @dataclass(frozen=True)
 class Column:
-    """A table column: CSV name, Markdown/text header, how to read and show it."""
+    """A table column: CSV name, Markdown header, how to read and show it, and a
+    short two-line header for the terminal."""
 
     csv: str
     header: str
     get: Callable[[dict[str, Any]], Any]
     show: Callable[[Any], str]
+    short: str = ""
 
 
 def _num(fmt: str, scale: float = 1.0) -> Callable[[Any], str]:
@@ -255,32 +247,45 @@ TABLE_COLUMNS = (
     Column("preset", "preset", lambda r: r["preset"], str),
     Column("trials", "trials", lambda r: r["trials"], str),
     Column("mean_abs_error_theta_rad", "mean abs e_theta [mrad]",
-           lambda r: r["mean_abs_error_theta_rad"], _num(".1f", 1e3)),
+           lambda r: r["mean_abs_error_theta_rad"], _num(".1f", 1e3),
+           short="mean |e|\n[mrad]"),
     Column("mean_abs_error_theta_std_rad", "std [mrad]",
            lambda r: r.get("mean_abs_error_theta_std_rad"), _num(".1f", 1e3)),
     Column("error_ratio_to_feedforward", "/ feedforward",
-           lambda r: r.get("error_ratio_to_feedforward"), _num(".2f")),
+           lambda r: r.get("error_ratio_to_feedforward"), _num(".2f"),
+           short="vs\nff"),
     Column("max_abs_error_theta_rad", "max abs e_theta [mrad]",
-           lambda r: r["max_abs_error_theta_rad"], _num(".1f", 1e3)),
+           lambda r: r["max_abs_error_theta_rad"], _num(".1f", 1e3),
+           short="max |e|\n[mrad]"),
     Column("via_error_theta_rad", "via e_theta [mrad]",
-           lambda r: r["via_error"]["theta"], _num("+.1f", 1e3)),
+           lambda r: r["via_error"]["theta"], _num("+.1f", 1e3),
+           short="via e\n[mrad]"),
     Column("via_error_theta_dot_rad_s", "via e_theta_dot [rad/s]",
-           lambda r: r["via_error"]["theta_dot"], _num("+.3f")),
+           lambda r: r["via_error"]["theta_dot"], _num("+.3f"),
+           short="via de\n[rad/s]"),
     Column("final_error_theta_rad", "final e_theta [mrad]",
-           lambda r: r["final_error"]["theta"], _num("+.1f", 1e3)),
+           lambda r: r["final_error"]["theta"], _num("+.1f", 1e3),
+           short="final e\n[mrad]"),
     Column("final_error_theta_dot_rad_s", "final e_theta_dot [rad/s]",
-           lambda r: r["final_error"]["theta_dot"], _num("+.3f")),
-    Column("sum_P_MPa", "sum P [MPa]", lambda r: r["sum_P_MPa"], _num(".2f")),
+           lambda r: r["final_error"]["theta_dot"], _num("+.3f"),
+           short="final de\n[rad/s]"),
+    Column("sum_P_MPa", "sum P [MPa]", lambda r: r["sum_P_MPa"], _num(".2f"),
+           short="sum P\n[MPa]"),
     Column("sum_abs_tau_m_Nm", "sum abs tau_m [N m]", lambda r: r["sum_abs_tau_m_Nm"],
-           _num(".1f")),
-    Column("saturations", "plant saturations", lambda r: r["saturations"], _counter),
-    Column("feedback_saturations", "feedback saturations",
-           lambda r: r.get("feedback_saturations"), _counter),
+           _num(".1f"),
+           short="sum|tau_m|\n[N m]"),
+    Column("saturations", "plant saturations", lambda r: r["saturations"], _counter,
+           short="plant\nsat."),
+    Column("feedback_saturations", "command saturations",
+           lambda r: r.get("feedback_saturations"), _counter,
+           short="cmd\nsat."),
     Column("stale_fallbacks", "stale fallbacks", lambda r: r.get("stale_fallbacks"),
-           _counter),
+           _counter,
+           short="stale\nticks"),
     Column("command_timeouts", "command timeouts", lambda r: r.get("command_timeouts"),
            _counter),
-    Column("complete", "complete", lambda r: r["complete"], lambda v: "yes" if v else "NO"),
+    Column("complete", "complete", lambda r: r["complete"], lambda v: "yes" if v else "NO",
+           short="done"),
 )
 
 TRIAL_COLUMNS = (
@@ -341,7 +346,7 @@ def table_text(rows: Sequence[dict[str, Any]]) -> str:
     """The rows as an aligned plain-text table for the terminal."""
     columns = [c for c in TABLE_COLUMNS if c.csv not in ("mean_abs_error_theta_std_rad",
                                                           "command_timeouts")]
-    headers = [c.header.replace(" [", "\n[") for c in columns]
+    headers = [c.short or c.header for c in columns]
     cells = [[(_mean_with_std(r) if c.csv == "mean_abs_error_theta_rad" else c.show(c.get(r)))
               or "-" for c in columns] for r in rows]
     split = [h.split("\n") for h in headers]
