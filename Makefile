@@ -12,7 +12,7 @@ KERNEL_SOURCES := $(wildcard pam_hybrid_control/*.py pam_hybrid_sim/*.py)
 # DDS stays on this machine; tests choose their own ROS_DOMAIN_ID.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 
-.PHONY: setup test lint demo bench compare clean
+.PHONY: setup test lint demo bench compare experiment clean
 
 setup: $(WARMED)
 
@@ -44,6 +44,10 @@ bench: setup
 
 compare: setup
 	$(VENV)/bin/pam-hybrid compare --plot runs/compare.png
+
+# The paper's hardware experiment in simulation (docs/experiment.md); a few minutes.
+experiment: setup
+	$(VENV)/bin/pam-hybrid experiment
 
 clean:
 	rm -rf $(VENV) build install log *.egg-info .pytest_cache .ruff_cache .hypothesis

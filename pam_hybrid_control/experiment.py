@@ -717,11 +717,11 @@ def run_experiment(config: ExperimentConfig, as_json: bool = False) -> int:
               file=sys.stderr)
     if as_json:
         print(json_rows(rows))
+        _progress(f"experiment record: {final}")
     else:
         if rows:
             print(table_text(rows))
         print(f"\nexperiment record: {final}")
-    _progress(f"experiment record: {final}")
     if error:
         return 1
     incomplete = [t for t in trials if not t["complete"]]
