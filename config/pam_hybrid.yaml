@@ -90,7 +90,13 @@ pam_planner:
       ff_gain_pressure: 1.0        # [-], P_ref multiplier of feedforward_scaled (paper's Fig. 6: 1.3)
       ff_gain_motor: 1.0           # [-], tau_m multiplier of feedforward_scaled (paper's Fig. 6: 1.4)
       feedback_prediction: true    # feedback predicts x over the command delay; false: plain gains
-      feedback_valve: false        # feedback on P_ref too (its gains reach 1e4-1e5 at the dead zone)
+      feedback_gains: tracking     # tracking: TV-LQR gains holding the whole plan; plan: the iLQG's gains
+      feedback_valve: true         # feedback on P_ref too (with the iLQG's gains: harmful, see docs)
+      tracking:                    # weights of the tracking gains (per s, on the deviations)
+        w_theta: 1.0e+4            # 1/(rad^2 s)
+        w_theta_dot: 100.0         # s/rad^2
+        w_valve: 1000.0            # 1/(MPa^2 s): keeps valve corrections moderate
+        w_motor: 1.0               # 1/(N^2 m^2 s)
       max_measurement_age: 0.02    # s, an older measurement: that feedback tick is feed-forward
       lead_time: 0.004             # s, commands are sent this far ahead of the time they apply at
       start_delay: 0.2             # s, first command applies this long after planning ends

@@ -12,16 +12,18 @@ Execution modes (``execution.mode``):
 * ``feedforward``: the planned P_ref and tau_m;
 * ``feedforward_scaled``: the paper's practice, planned inputs times
   ``ff_gain_pressure`` and ``ff_gain_motor`` (its Fig. 6: 1.3 and 1.4);
-* ``feedback``: ``u_k = u_plan,k + K_k (x_k - x_plan,k)`` with the iLQG gains,
-  saturated to the box. Command k is computed before it applies, from a
+* ``feedback``: ``u_k = u_plan,k + K_k (x_k - x_plan,k)``, saturated to the box,
+  with either the iLQG's own gains (``feedback_gains: plan``) or TV-LQR gains
+  that hold the whole trajectory (``tracking``, the default; see
+  ``Plan.tracking_gains``). Command k is computed before it applies, from a
   measurement at least one period old. Plain gains would use that old error as
   if it were now; with ``feedback_prediction`` the law first predicts x_k from
   the measurement with the model and the commands already sent (the delay is
   then compensated, not ignored). A measurement older than
-  ``max_measurement_age`` falls back to feed-forward for that tick. By default
-  only the motor takes feedback: across the dead-zone edge the gains on P_ref
-  reach 1e4-1e5 MPa per rad, and valve feedback then bangs the muscle between
-  zero and tens of N m (``feedback_valve`` turns it on).
+  ``max_measurement_age`` falls back to feed-forward for that tick. The iLQG's
+  own gains on P_ref reach 1e4-1e5 MPa per rad across the dead-zone edge and
+  make valve feedback bang the muscle between zero and tens of N m;
+  ``feedback_valve: false`` leaves the valve feed-forward.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ class ExecutionConfig:
     ff_gain_pressure: float = 1.0
     ff_gain_motor: float = 1.0
     predict: bool = True  # delay-aware feedback
-    valve_feedback: bool = False  # feedback on P_ref too (its gains explode at the dead zone)
+    valve_feedback: bool = True  # feedback on P_ref too
     max_measurement_age: float = 0.02  # s
 
     @classmethod

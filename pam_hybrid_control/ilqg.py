@@ -244,6 +244,24 @@ class Solution:
 Progress = Callable[[int, float, float], None]  # (iteration, cost, mu)
 
 
+def lqr_gains(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray,
+              q_final: np.ndarray, u_ref: np.ndarray, u_min: np.ndarray,
+              u_max: np.ndarray) -> np.ndarray:
+    """Time-varying LQR gains (N, m, n) for deviations from a trajectory.
+
+    Dynamics Jacobians ``a`` (N, n, n), ``b`` (N, n, m); stage cost
+    ``0.5 dx'q dx + 0.5 du'r du`` (q (n, n), r (m, m)), final ``0.5 dx'q_final dx``.
+    A control held at a bound of ``u_min``/``u_max`` (N, m) by ``u_ref`` gets no
+    feedback in the direction that would leave the box.
+    """
+    horizon, n, m = b.shape
+    _, _, gains, _ = _backward_pass(
+        a, b, np.zeros((horizon, n)), np.zeros((horizon, m)), np.repeat(q[None], horizon, 0),
+        np.repeat(r[None], horizon, 0), np.zeros((horizon, m, n)), np.zeros(n),
+        np.ascontiguousarray(q_final, float), u_ref, u_min, u_max, 0.0, np.zeros((horizon, m)))
+    return gains
+
+
 def rollout(problem: Problem, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """Open-loop rollout of controls ``u`` (N, m), clipped to the box."""
     n, (horizon, m) = problem.x0.shape[0], u.shape

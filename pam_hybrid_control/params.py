@@ -174,6 +174,14 @@ PLANNER_SCHEMA: dict[str, Spec] = {
                                           "command delay (false: plain iLQG gains)"),
     "execution.feedback_valve": Spec(bool, "", "feedback acts on P_ref too, not only on the "
                                      "motor"),
+    "execution.feedback_gains": Spec(str, "", "tracking: TV-LQR gains that hold the plan; "
+                                     "plan: the iLQG's own gains", choices=("tracking", "plan")),
+    "execution.tracking.w_theta": _pos("1/(rad^2 s)", "tracking gains: angle deviation weight"),
+    "execution.tracking.w_theta_dot": _nonneg("s/rad^2", "tracking gains: velocity deviation "
+                                              "weight"),
+    "execution.tracking.w_valve": _pos("1/(MPa^2 s)", "tracking gains: P_ref correction weight"),
+    "execution.tracking.w_motor": _pos("1/(N^2 m^2 s)", "tracking gains: tau_m correction "
+                                       "weight"),
     "execution.max_measurement_age": _pos("s", "older measurements make a feedback tick fall "
                                           "back to feed-forward"),
     "execution.start_delay": _nonneg("s", "from the end of planning to the first command's time"),

@@ -36,7 +36,14 @@ import numpy as np
 from . import ilqg
 from .model import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT, pam_torque_series, plant_force_law
 from .params import Params
-from .throw import COST_TERM_NAMES, ThrowSpec, cost_terms, make_problem, throw_spec
+from .throw import (
+    COST_TERM_NAMES,
+    ThrowSpec,
+    cost_terms,
+    make_problem,
+    throw_linearize,
+    throw_spec,
+)
 
 Progress = Callable[[str, int, float], None]  # (stage, iteration, cost)
 
@@ -134,6 +141,19 @@ class Plan:
         arm = self.spec.data.arm
         return pam_torque_series(self.x[:, PRESSURE].copy(), self.x[:, THETA].copy(), arm,
                                  plant_force_law(arm))
+
+    def tracking_gains(self, w_theta: float, w_theta_dot: float, w_valve: float,
+                       w_motor: float) -> np.ndarray:
+        """TV-LQR gains (N, 2, 3) that keep the arm on this plan: per step, a cost
+        dt (w_theta e_theta^2 + w_theta_dot e_theta_dot^2 + w_valve dP_ref^2 +
+        w_motor dtau_m^2) on the deviations, with the planner's own RK4 Jacobians.
+        Unlike the iLQG gains, which only care about the targets, these hold the
+        whole trajectory."""
+        a, b, *_ = throw_linearize(self.x, self.u, self.spec.data)
+        dt = self.period
+        q = np.diag([w_theta, w_theta_dot, 0.0]) * dt
+        r = np.diag([w_valve, w_motor]) * dt
+        return ilqg.lqr_gains(a, b, q, r, q, self.u, self.spec.u_min, self.spec.u_max)
 
     def target_errors(self) -> dict[str, dict[str, float]]:
         """Planned minus target at the via point and the final time."""

@@ -266,9 +266,15 @@ class PlannerNode(Node):
 
     def _begin_stream(self, plan: Plan, start: float, throw_id: str,
                       execution: ExecutionConfig) -> None:
-        data = plan.spec.data
+        data, v = plan.spec.data, self.store.values
+        gains = plan.gains
+        if v["execution.feedback_gains"] == "tracking":
+            gains = plan.tracking_gains(v["execution.tracking.w_theta"],
+                                        v["execution.tracking.w_theta_dot"],
+                                        v["execution.tracking.w_valve"],
+                                        v["execution.tracking.w_motor"])
         controller = Controller(
-            x_plan=plan.x, u_plan=plan.u, gains=plan.gains, u_min=plan.spec.u_min,
+            x_plan=plan.x, u_plan=plan.u, gains=gains, u_min=plan.spec.u_min,
             u_max=plan.spec.u_max, period=plan.period, config=execution,
             step=lambda x, u: rk4_step(x, u, data.dt, data.arm, data.force))
         with self._busy_lock:

@@ -57,8 +57,8 @@ def test_predicted_feedback_by_hand():
     assert ctl.stats.saturations == 1  # the correction hit the valve's lower limit
 
 
-def test_motor_only_feedback_by_default():
-    ctl = controller(mode="feedback", predict=False)
+def test_motor_only_feedback():
+    ctl = controller(mode="feedback", predict=False, valve_feedback=False)
     p_ref, tau = ctl.command(2, (1, X_PLAN[1] + np.array([0.01, -0.2, 0.0])))
     assert p_ref == 0.4 and tau == pytest.approx(0.72)
 
