@@ -88,6 +88,7 @@ class ExperimentConfig:
     ff_gains: tuple[float, float] | None = None
     extra_delay_ticks: int | None = None
     timeout: float = 900.0  # s, per throw (planning included)
+    retries: int = 1  # repeats of a throw that ends incomplete (e.g. aborted: plant stalled)
 
     def validate(self) -> None:
         """Raise ValueError (one line) for a configuration that cannot run."""
@@ -111,6 +112,8 @@ class ExperimentConfig:
         if self.extra_delay_ticks is not None and not 0 <= self.extra_delay_ticks <= 1000:
             raise ValueError(f"--extra-delay-ticks must be in 0..1000, got "
                              f"{self.extra_delay_ticks}")
+        if not 0 <= self.retries <= 10:
+            raise ValueError(f"--retries must be in 0..10, got {self.retries}")
         if not self.timeout > 0.0:
             raise ValueError(f"--timeout must be positive, got {self.timeout}")
 
@@ -179,25 +182,30 @@ def _std(values: Iterable[Any]) -> float | None:
 
 def aggregate(trials: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (mode, execution, preset), in first-seen order: the means over
-    its trials (None where no trial measured it), the trial count, the sample
+    its complete trials (None where no trial measured it), their count, the sample
     standard deviation of the mean error, and the mean error relative to the
     feed-forward row of the same mode and preset."""
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for t in trials:
         groups.setdefault((t["mode"], t["execution"], t["preset"]), []).append(t)
     rows = []
-    for (mode, execution, preset), group in groups.items():
+    for (mode, execution, preset), everything in groups.items():
+        # An incomplete throw's numbers cover part of it only: left out of the means
+        # (and counted) unless no trial of the cell is complete.
+        group = [t for t in everything if t.get("complete")] or everything
         row: dict[str, Any] = {"mode": mode, "execution": execution, "preset": preset,
-                               "trials": len(group)}
+                               "trials": len(group),
+                               "incomplete_trials": sum(not t.get("complete")
+                                                        for t in everything)}
         for key in _NUMERIC:
             row[key] = _mean(t.get(key) for t in group)
         row["mean_abs_error_theta_std_rad"] = _std(t.get("mean_abs_error_theta_rad")
                                                    for t in group)
         for when, q in _ERRORS:
             row.setdefault(when, {})[q] = _mean((t.get(when) or {}).get(q) for t in group)
-        row["complete"] = all(t.get("complete") for t in group)
-        row["seeds"] = [t.get("seed") for t in group]
-        row["records"] = [t.get("record") for t in group]
+        row["complete"] = all(t.get("complete") for t in everything)
+        row["seeds"] = [t.get("seed") for t in everything]
+        row["records"] = [t.get("record") for t in everything]
         rows.append(row)
     feedforward = {(r["mode"], r["preset"]): r["mean_abs_error_theta_rad"]
                    for r in rows if r["execution"] == "feedforward"}
@@ -246,6 +254,7 @@ TABLE_COLUMNS = (
     Column("execution", "execution", lambda r: r["execution"], str),
     Column("preset", "preset", lambda r: r["preset"], str),
     Column("trials", "trials", lambda r: r["trials"], str),
+    Column("incomplete_trials", "incomplete", lambda r: r.get("incomplete_trials"), _counter),
     Column("mean_abs_error_theta_rad", "mean abs e_theta [mrad]",
            lambda r: r["mean_abs_error_theta_rad"], _num(".1f", 1e3),
            short="mean |e|\n[mrad]"),
@@ -297,9 +306,11 @@ TRIAL_COLUMNS = (
     Column("throw_id", "", lambda t: t.get("throw_id"), str),
     Column("cached_plan", "", lambda t: t.get("cached_plan"), str),
     *(c for c in TABLE_COLUMNS if c.csv not in ("mode", "execution", "preset", "trials",
+                                               "incomplete_trials",
                                                "mean_abs_error_theta_std_rad",
                                                "error_ratio_to_feedforward", "complete")),
     Column("complete", "", lambda t: t["complete"], str),
+    Column("attempts", "", lambda t: t.get("attempts"), str),
     Column("record", "", lambda t: t.get("record"), str),
 )
 
@@ -325,7 +336,8 @@ def table_csv(rows: Sequence[dict[str, Any]], columns: Sequence[Column] = TABLE_
 def table_markdown(rows: Sequence[dict[str, Any]]) -> str:
     """The rows as a GitHub Markdown table (mrad for angles), with the paper's
     feed-forward hardware errors underneath."""
-    columns = [c for c in TABLE_COLUMNS if c.csv != "mean_abs_error_theta_std_rad"]
+    columns = [c for c in TABLE_COLUMNS
+               if c.csv not in ("mean_abs_error_theta_std_rad", "incomplete_trials")]
     lines = ["| " + " | ".join(c.header.replace("abs e_theta", "\\|e_θ\\|")
                                .replace("e_theta_dot", "e_θ̇").replace("e_theta", "e_θ")
                                .replace("abs tau_m", "\\|τ_m\\|") for c in columns) + " |",
@@ -344,8 +356,8 @@ def table_markdown(rows: Sequence[dict[str, Any]]) -> str:
 
 def table_text(rows: Sequence[dict[str, Any]]) -> str:
     """The rows as an aligned plain-text table for the terminal."""
-    columns = [c for c in TABLE_COLUMNS if c.csv not in ("mean_abs_error_theta_std_rad",
-                                                          "command_timeouts")]
+    columns = [c for c in TABLE_COLUMNS if c.csv not in (
+        "mean_abs_error_theta_std_rad", "incomplete_trials", "command_timeouts")]
     headers = [c.short or c.header for c in columns]
     cells = [[(_mean_with_std(r) if c.csv == "mean_abs_error_theta_rad" else c.show(c.get(r)))
               or "-" for c in columns] for r in rows]
@@ -662,10 +674,19 @@ class _Runner:
                 label = (f"[{done}/{total}] {mode} mode, {preset}, {execution}, trial "
                          f"{trial + 1}/{config.trials} (seed {seed})")
                 _progress(f"{label} ...")
-                started = time.monotonic()
-                answer, summary, finished = self.throw()
-                result = trial_result(mode, preset, execution, trial, seed, summary, answer,
-                                      finished, self.folder.relative(summary.get("record_path")))
+                for attempt in range(1, config.retries + 2):
+                    started = time.monotonic()
+                    answer, summary, finished = self.throw()
+                    result = trial_result(mode, preset, execution, trial, seed, summary,
+                                          answer, finished,
+                                          self.folder.relative(summary.get("record_path")))
+                    result["attempts"] = attempt
+                    if result["complete"] or attempt > config.retries:
+                        break
+                    # An incomplete throw says nothing about the execution mode (on a
+                    # loaded machine the plant can stall and the planner aborts): again,
+                    # with the same seed; the trials table keeps the attempt count.
+                    _progress(f"  incomplete ({result['incomplete_reason']}); again")
                 self.trials.append(result)
                 if result["execution_reported"] not in (None, planner["execution.mode"]):
                     _progress(f"  warning: the monitor reports execution "

@@ -92,9 +92,19 @@ def test_aggregate_means_over_trials_and_the_ratio_to_feedforward():
     assert fb["saturations"] == pytest.approx(0.5)
     assert fb["seeds"] == [5, 6] and fb["records"] == ["throws/fb0", "throws/fb1"]
     assert ff["complete"] and not torque["complete"]
+    assert ff["incomplete_trials"] == 0 and torque["incomplete_trials"] == 1
     assert torque["mean_abs_error_theta_std_rad"] is None  # one trial: no spread
     assert ff["paper_mean_abs_error_theta_rad"] == 0.05
     assert torque["paper_mean_abs_error_theta_rad"] == 0.07
+
+
+def test_an_incomplete_trial_stays_out_of_the_means_of_a_cell_with_complete_ones():
+    trials = trials_fixture()[:2]
+    trials[1] = dict(trials[1], complete=False, mean_abs_error_theta_rad=0.5)
+    (row,) = X.aggregate(trials)
+    assert row["trials"] == 1 and row["incomplete_trials"] == 1 and not row["complete"]
+    assert row["mean_abs_error_theta_rad"] == pytest.approx(0.06)
+    assert row["seeds"] == [5, 6]  # both throws are still listed
 
 
 def test_csv_round_trips_in_si_units_with_empty_cells_for_the_unmeasured():
@@ -222,6 +232,7 @@ def test_read_tracking_csv_rejects_a_file_without_the_angle(tmp_path):
     (["--ff-gains", "1.3"], "expected 2 arguments"),
     (["--ff-gains", "1.3", "nan"], "--ff-gains"),
     (["--extra-delay-ticks", "-3"], "--extra-delay-ticks"),
+    (["--retries", "-1"], "--retries"),
     (["--params", "/nonexistent/params.yaml"], "cannot read"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, needle, capsys, tmp_path):
