@@ -98,6 +98,8 @@ def _experiment_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--params", metavar="FILE", help="params file for the nodes")
     p.add_argument("--timeout", type=float, default=900.0, help="seconds per throw, "
                    "planning included (default 900)")
+    p.add_argument("--retries", type=int, default=1, help="repeats of a throw that ends "
+                   "incomplete, e.g. aborted when the plant stalls (default 1)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -198,7 +200,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         trials=args.trials, modes=tuple(args.mode), presets=tuple(args.preset),
         executions=tuple(args.execution), seed=args.seed, record_dir=args.record_dir,
         params_file=args.params, ff_gains=tuple(args.ff_gains) if args.ff_gains else None,
-        extra_delay_ticks=args.extra_delay_ticks, timeout=args.timeout)
+        extra_delay_ticks=args.extra_delay_ticks, timeout=args.timeout,
+        retries=args.retries)
     try:
         config.validate()
     except ValueError as err:
