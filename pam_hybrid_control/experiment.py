@@ -164,7 +164,18 @@ def trial_result(mode: str, preset: str, execution: str, trial: int, seed: int,
     for key, name in _EXECUTION_STATS.items():
         result[key] = stats.get(name)
     result["record"] = record if record is not None else summary.get("record_path")
+    result["targets"] = _targets(summary)
     return json_safe(result)
+
+
+def _targets(summary: dict[str, Any]) -> dict[str, list[float]] | None:
+    """The task's via and final targets as {"via": [t_s, theta_rad], "final": [...]}."""
+    try:
+        period, targets = float(summary["period"]), summary["targets"]
+        return {"via": [summary["via_index"] * period, float(targets["via"]["theta"])],
+                "final": [summary["horizon"] * period, float(targets["final"]["theta"])]}
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def _mean(values: Iterable[Any]) -> float | None:
@@ -389,8 +400,8 @@ def json_rows(rows: Sequence[dict[str, Any]]) -> str:
 
 # --------------------------------------------------------------------------------- figure
 
-EXECUTION_STYLES = {"feedforward": ("tab:blue", "-"), "feedforward_scaled": ("tab:green", "-"),
-                    "feedback": ("tab:purple", "-"), "feedback_plain": ("tab:orange", "--")}
+EXECUTION_STYLES = {"feedforward": ("tab:blue", "-"), "feedforward_scaled": ("tab:green", "--"),
+                    "feedback": ("tab:purple", "-"), "feedback_plain": ("tab:orange", ":")}
 
 
 def read_tracking_csv(path: str | os.PathLike[str]) -> dict[str, list[float]]:
@@ -409,12 +420,15 @@ def read_tracking_csv(path: str | os.PathLike[str]) -> dict[str, list[float]]:
 
 
 def plot_experiment(series: dict[tuple[str, str], dict[str, dict[str, list[float]]]],
-                    path: str | os.PathLike[str], title: str = "") -> Path:
+                    path: str | os.PathLike[str], title: str = "",
+                    targets: dict[str, dict[str, list[float]]] | None = None) -> Path:
     """The Fig. 6-like figure: for every (cost mode, preset) a panel of the
     reference angle (red, as in the paper) and the measured angle of each
     execution, with the tracking error e_theta [mrad] in a strip underneath.
     ``series[(mode, preset)][execution]`` holds tracking.csv columns
-    (:func:`read_tracking_csv`). Writes a PNG at ``path`` and returns it."""
+    (:func:`read_tracking_csv`); ``targets[mode]`` the task's via and final
+    targets ({"via": [t_s, theta_rad], "final": [...]}), drawn as triangles.
+    Writes a PNG at ``path`` and returns it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -443,16 +457,24 @@ def plot_experiment(series: dict[tuple[str, str], dict[str, dict[str, list[float
                     reference_drawn = True
                 color, style = EXECUTION_STYLES.get(execution, (None, "-"))
                 error = measured - ref
-                mean = np.nanmean(np.abs(error)) if np.isfinite(error).any() else math.nan
+                seen = np.isfinite(error)
+                mean = (f"{np.mean(np.abs(error[seen])) * 1e3:.1f} mrad" if seen.any()
+                        else "n/a")
+                gaps = "" if seen.all() else f", {np.count_nonzero(~seen)} samples missing"
                 ax.plot(t, measured, color=color, ls=style, lw=1.2,
-                        label=f"{execution} (mean |e| {mean * 1e3:.1f} mrad)")
+                        label=f"{execution} (mean |e| {mean}{gaps})")
                 err_ax.plot(t, error * 1e3, color=color, ls=style, lw=1.0)
+            task = (targets or {}).get(mode) or {}
+            for name, marker in (("via", "k^"), ("final", "kv")):
+                if task.get(name):
+                    ax.plot([task[name][0]], [task[name][1]], marker, ms=7,
+                            label=f"{name} target")
             ax.set_title(f"{mode} mode, {preset} plant")
             ax.set_ylabel("angle θ [rad]")
             ax.grid(alpha=0.3)
             ax.tick_params(labelbottom=False)
             if runs:
-                ax.legend(fontsize=8, loc="best")
+                ax.legend(fontsize=7.5, loc="upper left", framealpha=0.85)
             else:
                 ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
             err_ax.axhline(0.0, color="k", lw=0.6)
@@ -558,8 +580,10 @@ def write_results(folder: ExperimentFolder, config: ExperimentConfig,
         "paper_ff_gains": PAPER_FF_GAINS}), indent=1, allow_nan=False) + "\n")
     series = figure_series(trials, folder.path)
     if series:
+        targets = {t["mode"]: t["targets"] for t in trials if t.get("targets")}
         plot_experiment(series, folder.path / "tracking.png",
-                        "Reference vs measured angle per execution mode (cf. the paper's Fig. 6)")
+                        "Reference vs measured angle per execution mode (cf. the paper's Fig. 6)",
+                        targets)
 
 
 # ------------------------------------------------------------------------- the live runner

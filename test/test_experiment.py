@@ -30,7 +30,10 @@ def summary(mean, *, via=0.01, final=-0.02, sum_p=25.0, tau=600.0, sat=0, stats=
             "via_error": {"theta": via, "theta_dot": 0.5 * via},
             "final_error": {"theta": final, "theta_dot": None},
             "sum_P_MPa": sum_p, "sum_abs_tau_m_Nm": tau, "saturations": sat,
-            "command_timeouts": 0, "execution_stats": stats, "record_path": record}
+            "command_timeouts": 0, "execution_stats": stats, "record_path": record,
+            "period": 0.004, "horizon": 750, "via_index": 650,
+            "targets": {"via": {"theta": 0.35, "theta_dot": 4.0},
+                        "final": {"theta": 0.31, "theta_dot": -2.0}}}
 
 
 def trials_fixture():
@@ -64,6 +67,7 @@ def test_trial_result_reads_the_summary_and_the_planner_stats():
     assert t["via_error"] == {"theta": 0.01, "theta_dot": 0.005}
     assert t["final_error"] == {"theta": -0.02, "theta_dot": None}
     assert t["record"] == "/x/throws/rec"
+    assert t["targets"] == {"via": [pytest.approx(2.6), 0.35], "final": [3.0, 0.31]}
     # No stats in the summary: taken from the finished event; none at all: empty.
     t = X.trial_result("pressure", "nominal", "feedback", 0, 0, summary(0.02), {},
                        {"event": "finished", "execution_stats": stats})
