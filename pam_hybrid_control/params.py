@@ -384,6 +384,17 @@ class Params:
                 if k.startswith("model.")}
 
 
+def _validate_all(sections: dict[str, dict[str, Any]]) -> Params:
+    """Every node section validated, the shared one first (the others check against it)."""
+    model = validate_section(ALL_NODES, sections[ALL_NODES])
+    return Params(
+        model=model,
+        planner=validate_section(PLANNER_NODE, sections[PLANNER_NODE], model),
+        plant=validate_section(PLANT_NODE, sections[PLANT_NODE], model),
+        monitor=validate_section(MONITOR_NODE, sections[MONITOR_NODE], model),
+    )
+
+
 def parse_params(document: dict[str, Any]) -> Params:
     """Validate a parsed params-file mapping (see :func:`load_params`)."""
     if not isinstance(document, dict):
@@ -401,13 +412,7 @@ def parse_params(document: dict[str, Any]) -> Params:
         if extra:
             raise ParameterError(f"unknown key '{extra[0]}' under '{key}'")
         sections[key] = flatten(node["ros__parameters"])
-    model = validate_section(ALL_NODES, sections[ALL_NODES])
-    return Params(
-        model=model,
-        planner=validate_section(PLANNER_NODE, sections[PLANNER_NODE], model),
-        plant=validate_section(PLANT_NODE, sections[PLANT_NODE], model),
-        monitor=validate_section(MONITOR_NODE, sections[MONITOR_NODE], model),
-    )
+    return _validate_all(sections)
 
 
 def coerce_override(text: str) -> Any:
@@ -433,13 +438,7 @@ def apply_overrides(params: Params, overrides: dict[str, Any]) -> Params:
                 break
         else:
             raise ParameterError(f"unknown parameter '{name}'")
-    model = validate_section(ALL_NODES, sections[ALL_NODES])
-    return Params(
-        model=model,
-        planner=validate_section(PLANNER_NODE, sections[PLANNER_NODE], model),
-        plant=validate_section(PLANT_NODE, sections[PLANT_NODE], model),
-        monitor=validate_section(MONITOR_NODE, sections[MONITOR_NODE], model),
-    )
+    return _validate_all(sections)
 
 
 def load_params(path: str | Path | None = None,
