@@ -267,7 +267,8 @@ def _terminal_burst(spec: ThrowSpec, strategy: Strategy, progress: Progress | No
         lower, upper = spec.u_min.copy(), spec.u_max.copy()
         lower[:, P_REF] = upper[:, P_REF] = u[:, P_REF] = valve
         motor_only = dataclasses.replace(problem, u_min=lower, u_max=upper)
-        solution = tally.solve(motor_only, u, strategy.ranking_options)
+        solution = tally.solve(motor_only, u, strategy.ranking_options,
+                               _report(progress, f"ranking burst {duration:.3f}s"))
         u = solution.u.copy()  # the next duration starts from this motor plan
         spent += solution.iterations
         ranked.append((solution.cost, duration, u.copy()))
