@@ -38,6 +38,7 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import sys
 import time
@@ -58,6 +59,7 @@ PRESETS = ("nominal", "hardware_like")
 PAPER_MEAN_ERROR_RAD = {"pressure": 0.05, "torque": 0.07}
 PAPER_FF_GAINS = {"pressure": (1.3, 1.4), "torque": (1.0, 1.0)}
 SEED_MAX = 2**31 - 1  # the plant's seed parameter range
+START_ATTEMPTS = 3  # reset + plan_throw tries when the planner refuses the start state
 FOLDER_SUFFIX = ".tmp"  # not the monitor's ".partial": its salvage must not touch ours
 
 # The planner's execution counters (``execution_stats`` of its finished event, which
@@ -257,7 +259,7 @@ def _mean_with_std(row: dict[str, Any]) -> str:
     mean, std = row.get("mean_abs_error_theta_rad"), row.get("mean_abs_error_theta_std_rad")
     if mean is None:
         return ""
-    return f"{mean * 1e3:.1f}" + (f" ± {std * 1e3:.1f}" if std is not None else "")
+    return f"{mean * 1e3:.2f}" + (f" ± {std * 1e3:.2f}" if std is not None else "")
 
 
 TABLE_COLUMNS = (
@@ -267,7 +269,7 @@ TABLE_COLUMNS = (
     Column("trials", "trials", lambda r: r["trials"], str),
     Column("incomplete_trials", "incomplete", lambda r: r.get("incomplete_trials"), _counter),
     Column("mean_abs_error_theta_rad", "mean abs e_theta [mrad]",
-           lambda r: r["mean_abs_error_theta_rad"], _num(".1f", 1e3),
+           lambda r: r["mean_abs_error_theta_rad"], _num(".2f", 1e3),
            short="mean |e|\n[mrad]"),
     Column("mean_abs_error_theta_std_rad", "std [mrad]",
            lambda r: r.get("mean_abs_error_theta_std_rad"), _num(".1f", 1e3)),
@@ -620,13 +622,39 @@ class _Runner:
 
     def __init__(self, client: Any, processes: dict[str, Any], config: ExperimentConfig,
                  folder: ExperimentFolder) -> None:
-        from pam_hybrid_msgs_py import PLAN_EVENTS
+        from pam_hybrid_msgs_py import JOINT_STATES, PLAN_EVENTS
 
         self.client, self.processes, self.config, self.folder = client, processes, config, folder
         self.events = _Events()
         client.node.create_subscription(PLAN_EVENTS.type, PLAN_EVENTS.name, self.events.add,
                                         PLAN_EVENTS.qos)
+        self.joint_stamp = -math.inf  # s, of the newest joint state seen
+        client.node.create_subscription(JOINT_STATES.type, JOINT_STATES.name,
+                                        self._on_joint_state, JOINT_STATES.qos)
         self.trials: list[dict[str, Any]] = []
+
+    def _on_joint_state(self, msg: Any) -> None:
+        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        self.joint_stamp = max(self.joint_stamp, stamp)
+
+    def _reset(self) -> None:
+        """Reset the arm and wait until a joint state stamped after the reset is
+        here: the planner, on the same stream, then judges the start state on it
+        (not on a sample from before the reset still in flight)."""
+        import rclpy
+
+        ok, message = self._call(self.client.reset, 30.0)
+        if not ok:
+            raise RuntimeError(f"reset refused: {message}")
+        found = re.search(r"at t=([0-9.]+) s", message)
+        since = float(found.group(1)) if found else \
+            self.client.node.get_clock().now().nanoseconds * 1e-9
+        deadline = time.monotonic() + 30.0
+        while self.joint_stamp < since:
+            _check_alive(self.processes)
+            if time.monotonic() > deadline:
+                raise TimeoutError("no joint state from after the reset within 30 s")
+            rclpy.spin_once(self.client.node, timeout_sec=0.1)
 
     def _call(self, service: Any, timeout: float) -> tuple[bool, str]:
         """A Trigger call that gives up early if a node process dies."""
@@ -648,10 +676,14 @@ class _Runner:
         import rclpy
 
         timeout = self.config.timeout
-        ok, message = self._call(self.client.reset, 30.0)
-        if not ok:
-            raise RuntimeError(f"reset refused: {message}")
-        ok, message = self._call(self.client.plan_throw, timeout)
+        for attempt in range(START_ATTEMPTS):
+            self._reset()
+            ok, message = self._call(self.client.plan_throw, timeout)
+            # A start-state refusal right after a reset is a race with samples in
+            # flight, not a verdict on the arm: reset and ask again.
+            if ok or "start state" not in message or attempt == START_ATTEMPTS - 1:
+                break
+            _progress(f"  refused ({message}); resetting again")
         if not ok:
             raise RuntimeError(f"throw refused: {message}")
         answer = json.loads(message)

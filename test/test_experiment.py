@@ -132,11 +132,11 @@ def test_markdown_and_text_tables_show_mrad_and_the_paper():
     assert len(table) == 2 + len(rows)
     # Every line has every column (an escaped \| is text inside a cell).
     assert len({len(re.findall(r"(?<!\\)\|", line)) for line in table}) == 1
-    assert "| 70.0 ± 14.1 |" in table[2] and "| 25.0 ± 7.1 | 0.36 |" in table[3]
+    assert "| 70.00 ± 14.14 |" in table[2] and "| 25.00 ± 7.07 | 0.36 |" in table[3]
     assert "| NO |" in table[4]
     assert "50 mrad" in md[-1] and "70 mrad" in md[-1] and "K_p = 1.3" in md[-1]
     text = X.table_text(rows)
-    assert "70.0 ± 14.1" in text and "feedback" in text and "0.05 rad" in text
+    assert "70.00 ± 14.14" in text and "feedback" in text and "0.05 rad" in text
 
 
 def test_json_rows_are_strict_json_with_the_documented_keys():
