@@ -78,7 +78,9 @@ _ERRORS = (("via_error", "theta"), ("via_error", "theta_dot"), ("final_error", "
 
 @dataclass
 class ExperimentConfig:
-    """What to run. ``ff_gains`` None: the planner's own ``execution.ff_gain_*``."""
+    """What to run. ``ff_gains``: the gains (K_p, K_m) of ``feedforward_scaled``:
+    ``"paper"`` the paper's per cost mode (:data:`PAPER_FF_GAINS`), ``"planner"``
+    the planner's own ``execution.ff_gain_*``, or a pair for both modes."""
 
     trials: int = 1
     modes: tuple[str, ...] = COST_MODES
@@ -87,7 +89,7 @@ class ExperimentConfig:
     seed: int = 0
     record_dir: str = "runs"
     params_file: str | None = None
-    ff_gains: tuple[float, float] | None = None
+    ff_gains: str | tuple[float, float] = "paper"
     extra_delay_ticks: int | None = None
     timeout: float = 900.0  # s, per throw (planning included)
     retries: int = 1  # repeats of a throw that ends incomplete (e.g. aborted: plant stalled)
@@ -108,9 +110,14 @@ class ExperimentConfig:
             if bad:
                 raise ValueError(f"{name}: unknown {bad[0]!r} (choose from "
                                  f"{', '.join(allowed)})")
-        if self.ff_gains is not None:
-            if any(not math.isfinite(g) or g < 0.0 for g in self.ff_gains):
-                raise ValueError(f"--ff-gains must be finite and >= 0, got {self.ff_gains}")
+        if isinstance(self.ff_gains, str):
+            if self.ff_gains not in ("paper", "planner"):
+                raise ValueError(f"--ff-gains: expected paper, planner or K_P K_M, got "
+                                 f"{self.ff_gains!r}")
+        elif len(self.ff_gains) != 2 or any(not math.isfinite(g) or g < 0.0
+                                            for g in self.ff_gains):
+            raise ValueError(f"--ff-gains must be two finite gains >= 0, got "
+                             f"{' '.join(map(str, self.ff_gains))}")
         if self.extra_delay_ticks is not None and not 0 <= self.extra_delay_ticks <= 1000:
             raise ValueError(f"--extra-delay-ticks must be in 0..1000, got "
                              f"{self.extra_delay_ticks}")
@@ -137,6 +144,14 @@ def planner_settings(execution: str) -> dict[str, Any]:
     if execution == "feedback_plain":
         return {"execution.mode": "feedback", "execution.feedback_prediction": False}
     return {"execution.mode": execution}
+
+
+def ff_gain_settings(ff_gains: str | tuple[float, float], mode: str) -> dict[str, float]:
+    """The planner's ``execution.ff_gain_*`` for ``mode`` ({} = leave the planner's)."""
+    if ff_gains == "planner":
+        return {}
+    kp, km = PAPER_FF_GAINS[mode] if ff_gains == "paper" else ff_gains
+    return {"execution.ff_gain_pressure": float(kp), "execution.ff_gain_motor": float(km)}
 
 
 # ------------------------------------------------------------------------ trials and rows
@@ -217,6 +232,7 @@ def aggregate(trials: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         for when, q in _ERRORS:
             row.setdefault(when, {})[q] = _mean((t.get(when) or {}).get(q) for t in group)
         row["complete"] = all(t.get("complete") for t in everything)
+        row["ff_gains"] = group[0].get("ff_gains")
         row["seeds"] = [t.get("seed") for t in everything]
         row["records"] = [t.get("record") for t in everything]
         rows.append(row)
@@ -255,6 +271,10 @@ def _counter(v: Any) -> str:
     return str(int(v)) if float(v).is_integer() else f"{v:.1f}"
 
 
+def _gains(gains: Sequence[float] | None) -> str:
+    return "" if not gains else f"{gains[0]:g} / {gains[1]:g}"
+
+
 def _mean_with_std(row: dict[str, Any]) -> str:
     mean, std = row.get("mean_abs_error_theta_rad"), row.get("mean_abs_error_theta_std_rad")
     if mean is None:
@@ -266,6 +286,8 @@ TABLE_COLUMNS = (
     Column("mode", "mode", lambda r: r["mode"], str),
     Column("execution", "execution", lambda r: r["execution"], str),
     Column("preset", "preset", lambda r: r["preset"], str),
+    Column("ff_gains", "K_p / K_m", lambda r: _gains(r.get("ff_gains")), str,
+           short="K_p/K_m"),
     Column("trials", "trials", lambda r: r["trials"], str),
     Column("incomplete_trials", "incomplete", lambda r: r.get("incomplete_trials"), _counter),
     Column("mean_abs_error_theta_rad", "mean abs e_theta [mrad]",
@@ -319,6 +341,7 @@ TRIAL_COLUMNS = (
     Column("throw_id", "", lambda t: t.get("throw_id"), str),
     Column("cached_plan", "", lambda t: t.get("cached_plan"), str),
     *(c for c in TABLE_COLUMNS if c.csv not in ("mode", "execution", "preset", "trials",
+                                               "ff_gains",
                                                "incomplete_trials",
                                                "mean_abs_error_theta_std_rad",
                                                "error_ratio_to_feedforward", "complete")),
@@ -460,8 +483,10 @@ def plot_experiment(series: dict[tuple[str, str], dict[str, dict[str, list[float
                 color, style = EXECUTION_STYLES.get(execution, (None, "-"))
                 error = measured - ref
                 seen = np.isfinite(error)
-                mean = (f"{np.mean(np.abs(error[seen])) * 1e3:.1f} mrad" if seen.any()
-                        else "n/a")
+                mean = "n/a"
+                if seen.any():
+                    value = float(np.mean(np.abs(error[seen]))) * 1e3
+                    mean = f"{value:.1f} mrad" if value >= 10.0 else f"{value:.2f} mrad"
                 gaps = "" if seen.all() else f", {np.count_nonzero(~seen)} samples missing"
                 ax.plot(t, measured, color=color, ls=style, lw=1.2,
                         label=f"{execution} (mean |e| {mean}{gaps})")
@@ -706,16 +731,13 @@ class _Runner:
         config, client = self.config, self.client
         cells = config.cells()
         total = len(cells) * config.trials
-        if config.ff_gains is not None:
-            client.set_parameters(PLANNER_NODE, {
-                "execution.ff_gain_pressure": float(config.ff_gains[0]),
-                "execution.ff_gain_motor": float(config.ff_gains[1])})
         if config.extra_delay_ticks is not None:
             client.set_parameters(PLANT_NODE, {"extra_delay_ticks": config.extra_delay_ticks})
         current: dict[str, Any] = {}
         done = 0
         for mode, preset, execution in cells:
-            planner = {"task.mode": mode, **planner_settings(execution)}
+            planner = {"task.mode": mode, **planner_settings(execution),
+                       **ff_gain_settings(config.ff_gains, mode)}
             changed = {k: v for k, v in planner.items() if current.get(k) != v}
             if changed:  # only what changes: a set task.mode must not cost a re-plan
                 client.set_parameters(PLANNER_NODE, changed)
@@ -737,6 +759,10 @@ class _Runner:
                                           answer, finished,
                                           self.folder.relative(summary.get("record_path")))
                     result["attempts"] = attempt
+                    gains = ff_gain_settings(config.ff_gains, mode)
+                    if execution == "feedforward_scaled" and gains:
+                        result["ff_gains"] = [gains["execution.ff_gain_pressure"],
+                                              gains["execution.ff_gain_motor"]]
                     if result["complete"] or attempt > config.retries:
                         break
                     # An incomplete throw says nothing about the execution mode (on a

@@ -50,6 +50,7 @@ def trials_fixture():
         out.append(X.trial_result("pressure", "hardware_like", "feedback", i, 5 + i,
                                   summary(mean, sat=i, stats=stats), {"cached": True},
                                   record=f"throws/fb{i}"))
+    out[0]["ff_gains"] = out[1]["ff_gains"] = [1.3, 1.4]  # as if feedforward_scaled
     out.append(X.trial_result("torque", "nominal", "feedforward", 0, 5,
                               summary(0.001, complete=False, execution="feedforward"), {},
                               record="throws/t0"))
@@ -97,6 +98,7 @@ def test_aggregate_means_over_trials_and_the_ratio_to_feedforward():
     assert fb["seeds"] == [5, 6] and fb["records"] == ["throws/fb0", "throws/fb1"]
     assert ff["complete"] and not torque["complete"]
     assert ff["incomplete_trials"] == 0 and torque["incomplete_trials"] == 1
+    assert ff["ff_gains"] == [1.3, 1.4] and fb["ff_gains"] is None
     assert torque["mean_abs_error_theta_std_rad"] is None  # one trial: no spread
     assert ff["paper_mean_abs_error_theta_rad"] == 0.05
     assert torque["paper_mean_abs_error_theta_rad"] == 0.07
@@ -120,6 +122,7 @@ def test_csv_round_trips_in_si_units_with_empty_cells_for_the_unmeasured():
     assert parsed[0]["final_error_theta_dot_rad_s"] == ""
     assert parsed[0]["feedback_saturations"] == ""
     assert parsed[2]["complete"] == "False"
+    assert parsed[0]["ff_gains"] == "1.3 / 1.4" and parsed[1]["ff_gains"] == ""
     trials = list(csv.DictReader(io.StringIO(X.table_csv(trials_fixture(), X.TRIAL_COLUMNS))))
     assert [t["seed"] for t in trials] == ["5", "6", "5", "6", "5"]
     assert trials[3]["record"] == "throws/fb1" and trials[3]["stale_fallbacks"] == "1"
@@ -161,6 +164,12 @@ def test_cells_put_the_cost_mode_outermost_without_duplicates():
     assert X.planner_settings("feedback_plain") == {"execution.mode": "feedback",
                                                     "execution.feedback_prediction": False}
     assert X.planner_settings("feedforward_scaled") == {"execution.mode": "feedforward_scaled"}
+    assert X.ff_gain_settings("paper", "pressure") == {"execution.ff_gain_pressure": 1.3,
+                                                       "execution.ff_gain_motor": 1.4}
+    assert X.ff_gain_settings("paper", "torque") == {"execution.ff_gain_pressure": 1.0,
+                                                     "execution.ff_gain_motor": 1.0}
+    assert X.ff_gain_settings((1.1, 1.2), "torque")["execution.ff_gain_motor"] == 1.2
+    assert X.ff_gain_settings("planner", "torque") == {}
 
 
 def write_tracking(folder, amplitude, *, missing=()):
@@ -233,8 +242,10 @@ def test_read_tracking_csv_rejects_a_file_without_the_angle(tmp_path):
     (["--execution", "open_loop"], "invalid choice"),
     (["--seed", "-1"], "--seed"),
     (["--seed", str(2**31 - 1), "--trials", "2"], "--seed"),
-    (["--ff-gains", "1.3"], "expected 2 arguments"),
+    (["--ff-gains", "1.3"], "--ff-gains"),
     (["--ff-gains", "1.3", "nan"], "--ff-gains"),
+    (["--ff-gains", "1.3", "1.4", "1.5"], "--ff-gains"),
+    (["--ff-gains", "hand"], "--ff-gains"),
     (["--extra-delay-ticks", "-3"], "--extra-delay-ticks"),
     (["--retries", "-1"], "--retries"),
     (["--params", "/nonexistent/params.yaml"], "cannot read"),
