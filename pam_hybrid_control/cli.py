@@ -88,8 +88,10 @@ def _experiment_arguments(p: argparse.ArgumentParser) -> None:
                    help="execution modes (default: " + " ".join(DEFAULT_EXECUTIONS) + ")")
     p.add_argument("--seed", type=int, default=0, help="noise seed of trial 0; trial i uses "
                    "seed + i (default 0)")
-    p.add_argument("--ff-gains", type=float, nargs=2, metavar=("K_P", "K_M"),
-                   help="gains of feedforward_scaled (default: the planner's parameters)")
+    p.add_argument("--ff-gains", nargs="+", default=["paper"], metavar="GAIN",
+                   help="gains of feedforward_scaled: 'paper' (K_p, K_m = 1.3, 1.4 in "
+                   "pressure mode, 1.0, 1.0 in torque mode, as in the paper's Fig. 6; the "
+                   "default), 'planner' (its execution.ff_gain_* parameters), or K_P K_M")
     p.add_argument("--extra-delay-ticks", type=int, metavar="N",
                    help="the plant's extra input delay in periods (default: its parameter)")
     p.add_argument("--json", action="store_true", help="print the table as a JSON list of "
@@ -193,13 +195,23 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(args.record_dir, args.params)
 
 
+def _ff_gains(values: list[str]) -> str | tuple[float, ...]:
+    if len(values) == 1 and values[0] in ("paper", "planner"):
+        return values[0]
+    try:
+        return tuple(float(v) for v in values)
+    except ValueError:
+        raise UsageError(f"--ff-gains: expected paper, planner or K_P K_M, got "
+                         f"{' '.join(values)}") from None
+
+
 def cmd_experiment(args: argparse.Namespace) -> int:
     from .experiment import ExperimentConfig, run_experiment
 
     config = ExperimentConfig(
         trials=args.trials, modes=tuple(args.mode), presets=tuple(args.preset),
         executions=tuple(args.execution), seed=args.seed, record_dir=args.record_dir,
-        params_file=args.params, ff_gains=tuple(args.ff_gains) if args.ff_gains else None,
+        params_file=args.params, ff_gains=_ff_gains(args.ff_gains),
         extra_delay_ticks=args.extra_delay_ticks, timeout=args.timeout,
         retries=args.retries)
     try:
