@@ -59,6 +59,9 @@ PRESETS = ("nominal", "hardware_like")
 PAPER_MEAN_ERROR_RAD = {"pressure": 0.05, "torque": 0.07}
 PAPER_FF_GAINS = {"pressure": (1.3, 1.4), "torque": (1.0, 1.0)}
 SEED_MAX = 2**31 - 1  # the plant's seed parameter range
+# Below this feed-forward error (a plan followed to within the pipeline's jitter)
+# a ratio to it says nothing: left empty.
+RATIO_FLOOR_RAD = 1e-3
 START_ATTEMPTS = 3  # reset + plan_throw tries when the planner refuses the start state
 FOLDER_SUFFIX = ".tmp"  # not the monitor's ".partial": its salvage must not touch ours
 
@@ -212,7 +215,8 @@ def aggregate(trials: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (mode, execution, preset), in first-seen order: the means over
     its complete trials (None where no trial measured it), their count, the sample
     standard deviation of the mean error, and the mean error relative to the
-    feed-forward row of the same mode and preset."""
+    feed-forward row of the same mode and preset (if that one is at least
+    :data:`RATIO_FLOOR_RAD`)."""
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for t in trials:
         groups.setdefault((t["mode"], t["execution"], t["preset"]), []).append(t)
@@ -241,8 +245,9 @@ def aggregate(trials: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     for row in rows:
         base, value = feedforward.get((row["mode"], row["preset"])), \
             row["mean_abs_error_theta_rad"]
-        row["error_ratio_to_feedforward"] = (value / base if base and value is not None
-                                             else None)
+        row["error_ratio_to_feedforward"] = (
+            value / base if base is not None and base >= RATIO_FLOOR_RAD and value is not None
+            else None)
         row["paper_mean_abs_error_theta_rad"] = PAPER_MEAN_ERROR_RAD.get(row["mode"])
     return rows
 

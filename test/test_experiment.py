@@ -52,7 +52,7 @@ def trials_fixture():
                                   record=f"throws/fb{i}"))
     out[0]["ff_gains"] = out[1]["ff_gains"] = [1.3, 1.4]  # as if feedforward_scaled
     out.append(X.trial_result("torque", "nominal", "feedforward", 0, 5,
-                              summary(0.001, complete=False, execution="feedforward"), {},
+                              summary(0.0009, complete=False, execution="feedforward"), {},
                               record="throws/t0"))
     return out
 
@@ -100,6 +100,7 @@ def test_aggregate_means_over_trials_and_the_ratio_to_feedforward():
     assert ff["incomplete_trials"] == 0 and torque["incomplete_trials"] == 1
     assert ff["ff_gains"] == [1.3, 1.4] and fb["ff_gains"] is None
     assert torque["mean_abs_error_theta_std_rad"] is None  # one trial: no spread
+    assert torque["error_ratio_to_feedforward"] is None  # 1 mrad feed-forward: no ratio
     assert ff["paper_mean_abs_error_theta_rad"] == 0.05
     assert torque["paper_mean_abs_error_theta_rad"] == 0.07
 
