@@ -18,6 +18,7 @@ accepted as ``2.0``.
 from __future__ import annotations
 
 import array
+import re
 import signal
 import sys
 import threading
@@ -25,6 +26,7 @@ from collections.abc import Callable, Iterable
 from typing import Any, NoReturn
 
 import rclpy
+import yaml
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -256,6 +258,108 @@ def _guard_atomic(callback: Callable[[Any, Any], Any]) -> Callable[[Any, Any], A
 _FIELD = {P.PLANNER_NODE: "planner", P.PLANT_NODE: "plant", P.MONITOR_NODE: "monitor"}
 
 
+def _ros_arguments(args: list[str]) -> list[str]:
+    """The arguments between ``--ros-args`` and ``--`` (or the end), all such groups."""
+    out: list[str] = []
+    inside = False
+    for arg in args:
+        if arg == "--ros-args":
+            inside = True
+        elif arg == "--":
+            inside = False
+        elif inside:
+            out.append(arg)
+    return out
+
+
+def _key_pattern(key: str) -> re.Pattern[str]:
+    """A params-file node key (``/**``, ``pam_plant``, ``/ns/*``) as a regex on the fully
+    qualified node name: ``**`` spans any number of name tokens, ``*`` one."""
+    key = key if key.startswith("/") else "/" + key
+    parts = []
+    for token in key.split("/")[1:]:
+        if token == "**":
+            parts.append("(?:/[^/]+)*")
+        else:
+            parts.append("/" + re.escape(token).replace(r"\*", "[^/]*"))
+    return re.compile("".join(parts) + "$")
+
+
+def check_ros_arguments(args: list[str], node_key: str) -> None:
+    """Judge every value that ``--params-file`` files and ``-p`` give this node, before
+    rcl reads them; raise ParameterError naming the file and the parameter.
+
+    rcl silently drops a value whose type differs from the same parameter's value in
+    an earlier params file (an overlay's ``command_timeout: abc`` or ``1e400``, read
+    as a string, leaves the base file's 0.1 in force), and prints its own error line
+    before ours for a file it cannot parse. Checked here, every bad value ends the
+    node with one line, whatever file it is in.
+    """
+    ros_args = _ros_arguments(args)
+    name, namespace = node_key, "/"
+    files: list[str] = []
+    params: list[str] = []
+    for flag, value in zip(ros_args, ros_args[1:] + [""], strict=True):
+        if flag == "--params-file":
+            files.append(value)
+        elif flag in ("-p", "--param"):
+            params.append(value)
+        elif flag in ("-r", "--remap"):
+            target, _, replacement = value.rpartition(":=")
+            if target.rsplit(":", 1)[-1] == "__node":
+                name = replacement
+            elif target.rsplit(":", 1)[-1] == "__ns":
+                namespace = replacement if replacement.startswith("/") else "/" + replacement
+    try:
+        _check_values(files, params, namespace.rstrip("/") + "/" + name,
+                      {**P.SCHEMA[P.ALL_NODES], **P.SCHEMA[node_key]})
+    except P.ParameterError as err:
+        err.node_name = name  # type: ignore[attr-defined]
+        raise
+
+
+def _check_values(files: list[str], params: list[str], full_name: str,
+                  schema: dict[str, P.Spec]) -> None:
+    for path in files:
+        try:
+            with open(path) as handle:
+                document = yaml.safe_load(handle)
+        except OSError as err:
+            raise P.ParameterError(f"cannot read params file {path}: {err.strerror}") from None
+        except yaml.YAMLError as err:
+            mark = getattr(err, "problem_mark", None)
+            where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
+            why = getattr(err, "problem", None) or str(err).strip().splitlines()[0]
+            raise P.ParameterError(f"params file {path} is not valid YAML: {why}{where}") \
+                from None
+        if document is None:
+            continue
+        if not isinstance(document, dict):
+            raise P.ParameterError(f"params file {path}: expected a mapping of node names")
+        for key, section in document.items():
+            if not _key_pattern(str(key)).match(full_name):
+                continue
+            values = section.get("ros__parameters") if isinstance(section, dict) else None
+            if not isinstance(values, dict):
+                raise P.ParameterError(f"params file {path}: '{key}' needs a "
+                                       "'ros__parameters' mapping")
+            for dotted, value in P.flatten(values).items():
+                if dotted in schema:
+                    try:
+                        P.check_value(dotted, value, schema[dotted])
+                    except P.ParameterError as err:
+                        raise P.ParameterError(f"{path}: {err}") from None
+    for assignment in params:
+        dotted, sep, text = assignment.partition(":=")
+        if sep and dotted in schema:
+            try:
+                value = yaml.safe_load(text)
+            except yaml.YAMLError:
+                raise P.ParameterError(f"parameter '{dotted}': cannot parse {text!r} as a "
+                                       "YAML value (-p)") from None
+            P.check_value(dotted, value, schema[dotted])
+
+
 def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
              name: str | None = None) -> NoReturn:
     """The nodes' ``main``: init rclpy, build the node, spin it, exit.
@@ -269,6 +373,13 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
     """
     label = name or getattr(node_factory, "NODE_NAME", None) or getattr(
         node_factory, "__name__", "node")
+    node_key = getattr(node_factory, "NODE_NAME", None)
+    if node_key in P.SCHEMA:
+        try:
+            check_ros_arguments(list(sys.argv if args is None else args), node_key)
+        except P.ParameterError as err:
+            print(f"{getattr(err, 'node_name', label)}: error: {err}", file=sys.stderr)
+            raise SystemExit(2) from None
     try:
         # Our own signal handlers (below) stop the spin loop between callbacks, so
         # that no callback runs into a context that rclpy's handler already shut down.
