@@ -46,11 +46,16 @@ from pam_hybrid_control.model import (
 from pam_hybrid_control.params import ParameterError, Params
 
 __all__ = ["PlantConfig", "Sample", "Counters", "Plant", "STAMP_TOLERANCE_NS",
-           "plant_arm", "check_start_state"]
+           "MAX_COMMAND_LEAD_NS", "plant_arm", "check_start_state"]
 
 # A command stamped this little after a tick still counts as due at that tick:
 # stamps pass through float seconds (about 0.25 us resolution at today's epoch).
 STAMP_TOLERANCE_NS = 10_000
+# A command stamped further ahead than this is refused: silence is measured from the
+# newest stamp (a plan may be sent ahead as a whole), so one command stamped years
+# ahead, by a sender with a wrong clock, would otherwise disable the command timeout.
+# No plan is longer (task.horizon <= 60 s).
+MAX_COMMAND_LEAD_NS = 60 * 1_000_000_000
 NS_PER_S = 1_000_000_000
 PA_PER_MPA = 1.0e6
 P_REF_CHANNEL, TAU_CHANNEL = 0, 1
@@ -173,6 +178,7 @@ class Plant:
         if arm.force_law not in (FORCE_CLAMPED, FORCE_AFFINE):
             raise ParameterError("the plant needs an exact force law (clamped or paper_affine)")
         self.counters = Counters()
+        self.last_rejection = ""  # why the last refused command was refused
         self._events: list[str] = []
         self._arm = arm
         self._config = config
@@ -314,11 +320,18 @@ class Plant:
             value = math.nan
         if stamp_ns is None or not math.isfinite(value):
             self.counters.rejected_commands += 1
+            self.last_rejection = f"not finite ({value!r})"
+            return False
+        if stamp_ns - self.time_ns > MAX_COMMAND_LEAD_NS:
+            self.counters.rejected_commands += 1
+            self.last_rejection = (f"stamped {(stamp_ns - self.time_ns) / NS_PER_S:.3g} s ahead "
+                                   f"(at most {MAX_COMMAND_LEAD_NS / NS_PER_S:g} s)")
             return False
         if self.counters.safe_state and stamp_ns < self._safe_since_ns:
             # Delivered after the timeout it should have prevented: stale, and no
             # sign that a new throw started. Never applied, so counted as rejected.
             self.counters.rejected_commands += 1
+            self.last_rejection = "stamped before the safe state began"
             self._events.append("ignored a command stamped before the safe state began")
             return False
         if value < low or value > high:

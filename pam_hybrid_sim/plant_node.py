@@ -151,8 +151,8 @@ class PlantNode(Node):
             self._reject(f"malformed pressure command: {err}")
             return
         if not self._plant.command_pressure(None, p_ref, stamp_ns=_stamp_ns(msg.header.stamp)):
-            self.get_logger().warning(f"rejected a non-finite pressure command ({p_ref!r} MPa)",
-                                      throttle_duration_sec=1.0)
+            self.get_logger().warning(f"rejected a pressure command ({p_ref!r} MPa): "
+                                      f"{self._plant.last_rejection}", throttle_duration_sec=1.0)
         self._after_change()
 
     def _on_motor_command(self, msg) -> None:
@@ -162,8 +162,8 @@ class PlantNode(Node):
             self._reject(f"malformed motor command: {err}")
             return
         if not self._plant.command_torque(None, tau_m, stamp_ns=_stamp_ns(msg.header.stamp)):
-            self.get_logger().warning(f"rejected a non-finite motor command ({tau_m!r} N m)",
-                                      throttle_duration_sec=1.0)
+            self.get_logger().warning(f"rejected a motor command ({tau_m!r} N m): "
+                                      f"{self._plant.last_rejection}", throttle_duration_sec=1.0)
         self._after_change()
 
     def _reject(self, why: str) -> None:
