@@ -40,6 +40,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -644,7 +645,8 @@ def _check_alive(processes: dict[str, Any]) -> None:
     for name, process in processes.items():
         code = process.poll()
         if code is not None:
-            raise RuntimeError(f"the {name} node exited (status {code}); see its log")
+            raise RuntimeError(f"the {name} node exited (status {code}); see "
+                               f"logs/{name}.log")
 
 
 class _Runner:
@@ -786,6 +788,26 @@ class _Runner:
                              f" INCOMPLETE ({result['incomplete_reason']})"))
 
 
+class _Terminated(Exception):
+    """SIGTERM received."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise _Terminated("SIGTERM")
+
+
+def _wait_for_nodes(client: Any, processes: dict[str, Any], timeout: float) -> None:
+    """Until every service the runner calls is discovered; gives up at once if a
+    node process exits (its log says why) and after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    for service in (client.plan_throw, client.reset, client.last_summary,
+                    client.set_planner_params):
+        while not service.wait_for_service(timeout_sec=0.5):
+            _check_alive(processes)
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"service {service.srv_name} not found within {timeout:g} s")
+
+
 def run_experiment(config: ExperimentConfig, as_json: bool = False) -> int:
     """``pam-hybrid experiment``: run the matrix, write the folder, print the table
     (or, with ``as_json``, only the JSON rows) on stdout. 0 if every throw was
@@ -799,23 +821,34 @@ def run_experiment(config: ExperimentConfig, as_json: bool = False) -> int:
     _progress(f"experiment: {len(config.cells())} cells x {config.trials} trial(s); starting "
               f"plant, planner and monitor (ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in "
               f"{folder.final / 'logs'}/)")
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    # Our own SIGTERM handling (not rclpy's, which would only invalidate the context
+    # under a waiting call): the nodes are stopped and the folder written either way.
+    if not rclpy.ok():
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     processes = start_nodes(str(folder.path / "throws"), config.params_file, env,
                             folder.path / "logs")
     client = runner = None
     error = None
     try:
         client = ThrowClient()
-        client.wait_for_nodes(180.0)
+        _wait_for_nodes(client, processes, 180.0)
         runner = _Runner(client, processes, config, folder)
         runner.run()
     except (TimeoutError, RuntimeError) as err:
         error = str(err)
-    except KeyboardInterrupt:
-        error = "interrupted"
+    except (KeyboardInterrupt, _Terminated) as err:
+        error = f"stopped ({type(err).__name__ if isinstance(err, KeyboardInterrupt) else err})"
     finally:
-        if client is not None:
-            client.close()
-        stop_nodes(processes)
+        try:
+            if client is not None:
+                client.close()
+        finally:
+            stop_nodes(processes)
+            signal.signal(signal.SIGTERM, previous)
     trials = runner.trials if runner is not None else []
     rows = aggregate(trials)
     write_results(folder, config, trials, rows, error)
