@@ -206,36 +206,40 @@ _VALID_TYPES = frozenset(t.value for t in Parameter.Type)
 
 
 def guard_parameter_services(node: Node) -> None:
-    """Answer a set request holding a ParameterValue of an unknown type with a
-    failed result instead of dying.
+    """Answer a set request holding a ParameterValue of an unknown type, or naming an
+    undeclared parameter, with a failed result that names the parameter.
 
     rclpy's ``set_parameters`` / ``set_parameters_atomically`` services turn each
     request into ``Parameter`` objects; a type byte outside ``Parameter.Type``
     raises ValueError in the service callback, which ends the executor's spin
-    and so the node: any client could kill the plant with one request.
+    and so the node: any client could kill the plant with one request. And
+    rclpy refuses an undeclared name with "Invalid access to undeclared
+    parameter(s): []" (its list is a generator already consumed by ``any``).
     """
     for service in node.services:
         name = service.srv_name.rsplit("/", 1)[-1]
         if name == "set_parameters":
-            service.callback = _guard_each(service.callback)
+            service.callback = _guard_each(node, service.callback)
         elif name == "set_parameters_atomically":
-            service.callback = _guard_atomic(service.callback)
+            service.callback = _guard_atomic(node, service.callback)
 
 
-def _type_problem(parameters: Iterable[Any]) -> str:
+def _request_problem(node: Node, parameters: Iterable[Any]) -> str:
     for p in parameters:
         if p.value.type not in _VALID_TYPES:
             return f"parameter '{p.name}': unknown parameter type {p.value.type}"
+        if not node.has_parameter(p.name):
+            return f"parameter '{p.name}' is not declared by node '{node.get_name()}'"
     return ""
 
 
-def _guard_each(callback: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
+def _guard_each(node: Node, callback: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
     def guarded(request: Any, response: Any) -> Any:
-        if not _type_problem(request.parameters):
+        if not _request_problem(node, request.parameters):
             return callback(request, response)
         # One result per parameter, as the service promises: the good ones set as usual.
         for p in request.parameters:
-            problem = _type_problem([p])
+            problem = _request_problem(node, [p])
             if problem:
                 response.results.append(SetParametersResult(successful=False, reason=problem))
             else:
@@ -245,9 +249,9 @@ def _guard_each(callback: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any
     return guarded
 
 
-def _guard_atomic(callback: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
+def _guard_atomic(node: Node, callback: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
     def guarded(request: Any, response: Any) -> Any:
-        problem = _type_problem(request.parameters)
+        problem = _request_problem(node, request.parameters)
         if not problem:
             return callback(request, response)
         response.result = SetParametersResult(successful=False, reason=problem)

@@ -4,9 +4,9 @@ Subscribes the stamped commands (``pam/pressure_command`` in Pa,
 ``motor/torque_command`` in N m), ticks the plant at 1 / control_period with
 its clock locked to the ROS clock (catching up whole ticks when a callback
 runs late), publishes ``joint_states`` and ``pam/pressure`` every tick stamped
-with the plant time, the counters on ``diagnostics`` at 2 Hz and on every
-change, and serves ``~/reset``. Names, types, QoS and units come from
-:mod:`pam_hybrid_msgs_py`.
+with the plant time, the counters on ``diagnostics`` at 2 Hz and on a change
+(the safe state at once, other counters at most at 20 Hz), and serves
+``~/reset``. Names, types, QoS and units come from :mod:`pam_hybrid_msgs_py`.
 """
 
 from __future__ import annotations
@@ -46,6 +46,10 @@ from .plant import (
 )
 
 DIAGNOSTICS_PERIOD = 0.5  # s, 2 Hz
+# A counter change is published at once if it is the safe state (or a timeout), else at
+# most this often: a flood of bad commands (1 kHz) would otherwise mean 1 kHz of
+# diagnostics, which starved the plant's own ticks (it fell seconds behind).
+DIAGNOSTICS_MIN_INTERVAL_NS = 50_000_000  # 20 Hz
 # Catch-up bounds: at most this many ticks per timer callback (so command
 # callbacks get their turn), and beyond this lag the clock is re-anchored.
 MAX_TICKS_PER_CALLBACK = 50
@@ -88,6 +92,7 @@ class PlantNode(Node):
         self._timer = self.create_timer(self._plant.config.period, self._on_tick)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
         self._last_counters: dict[str, Any] = {}
+        self._last_diagnostics_ns = 0
         self._anchored = False
         self._publish_diagnostics()
         cfg = self._plant.config
@@ -207,12 +212,17 @@ class PlantNode(Node):
         self._pub_pressure.publish(pressure)
 
     def _after_change(self, force: bool = False) -> None:
-        """Log the plant's events once and publish diagnostics if a counter changed."""
+        """Log the plant's events once and publish diagnostics if a counter changed (the
+        safe state and timeouts at once, other counters at most every 50 ms)."""
         for event in self._plant.pop_events():
             self.get_logger().warning(event)
         counters = self._plant.counters.as_dict()
         counters.pop("ticks")
-        if force or counters != self._last_counters:
+        if not force and counters == self._last_counters:
+            return
+        urgent = force or any(counters[k] != self._last_counters.get(k)
+                              for k in ("safe_state", "command_timeouts"))
+        if urgent or self._now_ns() - self._last_diagnostics_ns >= DIAGNOSTICS_MIN_INTERVAL_NS:
             self._publish_diagnostics()
 
     def _publish_diagnostics(self) -> None:
@@ -221,6 +231,7 @@ class PlantNode(Node):
         without_ticks = dict(counters)
         without_ticks.pop("ticks")
         self._last_counters = without_ticks
+        self._last_diagnostics_ns = self._now_ns()
         p_ref, tau_m = plant.held
         status = DiagnosticStatus()
         status.name = PLANT_NODE
