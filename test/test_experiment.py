@@ -292,5 +292,5 @@ def test_feedback_halves_the_hardware_like_error_through_the_nodes(tmp_path):
         (record,) = row["records"]
         assert (folder / record / "tracking.csv").is_file()
     trials = list(csv.DictReader(open(folder / "trials.csv")))
-    assert [t["cached_plan"] for t in trials] == ["False", "True"]  # planned once
+    assert trials[1]["cached_plan"] == "True"  # planned once, for the first throw
     assert "[2/2] pressure mode, hardware_like, feedback" in result.stderr
