@@ -131,6 +131,15 @@ class _Pending:
     later_events: list[str] = field(default_factory=list)  # e.g. finished before the plan
 
 
+def _ended_before(event: dict[str, Any], now: float) -> bool:
+    """True if the throw of a started ``event`` had ended by ``now`` [s] (False if the
+    event cannot tell; it is then judged when the throw is opened)."""
+    try:
+        return float(event["start_time"]) + int(event["horizon"]) * float(event["period"]) < now
+    except (KeyError, TypeError, ValueError):
+        return False
+
+
 def _qos_dict(topic: Topic) -> dict[str, int]:
     qos = topic.qos
     return {"history": int(qos.history), "depth": int(qos.depth),
@@ -182,6 +191,11 @@ class MonitorNode(Node):
         record_dir = self._store.get("record_dir")
         for path in recover_partials(record_dir, self.get_logger().warning):
             self.get_logger().warning(f"salvaged an interrupted record: {path}")
+            try:  # done: its replayed (transient-local) started event must not reopen it
+                self._done_ids.append(str(json.loads((path / "summary.json").read_text())
+                                          ["throw_id"]))
+            except (OSError, ValueError, KeyError):
+                pass
 
         self._error_pub = self.create_publisher(TRACKING_ERROR.type, TRACKING_ERROR.name,
                                                 TRACKING_ERROR.qos)
@@ -309,6 +323,13 @@ class MonitorNode(Node):
         if kind == "started":
             if throw_id in self._done_ids or (throw and throw.tracker.plan.throw_id == throw_id):
                 return  # a replay (transient local) of a throw already handled
+            if _ended_before(event, self._now()):
+                # A replay for a monitor (re)started after that throw ended: nothing of it is
+                # left to record (it would only make an empty duplicate record).
+                self.get_logger().info(f"ignored the started event of throw {throw_id}: "
+                                       "it ended before this monitor heard of it")
+                self._done_ids.append(throw_id)
+                return
             if throw is not None:
                 self._close(END_ABORTED, f"superseded by throw {throw_id}")
             self._pending = _Pending(event, self._now(), item)
