@@ -1112,7 +1112,7 @@ def unusable_record_dir(client: RosTestClient, cluster: Cluster, how: str,
 
 
 def service_spam(client: RosTestClient, cluster: Cluster, callers: int = 50,
-                 timeout: float = 60.0) -> dict[str, Any]:
+                 timeout: float = 15.0) -> dict[str, Any]:
     """``callers`` separate clients call ``~/plan_throw`` at once, the arm at rest.
 
     Returns the answers: how many succeeded (exactly one may run), were refused as busy,
@@ -1153,13 +1153,18 @@ def service_spam(client: RosTestClient, cluster: Cluster, callers: int = 50,
                "answered_within_s": round(answered_s, 2),
                "busy_message": busy[0].message if busy else None}
     if len(ok) == 1:
-        summary = wait_summary(client, cluster, json.loads(ok[0].message)["throw_id"])
+        throw_id = json.loads(ok[0].message)["throw_id"]
+        end = wait_event(client, throw_id, ("finished", "aborted"), 60.0,
+                         cluster.procs["planner"])
+        figures["throw_end"] = end["event"]
+        # Not deadlocked: a new request is answered, refused at once since the arm is still
+        # moving at the end of the throw (theta_dot = -2 rad/s at the final target).
+        again = client.call(PLAN_THROW, timeout=60.0, process=cluster.procs["planner"])
+        figures["after"] = again.message[:100]
+        figures["answers_after"] = not again.success and "reset" in again.message
+        summary = wait_summary(client, cluster, throw_id)
         figures["record"] = summary.get("record_path")
         figures["record_complete"] = summary.get("complete")
-        # Not deadlocked: a new request is answered (refused at once: the arm is not at rest).
-        again = client.call(PLAN_THROW, timeout=60.0, process=cluster.procs["planner"])
-        figures["after"] = again.message[:80]
-        figures["answers_after"] = not again.success and "reset" in again.message
     return figures
 
 
@@ -1323,7 +1328,7 @@ def test_service_spam_runs_one_throw_and_refuses_the_others(spam: dict[str, Any]
     assert spam["busy"] == spam["answered"] - 1 and not spam["other_refusals"], spam
     assert "busy" in spam["busy_message"] and "try again" in spam["busy_message"], spam
     assert spam["record"] and spam["record_complete"] is True, spam
-    assert spam["answers_after"], spam
+    assert spam["answers_after"], spam["after"]
 
 
 @pytest.mark.xfail(strict=False, reason="~/plan_throw uses rclpy's default service QoS (keep "
