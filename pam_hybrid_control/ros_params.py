@@ -18,6 +18,7 @@ accepted as ``2.0``.
 from __future__ import annotations
 
 import array
+import itertools
 import re
 import signal
 import sys
@@ -303,7 +304,7 @@ def check_ros_arguments(args: list[str], node_key: str) -> None:
     name, namespace = node_key, "/"
     files: list[str] = []
     params: list[str] = []
-    for flag, value in zip(ros_args, ros_args[1:] + [""], strict=True):
+    for flag, value in itertools.pairwise([*ros_args, ""]):  # each flag with what follows
         if flag == "--params-file":
             files.append(value)
         elif flag in ("-p", "--param"):

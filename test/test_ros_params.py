@@ -137,3 +137,11 @@ def test_params_file_overrides_defaults(tmp_path: Path, make_node, ros_domain: i
         node.destroy_node()
     finally:
         context.try_shutdown()
+
+
+def test_no_ros_arguments_at_all_is_fine():
+    """A node started bare (no --ros-args) must start: nothing to judge."""
+    from pam_hybrid_control.ros_params import check_ros_arguments
+
+    for args in ([], ["pam-plant"], ["pam-plant", "--ros-args"]):
+        check_ros_arguments(args, P.PLANT_NODE)
