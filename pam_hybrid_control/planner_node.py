@@ -167,10 +167,20 @@ class PlannerNode(Node):
         return (await done).result()
 
     async def _fresh_measurement(self) -> None:
-        """Wait (off the executor) for a joint state that arrived after this call, so
-        that a reset just before the request is seen."""
-        self._fresh.clear()
-        await self._in_worker(self._fresh.wait, self.store.get("execution.measurement_timeout"))
+        """Wait (off the executor) for a joint state stamped after this call, so that a
+        reset just before the request is seen (a sample still in flight is not)."""
+        since_ns = self.get_clock().now().nanoseconds
+        await self._in_worker(self._wait_for_stamp, since_ns,
+                              self.store.get("execution.measurement_timeout"))
+
+    def _wait_for_stamp(self, since_ns: int, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while self._measured.joint_stamp_ns < since_ns:
+            self._fresh.clear()
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or not self._fresh.wait(remaining):
+                return False
+        return True
 
     async def _plan_and_start(self) -> tuple[bool, str]:
         await self._fresh_measurement()
