@@ -42,6 +42,11 @@ demo: setup
 bench: setup
 	$(VPY) benchmarks/run.py
 
+# Endurance and fault scripts through the real nodes (minutes); see docs/reliability.md.
+.PHONY: soak
+soak: setup
+	$(VPY) benchmarks/soak.py
+
 compare: setup
 	$(VENV)/bin/pam-hybrid compare --plot runs/compare.png
 
