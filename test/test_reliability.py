@@ -721,7 +721,8 @@ def run_bad_params_file(name: str, label: str, text: str | None, needle: str,
     """Start node ``name`` with the repo's params file and then the bad one; it must exit
     non-zero with one line on stderr that names the problem, and no traceback."""
     folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{name}_{re.sub(r'[^a-z0-9]+', '_', label)}.yaml"
+    words = label.lower().replace("+", "plus ").replace("-", "minus ")
+    path = folder / f"{name}_{re.sub(r'[^a-z0-9]+', '_', words)}.yaml"
     if text is None:
         path.unlink(missing_ok=True)
     else:
