@@ -1176,6 +1176,7 @@ def endurance(client: RosTestClient, cluster: Cluster, throws: int,
     (numba and matplotlib loaded) and at the end; planning time of every throw."""
     rss_start = {name: cluster.rss_kb(name) for name in MODULES}
     rss_warm: dict[str, int] = {}
+    trend: list[dict[str, int]] = []  # RSS after every 10th throw
     ids, solve, failures = [], [], []
     t0 = time.monotonic()
     for k in range(throws):
@@ -1193,6 +1194,8 @@ def endurance(client: RosTestClient, cluster: Cluster, throws: int,
             cluster.heal(client)
         if k == 1:
             rss_warm = {name: cluster.rss_kb(name) for name in MODULES}
+        if (k + 1) % 10 == 0:
+            trend.append({name: cluster.rss_kb(name) for name in MODULES})
         if progress is not None:
             progress(k + 1, throws, failures)
     rss_end = {name: cluster.rss_kb(name) for name in MODULES}
@@ -1209,6 +1212,7 @@ def endurance(client: RosTestClient, cluster: Cluster, throws: int,
     return {"throws": throws, "answered": len(ids), "records": sum(map(len, found.values())),
             "lost": len(lost) + (throws - len(ids)), "failures": failures,
             "rss_kb_start": rss_start, "rss_kb_warm": rss_warm, "rss_kb_end": rss_end,
+            "rss_kb_every_10": trend,
             "solve_s_first": solve[:2], "solve_s_last": solve[-2:],
             "solve_s_max": max(solve, default=None),
             "minutes": round((time.monotonic() - t0) / 60, 1)}
