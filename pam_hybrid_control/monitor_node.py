@@ -68,6 +68,7 @@ from pam_hybrid_msgs_py import (
     PLAN_REFERENCE,
     PLANT_NODE,
     PRESSURE_COMMAND,
+    SERVICE_QOS,
     TOPICS,
     TRACKING_ERROR,
     MessageError,
@@ -215,6 +216,7 @@ class MonitorNode(Node):
                 event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
         self.create_timer(TIMER_PERIOD, self._on_timer, callback_group=data_group)
         self.create_service(LAST_SUMMARY.type, LAST_SUMMARY.name, self._on_last_summary,
+                            qos_profile=SERVICE_QOS,
                             callback_group=MutuallyExclusiveCallbackGroup())
         self.get_logger().info(
             f"monitor up: records in '{record_dir}', end margin "

@@ -34,6 +34,7 @@ from pam_hybrid_msgs_py import (
     PLAN_THROW,
     PLANNER_NODE,
     PRESSURE_COMMAND,
+    SERVICE_QOS,
     MessageError,
     event_msg,
     motor_command_msg,
@@ -99,7 +100,7 @@ class PlannerNode(Node):
         # Reentrant: while a request awaits its plan, the node's default (mutually
         # exclusive) group stays free for measurements, timers, and a second request.
         self.create_service(PLAN_THROW.type, PLAN_THROW.name, self._on_plan_throw,
-                            callback_group=ReentrantCallbackGroup())
+                            qos_profile=SERVICE_QOS, callback_group=ReentrantCallbackGroup())
         self.get_logger().info(f"ready: call {PLAN_THROW.full_name} "
                                f"(mode {self.store.get('task.mode')})")
 

@@ -24,8 +24,9 @@ __all__ = [
     "PAM_CHANNELS", "Topic", "Service", "JOINT_STATES", "PAM_PRESSURE",
     "PRESSURE_COMMAND", "MOTOR_COMMAND", "PLAN_REFERENCE", "PLAN_PAM", "PLAN_EVENTS",
     "TRACKING_ERROR", "DIAGNOSTICS", "PLAN_THROW", "RESET", "LAST_SUMMARY", "STREAM_QOS",
-    "PLAN_QOS", "EVENT_QOS", "TOPICS", "MessageError", "pa_from_mpa", "mpa_from_pa", "to_time",
-    "from_time", "to_duration", "from_duration", "pressure_msg", "parse_pressure",
+    "PLAN_QOS", "EVENT_QOS", "SERVICE_QOS", "TOPICS", "MessageError", "pa_from_mpa",
+    "mpa_from_pa", "to_time", "from_time", "to_duration", "from_duration", "pressure_msg",
+    "parse_pressure",
     "joint_state_msg", "parse_joint_state", "motor_command_msg", "parse_motor_command",
     "trajectory_msg", "parse_trajectory", "event_msg", "parse_event",
 ]
@@ -49,6 +50,11 @@ STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 PLAN_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Services: deep enough that a burst of requests is answered (each refused at once
+# while a throw runs) instead of dropped; rclpy's default keeps only 10.
+SERVICE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
 # Throw events: a few kept for a monitor that starts late.
 EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                        reliability=ReliabilityPolicy.RELIABLE,

@@ -27,6 +27,7 @@ from pam_hybrid_msgs_py import (
     PLANT_NODE,
     PRESSURE_COMMAND,
     RESET,
+    SERVICE_QOS,
     MessageError,
     joint_state_msg,
     pa_from_mpa,
@@ -88,7 +89,7 @@ class PlantNode(Node):
                                      self._on_pressure_command, PRESSURE_COMMAND.qos),
             self.create_subscription(MOTOR_COMMAND.type, MOTOR_COMMAND.name,
                                      self._on_motor_command, MOTOR_COMMAND.qos)]
-        self.create_service(RESET.type, RESET.name, self._on_reset)
+        self.create_service(RESET.type, RESET.name, self._on_reset, qos_profile=SERVICE_QOS)
         self._timer = self.create_timer(self._plant.config.period, self._on_tick)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
         self._last_counters: dict[str, Any] = {}
