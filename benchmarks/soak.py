@@ -50,6 +50,7 @@ class Row:
     records_lost: int | None = None
     figures: list[dict[str, Any]] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
+    load: tuple[float, float] = (0.0, 0.0)  # 1-min load average at the start and the end
 
     def lost(self, n: int) -> None:
         self.records_lost = (self.records_lost or 0) + n
@@ -92,8 +93,10 @@ class Soak:
         row = Row(name)
         self.rows.append(row)
         started = time.monotonic()
-        print(f"\n== {name}", flush=True)
+        load = os.getloadavg()[0]
+        print(f"\n== {name} (load average {load:.1f})", flush=True)
         body(row)
+        row.load = (load, os.getloadavg()[0])
         for figures in row.figures[-3:]:
             print("   ", json.dumps(figures, default=str)[:600], flush=True)
         for error in row.errors[:5]:
@@ -255,6 +258,9 @@ class Soak:
         finally:
             codes = self.cluster.stop_all()
             print(f"\nnodes stopped: {codes}", flush=True)
+            settle = self.cluster.settle_s
+            print(f"the planner heard a restarted node {len(settle)} times only after a retry; "
+                  f"longest wait {max(settle, default=0.0):.1f} s", flush=True)
 
     def table(self) -> tuple[str, int, int]:
         lines = [f"{'scenario':36} {'trials':>7} {'failures':>9} {'worst safe state':>20} "
@@ -302,7 +308,8 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.json).write_text(json.dumps(
             [{"scenario": r.scenario, "trials": r.trials, "failures": r.failures,
               "worst_safe_ticks": r.worst_safe_ticks, "records_lost": r.records_lost,
-              "errors": r.errors, "figures": r.figures} for r in soak.rows],
+              "load_average": r.load, "errors": r.errors, "figures": r.figures}
+             for r in soak.rows],
             indent=2, default=str))
     if args.keep or failed or lost:
         print(f"\nlogs and records kept in {work}")
