@@ -1132,12 +1132,13 @@ def unusable_record_dir(client: RosTestClient, cluster: Cluster, how: str,
 
 
 def service_spam(client: RosTestClient, cluster: Cluster, callers: int = 50,
-                 timeout: float = 15.0) -> dict[str, Any]:
+                 timeout: float = 10.0) -> dict[str, Any]:
     """``callers`` separate clients call ``~/plan_throw`` at once, the arm at rest.
 
     Returns the answers: how many succeeded (exactly one may run), were refused as busy,
-    or were never answered within ``timeout``; then waits for the one throw's record and
-    checks that the planner answers again (refusing at once: the arm is not at rest).
+    or were never answered (``timeout`` s after the last answer); then waits for the one
+    throw's record and checks that the planner answers again (refusing at once: the arm is
+    not at rest).
     Each client keeps 100 answers: all clients of one process read every answer on the
     service's reply topic, and rmw drops a client's own answer from a shallower queue.
     """
@@ -1152,12 +1153,22 @@ def service_spam(client: RosTestClient, cluster: Cluster, callers: int = 50,
         reset(client, cluster)
         futures = [p.call_async(PLAN_THROW.type.Request()) for p in proxies]
         t = time.monotonic()
+        progress = {"count": 0, "at": t}
+
+        def settled() -> bool:
+            # Every call answered; or, once the throw's own answer (it comes after planning)
+            # is in, ``timeout`` s without a new answer: the rest were dropped.
+            count = sum(f.done() for f in futures)
+            if count > progress["count"]:
+                progress.update(count=count, at=time.monotonic())
+            ran = any(f.done() and f.result().success for f in futures)
+            return count == len(futures) or (ran and time.monotonic() - progress["at"] > timeout)
+
         try:
-            client.wait_until(lambda: all(f.done() for f in futures), timeout, "every answer",
-                              cluster.procs["planner"])
+            client.wait_until(settled, PLAN_TIMEOUT, "the answers", cluster.procs["planner"])
         except TimeoutError_:
             pass
-        answered_s = time.monotonic() - t
+        answered_s = progress["at"] - t
         answers = [f.result() for f in futures if f.done()]
         for proxy, future in zip(proxies, futures, strict=True):
             if not future.done():
@@ -1353,8 +1364,6 @@ def test_service_spam_runs_one_throw_and_refuses_the_others(spam: dict[str, Any]
     assert spam["answers_after"], spam["after"]
 
 
-@pytest.mark.xfail(strict=False, reason="~/plan_throw uses rclpy's default service QoS (keep "
-                   "last 10): under 50 simultaneous requests the rest are dropped unanswered; "
-                   "the planner needs a deeper service queue (docs/reliability.md)")
 def test_service_spam_answers_every_caller(spam: dict[str, Any]) -> None:
+    # Needs a service request queue deeper than rclpy's default of 10 (SERVICE_QOS).
     assert spam["unanswered"] == 0, spam
