@@ -31,7 +31,7 @@ $(WARMED): $(INSTALLED) $(KERNEL_SOURCES) config/pam_hybrid.yaml
 	@touch $@
 
 test: setup
-	$(VPY) -m pytest -q test
+	$(VPY) -m pytest -q test --ignore=test/test_reliability.py
 
 lint: setup
 	$(VENV)/bin/ruff check .
@@ -44,7 +44,10 @@ bench: setup
 
 # Endurance and fault scripts through the real nodes (minutes); see docs/reliability.md.
 .PHONY: soak
+# The fault and endurance scripts, and the fault tests (issue 5, still in progress: they
+# are timing-sensitive on a loaded 2-core machine, so they stay out of `make test` for now).
 soak: setup
+	$(VPY) -m pytest -q test/test_reliability.py
 	$(VPY) benchmarks/soak.py
 
 compare: setup

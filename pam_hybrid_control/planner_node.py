@@ -52,6 +52,11 @@ from .planner import Plan, plan_throw
 from .ros_params import declare_node_parameters, run_node
 
 
+# How long a first request waits for the first joint state: services can be discovered
+# before the planner's subscription has matched the plant's publisher.
+DISCOVERY_TIMEOUT = 5.0  # s
+
+
 @dataclass
 class Measurement:
     """The latest measured state and when it arrived (monotonic clock)."""
@@ -171,8 +176,10 @@ class PlannerNode(Node):
         """Wait (off the executor) for a joint state stamped after this call, so that a
         reset just before the request is seen (a sample still in flight is not)."""
         since_ns = self.get_clock().now().nanoseconds
-        await self._in_worker(self._wait_for_stamp, since_ns,
-                              self.store.get("execution.measurement_timeout"))
+        timeout = self.store.get("execution.measurement_timeout")
+        if self._measured.joint_stamp_ns == 0:
+            timeout = max(timeout, DISCOVERY_TIMEOUT)  # the plant may just be discovered
+        await self._in_worker(self._wait_for_stamp, since_ns, timeout)
 
     def _wait_for_stamp(self, since_ns: int, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
