@@ -51,7 +51,6 @@ from .model import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT, rk4_step
 from .planner import Plan, plan_throw
 from .ros_params import declare_node_parameters, run_node
 
-
 # How long a first request waits for the first joint state: services can be discovered
 # before the planner's subscription has matched the plant's publisher.
 DISCOVERY_TIMEOUT = 5.0  # s
