@@ -237,6 +237,12 @@ class Plant:
         """True while commands are arriving (a throw is running)."""
         return self._active
 
+    @property
+    def commands_cover_until_ns(self) -> int:
+        """Plant time [ns] up to which the commands received cover the throw: the newest
+        command's stamp, or its arrival if later; the command timeout counts from here."""
+        return self._last_activity_ns
+
     def pop_events(self) -> list[str]:
         """Human-readable events since the last call (e.g. a command timeout), once each."""
         events, self._events = self._events, []

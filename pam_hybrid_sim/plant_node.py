@@ -245,7 +245,8 @@ class PlantNode(Node):
             status.message = "running a throw" if plant.throw_active else "idle"
         values = {**counters, "throw_active": plant.throw_active,
                   "pending_commands": plant.pending, "held_p_ref_pa": pa_from_mpa(p_ref),
-                  "held_tau_m_nm": tau_m, "plant_time_s": f"{plant.time:.6f}"}
+                  "held_tau_m_nm": tau_m, "plant_time_s": f"{plant.time:.6f}",
+                  "commands_cover_until_ns": plant.commands_cover_until_ns}
         status.values = [KeyValue(key=k, value=_text(v)) for k, v in values.items()]
         array = DiagnosticArray()
         array.header.stamp = _time_msg(plant.time_ns)
