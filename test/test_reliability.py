@@ -73,7 +73,6 @@ DEFAULTS = P.load_params()
 PERIOD = DEFAULTS.model["model.control_period"]
 PERIOD_NS = int(round(PERIOD * 1e9))
 TIMEOUT_TICKS = int(round(DEFAULTS.plant["command_timeout"] / PERIOD))
-HORIZON = DEFAULTS.planner["task.horizon"]
 FUZZ_EXAMPLES = 300  # per node in make test; the soak runs 1000+
 
 MODULES = {"plant": "pam_hybrid_sim.plant_node", "planner": "pam_hybrid_control.planner_node",
@@ -976,8 +975,9 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
                        mode: str = "pressure") -> dict[str, Any]:
     """SIGKILL the planner ``into`` s into a throw: the plant must go to the safe state
     (P_ref = 0, tau_m = 0) one command timeout after the last command's time; measured in
-    ticks from the newest command stamp this client saw to the stamp of the plant's
-    safe-state diagnostics. The monitor must still close a record (end: timeout)."""
+    ticks from the time the plant's last command covers (``commands_cover_until_ns`` in its
+    diagnostics) to the stamp of its safe-state diagnostics, and also from the newest command
+    this client saw. The monitor must still close a record (end: timeout)."""
     for topic in (MOTOR_COMMAND, PRESSURE_COMMAND, DIAGNOSTICS):
         client.subscribe(topic)
     answer = request_throw(client, cluster, mode)
@@ -993,14 +993,18 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
     sent = [ns(m.header.stamp) for t in (MOTOR_COMMAND, PRESSURE_COMMAND)
             for m in client.subscribe(t).items if ns(m.header.stamp) >= start_ns]
     values = diag_values(diag)
-    safe_ns, last_ns = ns(diag.header.stamp), max(sent)
-    ticks = (safe_ns - last_ns) / PERIOD_NS
+    safe_ns = ns(diag.header.stamp)
+    # From the plant's own view of the last command (its stamp, or its arrival if later);
+    # the newest command this client saw may be older: under load, what the planner had
+    # not yet delivered to this slower reader died with it.
+    ticks = (safe_ns - int(values["commands_cover_until_ns"])) / PERIOD_NS
+    seen_ticks = (safe_ns - max(sent)) / PERIOD_NS
     later = [ns(d.header.stamp) for d in client.subscribe(DIAGNOSTICS).since(diag_mark)]
     assert values["held_p_ref_pa"] in ("0.0", "0") and values["held_tau_m_nm"] in ("0.0", "0"), \
         values
-    # One timeout after the newest command (its stamp: it was sent ahead), give or take the
-    # command that reached the plant but not this client.
-    assert TIMEOUT_TICKS - 1 <= ticks <= TIMEOUT_TICKS + 2, (ticks, values)
+    # One timeout after the last command, rounded up to a whole tick.
+    assert TIMEOUT_TICKS <= ticks <= TIMEOUT_TICKS + 1, (ticks, values)
+    assert seen_ticks >= ticks - 0.01, (seen_ticks, ticks)
     # Venting: the measured pressure only falls from then on.
     pressures = client.wait_for_messages(PAM_PRESSURE, 10, 30.0, process=cluster.procs["plant"],
                                          predicate=lambda m: ns(m.header.stamp) > safe_ns)
@@ -1013,7 +1017,9 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
     assert summary["end_reason"] == "timeout" and summary["command_timeouts"] >= 1, summary
     cluster.wait_ready(client, "planner")
     return {"into_s": into, "throw_id": throw_id, "safe_ticks": ticks,
-            "safe_ms": round(ticks * PERIOD * 1e3, 1), "record": summary.get("record_path"),
+            "safe_ms": round(ticks * PERIOD * 1e3, 1),
+            "ticks_since_last_command_seen_here": round(seen_ticks, 2),
+            "record": summary.get("record_path"),
             "diagnostics_after": len(later)}
 
 
