@@ -245,16 +245,18 @@ def request_throw(client: RosTestClient, cluster: Cluster, mode: str | None = No
     reset(client, cluster)
     first = time.monotonic()
     deadline = max(cluster.started_at.get(n, 0.0) for n in ("planner", "plant")) + SETTLE
+    retried = False
     while True:
         response = client.call(PLAN_THROW, timeout=PLAN_TIMEOUT,
                                process=cluster.procs["planner"])
         if response.success:
-            if time.monotonic() > first + 0.1:
+            if retried:
                 cluster.settle_s.append(round(time.monotonic() - first, 2))
             return json.loads(response.message)
         if not (response.message.startswith("no fresh measurement")
                 and time.monotonic() < deadline):
             raise AssertionError(f"throw refused: {response.message}")
+        retried = True
         client.spin_for(0.5)
 
 
