@@ -77,7 +77,7 @@ class Soak:
             figures = run()
         except AssertionError as err:
             row.failures += 1
-            row.errors.append(str(err).splitlines()[0][:300] if str(err) else repr(err))
+            row.errors.append(str(err)[:3000] if str(err) else repr(err))
             self.cluster.heal(self.client)
             return None
         except Exception as err:  # noqa: BLE001 - a broken scenario is a failed trial too
@@ -100,7 +100,7 @@ class Soak:
         for figures in row.figures[-3:]:
             print("   ", json.dumps(figures, default=str)[:600], flush=True)
         for error in row.errors[:5]:
-            print("   FAILED:", error, flush=True)
+            print("   FAILED:", error.splitlines()[0][:300], flush=True)
         print(f"   {row.trials} trials, {row.failures} failed, "
               f"{time.monotonic() - started:.0f} s", flush=True)
 
