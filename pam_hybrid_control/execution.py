@@ -189,3 +189,35 @@ class CommandStream:
             out.append(Command(k, self.stamp(k), float(p_ref), float(tau_m)))
             self.next_index += 1
         return out
+
+
+# -- what ends a running throw early --------------------------------------------------
+
+# Plant status keys (diagnostics) whose change mid-throw means the plant is not the one,
+# or not in the state, that the plan was started on.
+_PLANT_CHANGES = {"instance": "the plant restarted (new instance {after})",
+                  "resets": "the plant was reset mid-throw",
+                  "clock_jumps": "the plant fell behind its clock and skipped time"}
+
+
+def plant_change(before: dict[str, str], after: dict[str, str]) -> str:
+    """Why the plant status ``after`` (diagnostics key/values) ends a throw started
+    with the plant at ``before``, or "" if it does not."""
+    for key, text in _PLANT_CHANGES.items():
+        if key in before and key in after and before[key] != after[key]:
+            return text.format(before=before[key], after=after[key])
+    return ""
+
+
+def deviation_problem(theta_plan: np.ndarray, step: int, theta: float, limit: float) -> str:
+    """Why a measured angle ``theta`` [rad] at plan step ``step`` ends the throw: farther
+    than ``limit`` [rad] from ``theta_plan`` (N+1,) (0: no limit), or not finite."""
+    if not math.isfinite(theta):
+        return f"measured angle is {theta!r}"
+    if limit <= 0 or not 0 <= step < len(theta_plan):
+        return ""
+    error = theta - float(theta_plan[step])
+    if abs(error) > limit:
+        return (f"measured angle {theta:+.3f} rad is {error:+.3f} rad off the plan at step "
+                f"{step} (execution.abort_deviation_theta = {limit:g} rad)")
+    return ""

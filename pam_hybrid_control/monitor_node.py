@@ -66,7 +66,6 @@ from pam_hybrid_msgs_py import (
     PLAN_EVENTS,
     PLAN_PAM,
     PLAN_REFERENCE,
-    PLANT_NODE,
     PRESSURE_COMMAND,
     SERVICE_QOS,
     TOPICS,
@@ -78,6 +77,7 @@ from pam_hybrid_msgs_py import (
     parse_event,
     parse_joint_state,
     parse_motor_command,
+    parse_plant_status,
     parse_pressure,
     parse_trajectory,
 )
@@ -149,18 +149,16 @@ def _qos_dict(topic: Topic) -> dict[str, int]:
 
 def parse_counters(msg: Any) -> dict[str, int] | None:
     """The plant counters of a DiagnosticArray (status ``pam_plant``), or None."""
-    for status in msg.status:
-        if status.name != PLANT_NODE:
+    status = parse_plant_status(msg)
+    if status is None:
+        return None
+    counters = {}
+    for key in COUNTERS:
+        try:
+            counters[key] = int(status[key])
+        except (KeyError, ValueError):
             continue
-        counters = {}
-        for pair in status.values:
-            if pair.key in COUNTERS:
-                try:
-                    counters[pair.key] = int(pair.value)
-                except ValueError:
-                    continue
-        return counters
-    return None
+    return counters
 
 
 class MonitorNode(Node):

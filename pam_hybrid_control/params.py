@@ -111,7 +111,9 @@ MODEL_SCHEMA: dict[str, Spec] = {
     "model.gravity": _nonneg("m/s^2", "gravity g"),
     "model.gravity_sign": _num("", "sign s of the gravity torque s m g l sin(theta)",
                                -1.0, 1.0),
-    "model.control_period": _pos("s", "control and planning period dt", high=1.0),
+    # At least 1 ms: a node's timers cannot keep a faster period (rclpy, one thread).
+    "model.control_period": Spec(float, "s", "control and planning period dt", low=0.001,
+                                 high=1.0),
     "model.pressure_low_mpa": _pos("MPa", "pressure P_l of the fitted curve f_l"),
     "model.pressure_high_mpa": _pos("MPa", "pressure P_u of the fitted curve f_u"),
     "model.force_low_coeffs": Spec(list, "N", "[a_l, b_l, c_l] of f_l(alpha)", length=3),
@@ -187,6 +189,8 @@ PLANNER_SCHEMA: dict[str, Spec] = {
     "execution.start_delay": _nonneg("s", "from the end of planning to the first command's time"),
     "execution.measurement_timeout": _pos("s", "measurement silence that refuses or aborts "
                                           "a throw"),
+    "execution.abort_deviation_theta": _nonneg("rad", "a measured angle this far from the plan "
+                                               "aborts the throw (0: never)"),
     "execution.start_tolerance_theta": _pos("rad", "allowed angle offset from the start state"),
     "execution.start_tolerance_theta_dot": _pos("rad/s", "allowed velocity at the start"),
     "execution.start_tolerance_pressure_mpa": _pos("MPa", "allowed pressure offset at the "
@@ -329,16 +333,18 @@ def _check_planner(p: dict[str, Any], period: float) -> None:
         raise ParameterError("parameter 'solver.burst_max_duration': must be at least "
                              "solver.burst_min_duration")
     if p["solver.burst_max_duration"] > p["task.horizon"]:
-        raise ParameterError("parameter 'solver.burst_max_duration': longer than the horizon")
+        raise ParameterError(f"parameter 'solver.burst_max_duration': "
+                             f"{p['solver.burst_max_duration']:g} s is longer than the horizon "
+                             f"(task.horizon = {p['task.horizon']:g} s)")
     horizon, via = p["task.horizon"], p["task.via_time"]
     if via >= horizon:
         raise ParameterError(f"parameter 'task.via_time': {via:g} s must lie inside the "
-                             f"horizon (0, {horizon:g}) s")
+                             f"horizon (0, {horizon:g}) s of task.horizon")
     for name in ("task.horizon", "task.via_time"):
         steps = p[name] / period
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
             raise ParameterError(f"parameter '{name}': {p[name]:g} s is not a whole number "
-                                 f"of control periods ({period:g} s)")
+                                 f"of control periods (model.control_period = {period:g} s)")
     if p["task.horizon"] / period > 100000:
         raise ParameterError("parameter 'task.horizon': more than 100000 control periods")
 

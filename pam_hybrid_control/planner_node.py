@@ -23,6 +23,7 @@ from rclpy.node import Node
 from rclpy.task import Future
 
 from pam_hybrid_msgs_py import (
+    DIAGNOSTICS,
     JOINT_NAME,
     JOINT_STATES,
     MOTOR_COMMAND,
@@ -40,20 +41,31 @@ from pam_hybrid_msgs_py import (
     motor_command_msg,
     pa_from_mpa,
     parse_joint_state,
+    parse_plant_status,
     parse_pressure,
     pressure_msg,
     trajectory_msg,
 )
 
 from . import params as P
-from .execution import SAFE_COMMAND, CommandStream, Controller, ExecutionConfig
+from .execution import (
+    SAFE_COMMAND,
+    CommandStream,
+    Controller,
+    ExecutionConfig,
+    deviation_problem,
+    plant_change,
+)
 from .model import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT, rk4_step
 from .planner import Plan, plan_throw
 from .ros_params import declare_node_parameters, run_node
+from .ros_queue import take_delivered
 
 # How long a first request waits for the first joint state: services can be discovered
 # before the planner's subscription has matched the plant's publisher.
 DISCOVERY_TIMEOUT = 5.0  # s
+# Bound on the measurements taken per topic before a stream tick judges them.
+MEASUREMENT_DEPTH = 1000
 
 
 @dataclass
@@ -85,13 +97,18 @@ class PlannerNode(Node):
         self._cache: tuple[str, Plan] | None = None  # (what it was planned for, the plan)
         self._throw_id = ""
         self._stream_timer = None
+        self._plant_status: dict[str, str] | None = None  # the plant's latest diagnostics
+        self._plant_problem = ""  # a change of the plant that ends the running throw
         # Planning takes seconds: it runs here, off the executor's thread, so that
         # measurements, parameters and refusals of a second request go on meanwhile.
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planning")
-        self.create_subscription(JOINT_STATES.type, JOINT_STATES.name, self._on_joint_state,
-                                 JOINT_STATES.qos)
-        self.create_subscription(PAM_PRESSURE.type, PAM_PRESSURE.name, self._on_pressure,
-                                 PAM_PRESSURE.qos)
+        self._measurement_subs = [
+            self.create_subscription(JOINT_STATES.type, JOINT_STATES.name,
+                                     self._on_joint_state, JOINT_STATES.qos),
+            self.create_subscription(PAM_PRESSURE.type, PAM_PRESSURE.name, self._on_pressure,
+                                     PAM_PRESSURE.qos),
+            self.create_subscription(DIAGNOSTICS.type, DIAGNOSTICS.name, self._on_plant_status,
+                                     DIAGNOSTICS.qos)]
         self._pub_pressure = self.create_publisher(PRESSURE_COMMAND.type, PRESSURE_COMMAND.name,
                                                    PRESSURE_COMMAND.qos)
         self._pub_motor = self.create_publisher(MOTOR_COMMAND.type, MOTOR_COMMAND.name,
@@ -123,6 +140,18 @@ class PlannerNode(Node):
     def _on_pressure(self, msg: Any) -> None:
         _, pressure = parse_pressure(msg)
         self._measured.pressure, self._measured.pressure_received = pressure, time.monotonic()
+
+    def _on_plant_status(self, msg: Any) -> None:
+        """A restart, reset or clock jump of the plant stamped after the throw's start
+        ends the throw (on the next stream tick); earlier ones are the past."""
+        status = parse_plant_status(msg)
+        if status is None:
+            return
+        previous, self._plant_status = self._plant_status, status
+        stream = self._stream
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        if stream is not None and previous is not None and stamp >= stream.start - 1e-9:
+            self._plant_problem = self._plant_problem or plant_change(previous, status)
 
     def _start_state_problem(self) -> str:
         """Why the arm is not ready for a throw, or "" if it is."""
@@ -295,6 +324,7 @@ class PlannerNode(Node):
             u_max=plan.spec.u_max, period=plan.period, config=execution,
             step=lambda x, u: rk4_step(x, u, data.dt, data.arm, data.force))
         with self._busy_lock:
+            self._plant_problem = ""
             self._controller = controller
             self._stream = CommandStream(plan.horizon, start, plan.period,
                                          self.store.get("execution.lead_time"),
@@ -315,15 +345,33 @@ class PlannerNode(Node):
         stream = self._stream
         if stream is None:
             return
+        # Judge (and feed back) what has arrived, not what the executor got to yet.
+        for sub in self._measurement_subs:
+            take_delivered(sub, MEASUREMENT_DEPTH)
         now = self._now()
-        silent = time.monotonic() - self._measured.joint_received
-        if silent > self.store.get("execution.measurement_timeout") and now > stream.start:
-            self._end_stream("aborted", f"no joint state for {silent:.3f} s (plant lost?)")
+        problem = self._execution_problem(stream, now)
+        if problem:
+            self._end_stream("aborted", problem)
             return
         for command in stream.due(now):
             self._send(command.stamp, command.p_ref, command.tau_m)
         if stream.done:
             self._end_stream("finished", "")
+
+    def _execution_problem(self, stream: CommandStream, now: float) -> str:
+        """Why the running throw must stop now, or "": the measurements stopped, the plant
+        restarted, was reset or skipped time, or the arm left the plan."""
+        silent = time.monotonic() - self._measured.joint_received
+        if silent > self.store.get("execution.measurement_timeout") and now > stream.start:
+            return f"no joint state for {silent:.3f} s (plant lost?)"
+        if self._plant_problem:
+            return self._plant_problem
+        measured, controller = self._measured_step(), self._controller
+        if measured is None or controller is None:
+            return ""
+        step, x = measured
+        return deviation_problem(controller.x_plan[:, THETA], step, float(x[THETA]),
+                                 self.store.get("execution.abort_deviation_theta"))
 
     def _send(self, stamp: float, p_ref: float, tau_m: float) -> None:
         self._pub_pressure.publish(pressure_msg(stamp, p_ref))

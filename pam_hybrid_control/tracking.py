@@ -8,7 +8,8 @@ Alignment: a sample stamped ``t`` belongs to plan step
 ``k = round((t - start_time) / period)``; only ``0 <= k <= N`` counts. When two
 samples fall on the same step (jitter), the one closest to the step's time is
 kept. The plan has N + 1 points (k = 0..N): a throw is *complete* when every
-one of them was measured and the throw was neither aborted nor stopped.
+one of them was measured, the planner said it finished, and the plant neither
+timed out waiting for commands nor skipped time during it.
 
 Applied motor torque: the plant holds, at each tick, the newest command whose
 stamp has come, saturated to its limit. The tracker does the same from the
@@ -35,7 +36,7 @@ import numpy as np
 _STAMP_TOLERANCE = 1e-3
 
 # Plant counters whose increase during a throw goes into the summary.
-COUNTERS = ("saturations", "rejected_commands", "command_timeouts")
+COUNTERS = ("saturations", "rejected_commands", "command_timeouts", "clock_jumps", "resets")
 
 # Ways a throw ends.
 END_FINISHED = "finished"
@@ -353,6 +354,30 @@ class ThrowTracker:
         return {"theta": _finite_or_none(self._theta[k] - target[0]),
                 "theta_dot": _finite_or_none(self._theta_dot[k] - target[1])}
 
+    def _incomplete_reason(self) -> str | None:
+        """Why the throw did not run as planned from start to end, or None if it did:
+        every sample measured, the planner's finished event, no command timeout, lost
+        plant time or reset (a planner killed mid-throw leaves every sample but no
+        commands)."""
+        n, end_reason = self.plan.horizon, self.end_reason
+        if end_reason in (END_ABORTED, END_STOPPED):
+            return f"{end_reason}: {self.end_detail}" if self.end_detail else end_reason
+        if end_reason is None:
+            return "throw still running"
+        if not self.all_seen():
+            return f"{n + 1 - self.samples} of {n + 1} samples missing"
+        if end_reason != END_FINISHED:
+            return ("no 'finished' event from the planner"
+                    + (f" ({self.end_detail})" if self.end_detail else ""))
+        why = {"command_timeouts": "the plant timed out waiting for commands",
+               "clock_jumps": "the plant fell behind its clock and skipped time",
+               "resets": "the plant was reset"}
+        for counter, text in why.items():
+            increase = self._counter_increase(counter)
+            if increase:
+                return f"{text} {increase} time(s) during the throw"
+        return None
+
     def summary(self) -> dict[str, Any]:
         """The throw summary (JSON-safe: plain numbers, None for what was not measured)."""
         plan = self.plan
@@ -374,16 +399,8 @@ class ThrowTracker:
         pressure_seen = ~np.isnan(pressure)
         tau_applied = self.applied_motor_torque()
         end_reason = self.end_reason
-        complete = self.all_seen() and end_reason in (END_FINISHED, END_TIMEOUT)
-        if complete:
-            incomplete_reason = None
-        elif end_reason in (END_ABORTED, END_STOPPED):
-            incomplete_reason = f"{end_reason}: {self.end_detail}" if self.end_detail \
-                else end_reason
-        elif end_reason is None:
-            incomplete_reason = "throw still running"
-        else:
-            incomplete_reason = f"{n + 1 - self.samples} of {n + 1} samples missing"
+        incomplete_reason = self._incomplete_reason()
+        complete = incomplete_reason is None
         summary = {
             "throw_id": plan.throw_id,
             "mode": plan.mode,

@@ -28,7 +28,7 @@ __all__ = [
     "mpa_from_pa", "to_time", "from_time", "to_duration", "from_duration", "pressure_msg",
     "parse_pressure",
     "joint_state_msg", "parse_joint_state", "motor_command_msg", "parse_motor_command",
-    "trajectory_msg", "parse_trajectory", "event_msg", "parse_event",
+    "trajectory_msg", "parse_trajectory", "event_msg", "parse_event", "parse_plant_status",
 ]
 
 PACKAGE = "pam_hybrid"
@@ -109,8 +109,10 @@ PLAN_EVENTS = Topic("plan/events", String, EVENT_QOS,
 TRACKING_ERROR = Topic("tracking/error", JointState, STREAM_QOS,
                        "position rad, velocity rad/s: measured minus planned")
 DIAGNOSTICS = Topic("diagnostics", DiagnosticArray, EVENT_QOS,
-                    "the plant's counters (saturations, rejected commands, command timeouts, "
-                    "safe state) as key/value pairs; at 2 Hz and on every change")
+                    "the plant's status (status name pam_plant): counters, safe state, "
+                    "held commands, instance as key/value pairs, stamp = plant time; "
+                    "at 2 Hz and on changes (at most 20 Hz; safe state, timeouts, resets "
+                    "and clock jumps at once)")
 TOPICS = (JOINT_STATES, PAM_PRESSURE, PRESSURE_COMMAND, MOTOR_COMMAND, PLAN_REFERENCE,
           PLAN_PAM, PLAN_EVENTS, TRACKING_ERROR, DIAGNOSTICS)
 
@@ -251,6 +253,15 @@ def parse_event(msg: String) -> dict[str, Any]:
     if not isinstance(event, dict) or "event" not in event or "throw_id" not in event:
         raise MessageError("plan event needs 'event' and 'throw_id'")
     return event
+
+
+def parse_plant_status(msg: DiagnosticArray) -> dict[str, str] | None:
+    """The key/value pairs of the plant's status (name ``pam_plant``) in a
+    ``DiagnosticArray``, or None if it holds none (docs/interfaces.md lists the keys)."""
+    for status in msg.status:
+        if status.name == PLANT_NODE:
+            return {pair.key: pair.value for pair in status.values}
+    return None
 
 
 def _json_default(value: Any) -> Any:

@@ -130,7 +130,8 @@ def check_start_state(values: dict[str, Any]) -> None:
     low, high = values["model.theta_lower"], values["model.theta_upper"]
     if not low <= theta <= high:
         raise ParameterError(f"parameter 'start.theta': {theta:g} rad lies outside the "
-                             f"movable range [{low:g}, {high:g}] rad")
+                             f"movable range [{low:g}, {high:g}] rad (model.theta_lower, "
+                             f"model.theta_upper)")
 
 
 class Sample(NamedTuple):
@@ -160,11 +161,14 @@ class Counters:
     rejected_commands: int = 0  # non-finite or malformed commands, never integrated
     command_timeouts: int = 0  # times the command stream went silent mid-throw
     ticks: int = 0  # control periods simulated
+    clock_jumps: int = 0  # times the plant fell too far behind and skipped time (lost ticks)
+    resets: int = 0  # calls of reset() after construction
     safe_state: bool = False  # holding P_ref = 0, tau_m = 0 after a timeout
 
     def as_dict(self) -> dict[str, Any]:
         return dict(saturations=self.saturations, rejected_commands=self.rejected_commands,
                     command_timeouts=self.command_timeouts, ticks=self.ticks,
+                    clock_jumps=self.clock_jumps, resets=self.resets,
                     safe_state=self.safe_state)
 
 
@@ -186,6 +190,7 @@ class Plant:
         self._ticks_since_anchor = 0
         self._period_ns = config.period_ns
         self.reset()
+        self.counters.resets = 0  # the initial state is not a reset
 
     @classmethod
     def from_sections(cls, shared: dict[str, Any], plant: dict[str, Any],
@@ -243,6 +248,11 @@ class Plant:
         command's stamp, or its arrival if later; the command timeout counts from here."""
         return self._last_activity_ns
 
+    @property
+    def safe_since_ns(self) -> int | None:
+        """Plant time [ns] of the tick at which the current safe state began, or None."""
+        return self._safe_since_ns if self.counters.safe_state else None
+
     def pop_events(self) -> list[str]:
         """Human-readable events since the last call (e.g. a command timeout), once each."""
         events, self._events = self._events, []
@@ -271,12 +281,16 @@ class Plant:
         self._last_activity_ns = self.time_ns
         self._safe_since_ns = self.time_ns
         self.counters.safe_state = False
+        self.counters.resets += 1
         self._rng = np.random.default_rng(self._config.seed)
         self._sample = self._make_sample()
         return self._sample
 
-    def reanchor(self, now_ns: int) -> None:
-        """Move the plant clock to ``now_ns`` keeping the state (after a long stall)."""
+    def reanchor(self, now_ns: int, jump: bool = True) -> None:
+        """Move the plant clock to ``now_ns`` keeping the state; ``jump``: time is skipped
+        (after a long stall, counted in ``clock_jumps``), not the first anchoring."""
+        if jump:
+            self.counters.clock_jumps += 1
         self._anchor_ns = int(now_ns)
         self._ticks_since_anchor = 0  # mid-throw, the jump ends the throw with a timeout
 

@@ -11,6 +11,7 @@ with the plant time, the counters on ``diagnostics`` at 2 Hz and on a change
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 from builtin_interfaces.msg import Time
@@ -19,6 +20,7 @@ from rclpy.node import Node
 
 from pam_hybrid_control import params as P
 from pam_hybrid_control.ros_params import declare_node_parameters, run_node
+from pam_hybrid_control.ros_queue import take_delivered
 from pam_hybrid_msgs_py import (
     DIAGNOSTICS,
     JOINT_STATES,
@@ -95,6 +97,9 @@ class PlantNode(Node):
         self._last_counters: dict[str, Any] = {}
         self._last_diagnostics_ns = 0
         self._anchored = False
+        # Which process this is: a planner tells a restarted plant from a live one by it.
+        self._instance = f"{os.getpid()}-{self._now_ns()}"
+        self._max_lag_ns = 0  # worst lateness of a tick since the last reset
         self._publish_diagnostics()
         cfg = self._plant.config
         self.get_logger().info(
@@ -117,10 +122,11 @@ class PlantNode(Node):
         if not self._anchored:
             # Anchor at the first tick, not at construction: the executor may start
             # spinning a while after the node was built.
-            self._plant.reanchor(now)
+            self._plant.reanchor(now, jump=False)
             self._anchored = True
             return
         lag = now - self._plant.time_ns
+        self._max_lag_ns = max(self._max_lag_ns, lag - self._plant.config.period_ns)
         if lag > MAX_LAG_NS:
             self.get_logger().warning(f"plant fell {lag / NS_PER_S:.2f} s behind the clock; "
                                       "re-anchoring its time")
@@ -131,24 +137,11 @@ class PlantNode(Node):
         self._after_change()
 
     def _take_delivered_commands(self) -> None:
-        """Run the command callbacks for every message already delivered, before a tick.
-
-        After a late timer callback the executor would run the timer (it yields
-        timers first) before the queued command callbacks, one message per
-        wait; catching up then would apply commands stamped for the missed
-        ticks too late. Taking them here (same callback group, so never
-        concurrently with the executor's own take) keeps them on time.
-        """
+        """Take every command already delivered before a tick: catching up after a late
+        timer callback would otherwise apply commands stamped for the missed ticks too
+        late (see :mod:`pam_hybrid_control.ros_queue`)."""
         for sub in self._command_subs:
-            for _ in range(STREAM_DEPTH):
-                try:
-                    with sub.handle:
-                        taken = sub.handle.take_message(sub.msg_type, sub.raw)
-                except Exception:  # destroyed at shutdown, or an rclpy without this API
-                    return
-                if taken is None:
-                    break
-                sub.callback(taken[0])
+            take_delivered(sub, STREAM_DEPTH)
 
     def _on_pressure_command(self, msg) -> None:
         try:
@@ -181,6 +174,7 @@ class PlantNode(Node):
         # The plant clock stays on its grid (it is locked to the ROS clock already):
         # stamps keep advancing by exactly dt across a reset.
         self._plant.reset()  # published from the next tick on (never two samples per stamp)
+        self._max_lag_ns = 0
         theta, theta_dot, pressure = self._plant.config.start
         response.success = True
         response.message = (f"reset to theta={theta:g} rad, theta_dot={theta_dot:g} rad/s, "
@@ -222,7 +216,8 @@ class PlantNode(Node):
         if not force and counters == self._last_counters:
             return
         urgent = force or any(counters[k] != self._last_counters.get(k)
-                              for k in ("safe_state", "command_timeouts"))
+                              for k in ("safe_state", "command_timeouts", "clock_jumps",
+                                        "resets"))
         if urgent or self._now_ns() - self._last_diagnostics_ns >= DIAGNOSTICS_MIN_INTERVAL_NS:
             self._publish_diagnostics()
 
@@ -243,10 +238,12 @@ class PlantNode(Node):
         else:
             status.level = DiagnosticStatus.OK
             status.message = "running a throw" if plant.throw_active else "idle"
-        values = {**counters, "throw_active": plant.throw_active,
+        values = {**counters, "instance": self._instance, "throw_active": plant.throw_active,
                   "pending_commands": plant.pending, "held_p_ref_pa": pa_from_mpa(p_ref),
                   "held_tau_m_nm": tau_m, "plant_time_s": f"{plant.time:.6f}",
-                  "commands_cover_until_ns": plant.commands_cover_until_ns}
+                  "commands_cover_until_ns": plant.commands_cover_until_ns,
+                  "safe_since_ns": plant.safe_since_ns or 0,
+                  "max_tick_lag_ms": round(self._max_lag_ns / 1e6, 3)}
         status.values = [KeyValue(key=k, value=_text(v)) for k, v in values.items()]
         array = DiagnosticArray()
         array.header.stamp = _time_msg(plant.time_ns)

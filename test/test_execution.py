@@ -8,6 +8,8 @@ from pam_hybrid_control.execution import (
     CommandStream,
     Controller,
     ExecutionConfig,
+    deviation_problem,
+    plant_change,
 )
 
 N = 4
@@ -95,3 +97,22 @@ def test_stream_releases_each_command_a_lead_ahead_then_the_safe_command():
 def test_stream_never_releases_a_non_finite_command():
     stream = CommandStream(2, 0.0, 0.004, 0.0, source=lambda k: (float("nan"), 1.0))
     assert all((c.p_ref, c.tau_m) == SAFE_COMMAND for c in stream.due(1.0))
+
+
+def test_a_restart_reset_or_clock_jump_of_the_plant_ends_a_throw():
+    before = {"instance": "12-100", "resets": "3", "clock_jumps": "0", "saturations": "0"}
+    assert plant_change(before, dict(before, saturations="5")) == ""  # not a change of plant
+    assert "restarted" in plant_change(before, dict(before, instance="13-200"))
+    assert "reset" in plant_change(before, dict(before, resets="4"))
+    assert "skipped time" in plant_change(before, dict(before, clock_jumps="1"))
+    assert plant_change({}, before) == ""  # an older plant without these keys: no judgement
+
+
+def test_the_arm_leaving_the_plan_ends_a_throw():
+    theta_plan = X_PLAN[:, 0]
+    assert deviation_problem(theta_plan, 2, 0.03 + 0.099, 0.1) == ""
+    assert "off the plan at step 2" in deviation_problem(theta_plan, 2, 0.03 + 0.101, 0.1)
+    assert deviation_problem(theta_plan, 2, 5.0, 0.0) == ""  # 0: no limit
+    assert deviation_problem(theta_plan, -1, 5.0, 0.1) == ""  # before the start
+    assert deviation_problem(theta_plan, N + 1, 5.0, 0.1) == ""  # after the end
+    assert "nan" in deviation_problem(theta_plan, 2, float("nan"), 0.1)

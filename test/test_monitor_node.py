@@ -187,7 +187,7 @@ def test_a_throw_is_tracked_summarised_and_recorded(ros_client, node_process, tm
     start_throw(ros_client, "throw-a", start)
     play_plant(ros_client, start, range(N + 1))
     errors = wait_errors(ros_client, start, N + 1, monitor)
-    ros_client.publish(DIAGNOSTICS, diagnostics(saturations=7, timeouts=1))
+    ros_client.publish(DIAGNOSTICS, diagnostics(saturations=7, timeouts=0))
     ros_client.publish(PLAN_EVENTS, event_msg({"event": "finished", "throw_id": "throw-a",
                                                "end_time": start + N * PERIOD}))
 
@@ -210,7 +210,7 @@ def test_a_throw_is_tracked_summarised_and_recorded(ros_client, node_process, tm
     assert summary["sum_P_MPa"] == pytest.approx(N * P_MPA)
     assert summary["planned_sum_P_MPa"] == pytest.approx(N * 0.2)
     assert summary["sum_abs_tau_m_Nm"] == pytest.approx(N * TAU_M)
-    assert summary["saturations"] == 3 and summary["command_timeouts"] == 1
+    assert summary["saturations"] == 3 and summary["command_timeouts"] == 0
     assert summary["plan"] == {"status": "test", "iterations": 0}
 
     # The record folder, finalised (no partial left) and matching the service.

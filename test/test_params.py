@@ -47,6 +47,7 @@ def test_defaults_are_model_md_values():
     (PLANNER_NODE, ["solver", "max_iterations"], 2.5, "solver.max_iterations"),
     (PLANNER_NODE, ["task", "horizon"], 3.001, "task.horizon"),          # not whole periods
     (PLANNER_NODE, ["solver", "starts", "torque"], ["guess"], "solver.starts.torque"),
+    (ALL_NODES, ["model", "control_period"], 0.0005, "model.control_period"),  # < 1 ms
 ])
 def test_bad_values_are_rejected_with_their_key(tmp_path, section, key, value, needle):
     def edit(document):
@@ -57,6 +58,18 @@ def test_bad_values_are_rejected_with_their_key(tmp_path, section, key, value, n
 
     with pytest.raises(ParameterError, match=needle.replace(".", r"\.")):
         load_params(write_config(tmp_path, edit))
+
+
+@pytest.mark.parametrize("overrides,names", [
+    ({"task.horizon": 2.0}, ("task.via_time", "task.horizon")),
+    ({"solver.burst_max_duration": 3.5}, ("solver.burst_max_duration", "task.horizon")),
+    ({"model.control_period": 0.007}, ("task.horizon", "model.control_period")),
+    ({"model.theta_upper": -0.7}, ("model.theta_upper", "model.theta_lower")),
+])
+def test_a_cross_check_names_both_parameters(overrides, names):
+    with pytest.raises(ParameterError) as refused:
+        apply_overrides(load_params(), overrides)
+    assert all(name in str(refused.value) for name in names), str(refused.value)
 
 
 def test_unknown_and_missing_keys(tmp_path):

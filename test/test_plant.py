@@ -201,6 +201,7 @@ def test_silence_mid_throw_goes_to_the_safe_state_once(base: P.Params) -> None:
             safe_at = sample
     assert safe_at is not None
     assert safe_at.stamp_ns == last + timeout_ns  # the first tick with 100 ms of silence
+    assert plant.safe_since_ns == safe_at.stamp_ns == plant.commands_cover_until_ns + timeout_ns
     assert (safe_at.p_ref, safe_at.tau_m) == (0.0, 0.0)
     assert plant.counters.command_timeouts == 1
     events = plant.pop_events()
@@ -249,11 +250,23 @@ def test_reset_clears_pending_commands_and_reseeds(base: P.Params) -> None:
     plant = make_plant(base, **{"mismatch.pressure_noise_pa": 2000.0})
     first = [plant.tick().pressure for _ in range(10)]
     plant.command_torque(None, 1.0, stamp_ns=plant.time_ns + 5 * dt_ns(plant))
+    assert plant.counters.resets == 0  # construction is not a reset
     plant.reset(now_ns=T0)
-    assert plant.pending == 0 and plant.time_ns == T0
+    assert plant.pending == 0 and plant.time_ns == T0 and plant.counters.resets == 1
     again = [plant.tick() for _ in range(10)]
     assert all(s.tau_m == 0.0 and s.theta == 0.0 for s in again)
     assert [s.pressure for s in again] == first
+
+
+def test_a_clock_jump_is_counted_and_ends_a_throw_in_the_safe_state(base: P.Params) -> None:
+    plant = make_plant(base)
+    plant.reanchor(T0, jump=False)  # the first anchoring
+    _stream(plant, 10, 0.3, 0.5)
+    assert plant.counters.clock_jumps == 0
+    plant.reanchor(plant.time_ns + 2 * NS_PER_S)  # the process stalled for 2 s
+    plant.tick()
+    assert plant.counters.clock_jumps == 1 and plant.counters.safe_state
+    assert plant.held == (0.0, 0.0)
 
 
 def test_mismatch_scales_change_the_response(base: P.Params) -> None:

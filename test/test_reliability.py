@@ -617,8 +617,8 @@ def fuzz_parameters(client: RosTestClient, cluster: Cluster, name: str, examples
     ``name`` ("planner" or "plant") through its real parameter services.
 
     Every change must be either accepted, leaving values that ``params.validate_section``
-    accepts and that equal what was sent, or refused with a reason naming a parameter and
-    every value unchanged; the node must stay up. An accepted change is put back (one
+    accepts and that equal what was sent, or refused with a reason naming a parameter of
+    the change and every value unchanged; the node must stay up. An accepted change is put back (one
     atomic set) so that examples stay independent. Deterministic: hypothesis is
     derandomized (fixed seed), no example database.
     """
@@ -663,10 +663,10 @@ def fuzz_parameters(client: RosTestClient, cluster: Cluster, name: str, examples
         else:
             stats["rejected"] += 1
             reason = result.reason
-            named = [n for n in set(names) | set(sent) if f"'{n}" in reason or f"['{n}" in reason]
-            if not named:
-                failures.append(f"{what}: refused with a reason that names no parameter: "
-                                f"{reason!r}")
+            # The reason names a parameter of this change (a cross-check names both sides).
+            if not any(n in reason for n in sent):
+                failures.append(f"{what}: refused with a reason that names none of its "
+                                f"parameters: {reason!r}")
             moved = {n: (baseline[n], after[n]) for n in names if after[n] != baseline[n]}
             if moved:
                 failures.append(f"{what}: refused ({reason}) but values changed: {moved}")

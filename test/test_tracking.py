@@ -120,7 +120,7 @@ def test_summary_matches_hand_computed_metrics():
     tracker.add_motor_command(START + 0.010, 0.5)
     tracker.add_motor_command(START + 0.002, math.nan)  # rejected by the plant: ignored
     fill(tracker)
-    tracker.add_counters({"saturations": 5, "rejected_commands": 0, "command_timeouts": 1})
+    tracker.add_counters({"saturations": 5, "rejected_commands": 0, "command_timeouts": 0})
     tracker.close("finished")
     s = tracker.summary()
 
@@ -142,7 +142,7 @@ def test_summary_matches_hand_computed_metrics():
     # Applied tau_m per tick: 1, -2 (clipped), -2 (held), 0.5 -> 1 + 2 + 2 + 0.5.
     assert s["sum_abs_tau_m_Nm"] == pytest.approx(5.5)
     assert s["planned_sum_abs_tau_m_Nm"] == pytest.approx(2.0)
-    assert (s["saturations"], s["rejected_commands"], s["command_timeouts"]) == (2, 0, 1)
+    assert (s["saturations"], s["rejected_commands"], s["command_timeouts"]) == (2, 0, 0)
     assert (s["mode"], s["execution"], s["throw_id"]) == ("pressure", "feedforward", "t1")
     assert s["plan"]["status"] == "converged"
     json.dumps(s, allow_nan=False)  # plain JSON
@@ -208,6 +208,29 @@ def test_stopped_throw_is_incomplete_even_with_every_sample():
     s = tracker.summary()
     assert s["complete"] is False and s["end_reason"] == "stopped"
     assert "monitor shut down" in s["incomplete_reason"]
+
+
+def test_every_sample_without_a_finished_event_is_incomplete():
+    # A planner killed mid-throw: the plant went on (safe state) and every sample came.
+    tracker = ThrowTracker(make_plan())
+    fill(tracker)
+    tracker.close("timeout", "no 'finished' event within 1 s after the horizon")
+    s = tracker.summary()
+    assert s["complete"] is False and s["end_reason"] == "timeout"
+    assert s["incomplete_reason"].startswith("no 'finished' event from the planner")
+
+
+@pytest.mark.parametrize(("counter", "why"), [("command_timeouts", "timed out waiting"),
+                                              ("clock_jumps", "skipped time"),
+                                              ("resets", "was reset")])
+def test_a_plant_timeout_or_clock_jump_during_the_throw_makes_it_incomplete(counter, why):
+    tracker = ThrowTracker(make_plan())
+    tracker.set_baseline_counters({counter: 2})
+    fill(tracker)
+    tracker.add_counters({counter: 3})
+    tracker.close("finished")
+    s = tracker.summary()
+    assert s["complete"] is False and why in s["incomplete_reason"] and s[counter] == 1
 
 
 def test_an_empty_throw_is_json_safe_with_nulls():
