@@ -31,7 +31,7 @@ $(WARMED): $(INSTALLED) $(KERNEL_SOURCES) config/pam_hybrid.yaml
 	@touch $@
 
 test: setup
-	$(VPY) -m pytest -q test --ignore=test/test_reliability.py
+	$(VPY) -m pytest -q test
 
 lint: setup
 	$(VENV)/bin/ruff check .
@@ -42,12 +42,10 @@ demo: setup
 bench: setup
 	$(VPY) benchmarks/run.py
 
-# Endurance and fault scripts through the real nodes (minutes); see docs/reliability.md.
+# Endurance and fault scripts through the real nodes (~25 minutes); see docs/reliability.md.
+# Their short versions are part of `make test` (test/test_reliability.py).
 .PHONY: soak
-# The fault and endurance scripts, and the fault tests (issue 5, still in progress: they
-# are timing-sensitive on a loaded 2-core machine, so they stay out of `make test` for now).
 soak: setup
-	$(VPY) -m pytest -q test/test_reliability.py
 	$(VPY) benchmarks/soak.py
 
 compare: setup

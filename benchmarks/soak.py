@@ -4,7 +4,8 @@
 Starts the plant, planner and monitor as real processes on a ROS domain of its own and runs
 every reliability scenario of docs/reliability.md many times: 1000+ random parameter changes
 per node, every class of bad params file on every executable, a 10 s flood of bad commands
-at 1 kHz, unreachable targets, 20 planner kills mid-throw, plant restarts, monitor
+at 1 kHz, unreachable targets, 20 planner kills mid-throw, plant restarts and resets, an
+arm that leaves its plan, monitor
 SIGTERM/SIGINT/SIGKILL mid-throw, unusable record folders (a real full disk when it may
 mount a tmpfs), 50 concurrent throw requests, and 100 consecutive throws alternating the
 cost modes. Minutes, not hours (about 20 on a quiet 2-core machine).
@@ -163,6 +164,18 @@ class Soak:
             if figures is not None and not figures.get("record"):
                 row.lost(1)
 
+    def plant_resets(self, row: Row) -> None:
+        row.records_lost = 0
+        for k in range(self.scale(5, 1)):
+            figures = self.trial(row, lambda t=0.3 + 0.6 * k: self.R.plant_reset_trial(
+                self.client, self.cluster, t))
+            if figures is not None and not figures.get("throw_id"):
+                row.lost(1)
+
+    def deviations(self, row: Row) -> None:
+        for limit in (0.02, 0.1)[:self.scale(2, 1)]:
+            self.trial(row, lambda x=limit: self.R.deviation_trial(self.client, self.cluster, x))
+
     def monitor_stops(self, sig: int) -> Callable[[Row], None]:
         def body(row: Row) -> None:
             row.records_lost = 0
@@ -237,6 +250,8 @@ class Soak:
             ("unreachable targets", self.unreachable),
             ("planner SIGKILL mid-throw", self.planner_kills),
             ("plant restarted mid-throw", self.plant_restarts),
+            ("plant reset mid-throw", self.plant_resets),
+            ("arm leaves the plan", self.deviations),
             ("monitor SIGTERM mid-throw", self.monitor_stops(signal.SIGTERM)),
             ("monitor SIGINT mid-throw", self.monitor_stops(signal.SIGINT)),
             ("monitor SIGKILL mid-throw", self.monitor_stops(signal.SIGKILL)),

@@ -58,6 +58,7 @@ from pam_hybrid_msgs_py import (
     MessageError,
     motor_command_msg,
     parse_event,
+    parse_plant_status,
     pressure_msg,
 )
 
@@ -201,11 +202,7 @@ def now_ns(client: RosTestClient) -> int:
     return client.node.get_clock().now().nanoseconds
 
 
-def diag_values(msg: Any) -> dict[str, str] | None:
-    for status in msg.status:
-        if status.name == PLANT_NODE:
-            return {kv.key: kv.value for kv in status.values}
-    return None
+diag_values = parse_plant_status
 
 
 def plant_counters(client: RosTestClient, cluster: Cluster) -> dict[str, str]:
@@ -923,10 +920,13 @@ def command_flood(client: RosTestClient, cluster: Cluster, seconds: float,
     assert plant.running, f"the plant died:\n{plant.log_tail()}"
     assert not moved, f"bad commands moved the arm: {moved[:3]}"
     assert not pressurised, "bad commands pressurised the muscle"
-    # Each counted once, as what it is; none lost unless the plant stalled (figures).
+    # Each counted once, as what it is. The command topics keep the last 100 messages
+    # (0.1 s at 1 kHz): none may be lost unless the plant process fell that far behind.
+    figures["plant_max_tick_lag_ms"] = float(after["max_tick_lag_ms"])
     assert rejected <= expected["rejected"] and saturated <= expected["saturated"], figures
-    assert rejected >= 0.95 * expected["rejected"], figures
-    assert saturated >= 0.95 * expected["saturated"], figures
+    if figures["plant_max_tick_lag_ms"] < 50.0:
+        assert rejected >= 0.95 * expected["rejected"], figures
+        assert saturated >= 0.95 * expected["saturated"], figures
     assert len(window) >= 200 * seconds, figures
     assert set(steps) == {PERIOD_NS}, f"joint-state stamps skipped or repeated ticks: {figures}"
     assert all(per_second[s] == round(1 / PERIOD) for s in full_seconds), figures
@@ -984,6 +984,7 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
         client.subscribe(topic)
     answer = request_throw(client, cluster, mode)
     start, throw_id = answer["start_time"], answer["throw_id"]
+    jumps_before = plant_counters(client, cluster)["clock_jumps"]
     diag_mark = client.subscribe(DIAGNOSTICS).total
     wait_into_throw(client, cluster, start, into)
     assert cluster.kill("planner") == -signal.SIGKILL
@@ -995,17 +996,21 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
     sent = [ns(m.header.stamp) for t in (MOTOR_COMMAND, PRESSURE_COMMAND)
             for m in client.subscribe(t).items if ns(m.header.stamp) >= start_ns]
     values = diag_values(diag)
-    safe_ns = ns(diag.header.stamp)
-    # From the plant's own view of the last command (its stamp, or its arrival if later);
-    # the newest command this client saw may be older: under load, what the planner had
-    # not yet delivered to this slower reader died with it.
+    assert values["clock_jumps"] == jumps_before, \
+        f"the plant was starved and skipped time during the trial: {values}"
+    # Both in plant time, from the plant's own view: the tick the safe state began at, and
+    # what its last command covers (its stamp, or its arrival if later). The newest command
+    # this client saw may be older: what the planner had not yet delivered to this slower
+    # reader died with it.
+    safe_ns = int(values["safe_since_ns"])
     ticks = (safe_ns - int(values["commands_cover_until_ns"])) / PERIOD_NS
     seen_ticks = (safe_ns - max(sent)) / PERIOD_NS
     later = [ns(d.header.stamp) for d in client.subscribe(DIAGNOSTICS).since(diag_mark)]
     assert values["held_p_ref_pa"] in ("0.0", "0") and values["held_tau_m_nm"] in ("0.0", "0"), \
         values
-    # One timeout after the last command, rounded up to a whole tick.
-    assert TIMEOUT_TICKS <= ticks <= TIMEOUT_TICKS + 1, (ticks, values)
+    # One timeout after the last command, rounded up to a whole tick (command stamps are
+    # float seconds: +-0.1 us).
+    assert TIMEOUT_TICKS - 1e-3 <= ticks <= TIMEOUT_TICKS + 1 + 1e-3, (ticks, values)
     assert seen_ticks >= ticks - 0.01, (seen_ticks, ticks)
     # Venting: the measured pressure only falls from then on.
     pressures = client.wait_for_messages(PAM_PRESSURE, 10, 30.0, process=cluster.procs["plant"],
@@ -1018,8 +1023,10 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
     # throw as complete when every sample arrived; the plant counters tell what happened.)
     assert summary["end_reason"] == "timeout" and summary["command_timeouts"] >= 1, summary
     cluster.wait_ready(client, "planner")
-    return {"into_s": into, "throw_id": throw_id, "safe_ticks": ticks,
+    return {"into_s": into, "throw_id": throw_id, "safe_ticks": round(ticks, 4),
             "safe_ms": round(ticks * PERIOD * 1e3, 1),
+            "reported_after_ticks": round((ns(diag.header.stamp) - safe_ns) / PERIOD_NS, 2),
+            "plant_max_tick_lag_ms": float(values["max_tick_lag_ms"]),
             "ticks_since_last_command_seen_here": round(seen_ticks, 2),
             "record": summary.get("record_path"),
             "diagnostics_after": len(later)}
@@ -1043,10 +1050,11 @@ def plant_restart_trial(client: RosTestClient, cluster: Cluster, into: float = 1
                        cluster.procs["planner"])
     reaction = time.monotonic() - killed_at
     assert event["event"] == "aborted", f"the planner did not abort: {event}"
-    assert "joint state" in event.get("reason", ""), event
+    # Silence first, as a process restart takes seconds; a new plant instance would do too.
+    assert any(w in event.get("reason", "") for w in ("joint state", "restarted")), event
     summary = wait_summary(client, cluster, throw_id)
     assert summary["complete"] is False and summary["end_reason"] == "aborted", summary
-    assert "joint state" in (summary.get("aborted_reason") or ""), summary
+    assert summary.get("aborted_reason") == event["reason"], summary
     record = Path(summary["record_path"])
     check_record(record)
     cluster.wait_ready(client, "plant")
@@ -1056,6 +1064,52 @@ def plant_restart_trial(client: RosTestClient, cluster: Cluster, into: float = 1
             "abort_after_s": round(reaction, 2), "reason": event["reason"],
             "measurement_gap_s": round((ns(first_new.header.stamp) - last_old) * 1e-9, 2),
             "record": str(record)}
+
+
+def plant_reset_trial(client: RosTestClient, cluster: Cluster, into: float = 1.0) -> dict[str, Any]:
+    """Call ``/pam_plant/reset`` ``into`` s into a throw (the arm jumps back to the start,
+    the stream of joint states never pauses): the planner must abort at once, saying why,
+    and the monitor must close the record as aborted."""
+    answer = request_throw(client, cluster, "pressure")
+    start, throw_id = answer["start_time"], answer["throw_id"]
+    wait_into_throw(client, cluster, start, into)
+    response = client.call(RESET, process=cluster.procs["plant"])
+    assert response.success, response.message
+    reset_ns = now_ns(client)
+    event = wait_event(client, throw_id, ("aborted", "finished"), 60.0, cluster.procs["planner"])
+    assert event["event"] == "aborted", f"the planner did not abort: {event}"
+    assert "reset" in event.get("reason", ""), event
+    summary = wait_summary(client, cluster, throw_id)
+    assert summary["complete"] is False and summary["end_reason"] == "aborted", summary
+    check_record(Path(summary["record_path"]))
+    return {"into_s": into, "throw_id": throw_id, "reason": event["reason"],
+            "abort_after_ms": round((event["end_time"] - reset_ns * 1e-9) * 1e3, 1)}
+
+
+def deviation_trial(client: RosTestClient, cluster: Cluster,
+                    limit: float = 0.02) -> dict[str, Any]:
+    """A plant that differs from the model (``hardware_like``) and a tight
+    ``execution.abort_deviation_theta``: the planner must abort the throw once the arm is
+    ``limit`` rad off the plan and vent; both parameters are put back."""
+    set_param(client, PLANT_NODE, "mismatch.preset", "hardware_like")
+    set_param(client, PLANNER_NODE, "execution.abort_deviation_theta", limit)
+    try:
+        answer = request_throw(client, cluster, "pressure")
+        throw_id = answer["throw_id"]
+        event = wait_event(client, throw_id, ("aborted", "finished"), 60.0,
+                           cluster.procs["planner"])
+        assert event["event"] == "aborted", f"the planner did not abort: {event}"
+        assert "off the plan" in event.get("reason", ""), event
+        summary = wait_summary(client, cluster, throw_id)
+        assert summary["end_reason"] == "aborted" and summary["complete"] is False, summary
+        # Measured before the abort: within one tick of the limit (plus the one-tick delay).
+        assert summary["max_abs_error_theta_rad"] >= limit, summary
+    finally:
+        set_param(client, PLANNER_NODE, "execution.abort_deviation_theta",
+                  DEFAULTS.planner["execution.abort_deviation_theta"])
+        set_param(client, PLANT_NODE, "mismatch.preset", DEFAULTS.plant["mismatch.preset"])
+    return {"throw_id": throw_id, "reason": event["reason"],
+            "aborted_after_s": round(event["end_time"] - answer["start_time"], 3)}
 
 
 def monitor_stop_trial(client: RosTestClient, cluster: Cluster, sig: int,
@@ -1373,6 +1427,16 @@ def test_planner_killed_mid_throw_leaves_the_plant_safe_within_its_timeout(
 def test_plant_restarted_mid_throw_aborts_the_throw_and_its_record(
         nodes: Cluster, ros_client: RosTestClient) -> None:
     plant_restart_trial(ros_client, nodes)
+
+
+def test_plant_reset_mid_throw_aborts_the_throw_and_its_record(
+        nodes: Cluster, ros_client: RosTestClient) -> None:
+    plant_reset_trial(ros_client, nodes)
+
+
+def test_the_arm_leaving_the_plan_aborts_the_throw(
+        nodes: Cluster, ros_client: RosTestClient) -> None:
+    deviation_trial(ros_client, nodes)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
