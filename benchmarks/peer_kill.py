@@ -9,9 +9,9 @@ per transport: trials, stalls over 100 ms, worst and median lag.
 
     python benchmarks/peer_kill.py --trials 40 --transports shm UDPv4
 
-``shm`` is Fast DDS's default (shared memory and UDP; the plant node itself picks UDPv4
-unless ``FASTDDS_BUILTIN_TRANSPORTS`` is set, see docs/reliability.md), ``UDPv4`` sets
-``FASTDDS_BUILTIN_TRANSPORTS=UDPv4`` for every process.
+``shm`` is Fast DDS's default (shared memory and UDP: ``FASTDDS_BUILTIN_TRANSPORTS=DEFAULT``),
+``UDPv4`` sets ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4`` for the plant and the peer. Figures and
+what they mean: docs/reliability.md ("What the figures mean on a shared machine").
 """
 
 from __future__ import annotations
@@ -79,9 +79,7 @@ def run(transport: str, trials: int, seed: int) -> list[float]:
     worst lag since the reset came before the kill: the peer's start)."""
     from pam_hybrid_msgs_py import DIAGNOSTICS, RESET, parse_plant_status
 
-    extra = {} if transport == "shm" else {"FASTDDS_BUILTIN_TRANSPORTS": transport}
-    if transport == "shm":
-        extra["FASTDDS_BUILTIN_TRANSPORTS"] = "DEFAULT"
+    extra = {"FASTDDS_BUILTIN_TRANSPORTS": "DEFAULT" if transport == "shm" else transport}
     rng = random.Random(seed)
     lags, starts = [], []
     with tempfile.TemporaryDirectory(prefix="pam_peer_kill_") as work:
