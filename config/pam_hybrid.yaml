@@ -43,6 +43,7 @@
 
 pam_planner:
   ros__parameters:
+    lock_memory: true              # mlockall: keep every page in RAM, so that no page fault pauses the node
     task:
       mode: pressure               # pressure (proposed, eqs. 24-27) | torque (conventional, eqs. 20-23)
       horizon: 3.0                 # s, T_f (Fig. 4)
@@ -108,6 +109,7 @@ pam_planner:
 
 pam_plant:
   ros__parameters:
+    lock_memory: true              # mlockall: keep every page in RAM, so that no page fault pauses the node
     substeps: 4                    # RK4 substeps per control period (1 ms)
     command_timeout: 0.1           # s, no command this long during a throw -> safe state
     extra_delay_ticks: 0           # deliberate input delay for experiments, whole periods
@@ -138,6 +140,7 @@ pam_plant:
 
 pam_monitor:
   ros__parameters:
+    lock_memory: true              # mlockall: keep every page in RAM, so that no page fault pauses the node
     record_dir: runs               # where each throw's record folder is written (relative: to the monitor's working folder)
     end_margin: 1.0                # s, after the horizon: wait this long for 'finished' and the last samples, then close
     close_delay: 0.1               # s, keep recording this long after a throw finished (trailing messages)

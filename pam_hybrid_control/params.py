@@ -134,6 +134,8 @@ MODEL_SCHEMA: dict[str, Spec] = {
 }
 
 PLANNER_SCHEMA: dict[str, Spec] = {
+    "lock_memory": Spec(bool, "", "lock the process's memory in RAM (mlockall), so that "
+                        "no page fault pauses it"),
     "task.mode": Spec(str, "", "cost mode", choices=COST_MODES),
     "task.horizon": _pos("s", "horizon T_f", high=60.0),
     "task.via_time": _pos("s", "via-point time T_th"),
@@ -198,6 +200,8 @@ PLANNER_SCHEMA: dict[str, Spec] = {
 }
 
 PLANT_SCHEMA: dict[str, Spec] = {
+    "lock_memory": Spec(bool, "", "lock the process's memory in RAM (mlockall), so that "
+                        "no page fault pauses it"),
     "substeps": Spec(int, "", "RK4 substeps per control period", low=1, high=1000),
     "command_timeout": _pos("s", "command silence that triggers the safe state"),
     "extra_delay_ticks": Spec(int, "ticks", "deliberate input delay", low=0, high=1000),
@@ -213,6 +217,8 @@ PLANT_SCHEMA: dict[str, Spec] = {
 }
 
 MONITOR_SCHEMA: dict[str, Spec] = {
+    "lock_memory": Spec(bool, "", "lock the process's memory in RAM (mlockall), so that "
+                        "no page fault pauses it"),
     "record_dir": Spec(str, "", "folder that receives one record folder per throw"),
     "end_margin": _pos("s", "how long after the plan's horizon to wait for the 'finished' "
                        "event and the last samples before closing a throw", high=60.0),

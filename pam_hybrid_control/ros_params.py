@@ -35,6 +35,7 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 
 from . import params as P
+from . import realtime
 
 __all__ = ["ParameterStore", "declare_node_parameters", "guard_parameter_services", "run_node",
            "describe"]
@@ -200,7 +201,25 @@ def declare_node_parameters(
     node.add_on_set_parameters_callback(on_set)
     node.add_post_set_parameters_callback(post_set)
     guard_parameter_services(node)
+    if "lock_memory" in schema:
+        _apply_memory_lock(node, store.get("lock_memory"))
+
+        def relock(changed: list[str]) -> None:
+            if "lock_memory" in changed:
+                _apply_memory_lock(node, store.get("lock_memory"))
+
+        store.on_change(relock)
     return store
+
+
+def _apply_memory_lock(node: Node, lock: bool) -> None:
+    """Lock (or unlock) the process's memory as the ``lock_memory`` parameter says; a lock
+    that the system refuses is a warning, not an error (the node runs unlocked)."""
+    problem = realtime.lock_memory() if lock else realtime.unlock_memory()
+    if problem:
+        node.get_logger().warning(f"lock_memory: {problem}; page faults may pause this node")
+    elif lock:
+        node.get_logger().info(f"lock_memory: {realtime.locked_kb()} kB locked in RAM")
 
 
 _VALID_TYPES = frozenset(t.value for t in Parameter.Type)
