@@ -5,9 +5,10 @@ Starts the real plant node and, N times, a small peer process that does what the
 on the wire (reads joint states, pressure and diagnostics, sends zero commands at 250 Hz);
 kills it with SIGKILL after a random fraction of a second and reads the plant's worst tick
 lateness since the trial's reset (``max_tick_lag_ms`` in its diagnostics). Prints one line
-per transport: trials, stalls over 100 ms, worst and median lag.
+per configuration (DDS transport, the plant's ``lock_memory``): trials, stalls over 100 ms,
+worst and median lag.
 
-    python benchmarks/peer_kill.py --trials 40 --transports shm UDPv4
+    python benchmarks/peer_kill.py --trials 40 --transports shm UDPv4 --lock-memory false true
 
 ``shm`` is Fast DDS's default (shared memory and UDP: ``FASTDDS_BUILTIN_TRANSPORTS=DEFAULT``),
 ``UDPv4`` sets ``FASTDDS_BUILTIN_TRANSPORTS=UDPv4`` for the plant and the peer. Figures and
@@ -74,7 +75,7 @@ def spin_watching(client: ros_harness.RosTestClient, seconds: float) -> float:
     return gap
 
 
-def run(transport: str, trials: int, seed: int) -> list[float]:
+def run(transport: str, lock: bool, trials: int, seed: int) -> list[float]:
     """The plant's worst tick lag [ms] caused by each of ``trials`` peer kills (0 when the
     worst lag since the reset came before the kill: the peer's start)."""
     from pam_hybrid_msgs_py import DIAGNOSTICS, RESET, parse_plant_status
@@ -83,8 +84,12 @@ def run(transport: str, trials: int, seed: int) -> list[float]:
     rng = random.Random(seed)
     lags, starts = [], []
     with tempfile.TemporaryDirectory(prefix="pam_peer_kill_") as work:
-        plant = ros_harness.NodeProcess("pam_hybrid_sim.plant_node", work, name="plant",
-                                        env=extra).start()
+        # A node's own section in a params file beats -p: the override is a second file.
+        overlay = Path(work) / "plant_overlay.yaml"
+        overlay.write_text("pam_plant:\n  ros__parameters:\n"
+                           f"    lock_memory: {str(lock).lower()}\n")
+        plant = ros_harness.NodeProcess("pam_hybrid_sim.plant_node", work, name="plant", env=extra,
+                                        ros_args=["--params-file", str(overlay)]).start()
         client = ros_harness.RosTestClient("pam_peer_kill")
 
         def lag_since(mark_ns: int) -> float:
@@ -117,15 +122,17 @@ def run(transport: str, trials: int, seed: int) -> list[float]:
         finally:
             client.destroy()
             plant.stop()
-    print(f"  {transport}: worst lag while the peer started and ran: {max(starts):.1f} ms",
-          flush=True)
+    print(f"  {transport}, lock_memory {lock}: worst lag while the peer started and ran: "
+          f"{max(starts):.1f} ms", flush=True)
     return lags
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--trials", type=int, default=40)
-    parser.add_argument("--transports", nargs="+", default=["shm", "UDPv4"])
+    parser.add_argument("--transports", nargs="+", default=["shm"], choices=["shm", "UDPv4"])
+    parser.add_argument("--lock-memory", nargs="+", default=["false", "true"],
+                        choices=["false", "true"], help="the plant's lock_memory parameter")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     ros_harness.configure_environment()
@@ -134,11 +141,12 @@ def main() -> None:
     rclpy.init()
     try:
         for transport in args.transports:
-            lags = run(transport, args.trials, args.seed)
-            stalls = sum(lag > 100.0 for lag in lags)
-            print(f"{transport:>6}: {len(lags)} peer kills, {stalls} plant stalls > 100 ms, "
-                  f"worst lag {max(lags):.1f} ms, median {statistics.median(lags):.1f} ms",
-                  flush=True)
+            for lock in args.lock_memory:
+                lags = run(transport, lock == "true", args.trials, args.seed)
+                stalls = sum(lag > 100.0 for lag in lags)
+                print(f"{transport}, lock_memory {lock}: {len(lags)} peer kills, {stalls} plant "
+                      f"stalls > 100 ms, worst lag {max(lags):.1f} ms, median "
+                      f"{statistics.median(lags):.1f} ms", flush=True)
     finally:
         rclpy.try_shutdown()
 

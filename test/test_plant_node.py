@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import os
+import resource
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -242,6 +244,28 @@ def test_bad_startup_parameter_exits_with_one_line(node_log_dir: Path) -> None:
     log = proc.log_text()
     assert "pam_plant_bad: error: parameter 'mismatch.inertia_scale'" in log
     assert "Traceback" not in log
+
+
+def _locked_kb(proc: NodeProcess) -> int:
+    assert proc.proc is not None
+    status = Path(f"/proc/{proc.proc.pid}/status").read_text()
+    return int(next(line.split()[1] for line in status.splitlines()
+                    if line.startswith("VmLck:")))
+
+
+def test_the_plant_locks_its_memory_and_unlocks_on_request(
+        plant: NodeProcess, ros_client: RosTestClient) -> None:
+    soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    if os.geteuid() == 0 or soft == resource.RLIM_INFINITY:
+        assert _locked_kb(plant) > 50_000  # every mapped page, libraries included
+        assert "kB locked in RAM" in plant.log_text()
+    else:  # refused by the system: said once, and the node runs on
+        assert "lock_memory: mlockall failed" in plant.log_text()
+    [result] = ros_client.set_parameters(PLANT_NODE, {"lock_memory": False})
+    assert result.successful, result.reason
+    assert _locked_kb(plant) == 0
+    [result] = ros_client.set_parameters(PLANT_NODE, {"lock_memory": True})
+    assert result.successful and plant.running
 
 
 def test_sigterm_stops_the_node_cleanly(plant: NodeProcess) -> None:
