@@ -43,6 +43,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from pam_hybrid_control import params as P
 from pam_hybrid_control.record import ThrowRecord, recover_partials
 from pam_hybrid_control.ros_params import declare_node_parameters, run_node
+from pam_hybrid_control.ros_queue import take_delivered
 from pam_hybrid_control.tracking import (
     COUNTERS,
     END_ABORTED,
@@ -83,6 +84,8 @@ from pam_hybrid_msgs_py import (
 )
 
 TIMER_PERIOD = 0.05  # s: how often open throws are checked for their end
+# Bound on the messages taken per topic at shutdown (a reader keeps at most 100).
+DRAIN_LIMIT = 1000
 # How often the open record's bag is flushed to the file: a killed monitor loses
 # at most this much of a throw (recover_partials salvages the rest).
 FLUSH_PERIOD = 0.5  # s
@@ -199,19 +202,20 @@ class MonitorNode(Node):
         self._error_pub = self.create_publisher(TRACKING_ERROR.type, TRACKING_ERROR.name,
                                                 TRACKING_ERROR.qos)
         self._error_topic = self.resolve_topic_name(TRACKING_ERROR.name)
+        self._subscriptions_in: list[Any] = []
         # Every project topic but our own output, which is written to the bag as it is
         # published (its DDS loopback could come after the throw closed).
         for topic in TOPICS:
             if topic is TRACKING_ERROR:
                 continue
             resolved = self.resolve_topic_name(topic.name)
-            self.create_subscription(
+            self._subscriptions_in.append(self.create_subscription(
                 topic.type, topic.name,
                 lambda data, info, t=topic, n=resolved: self._on_message(t, n, data, info),
                 topic.qos, raw=True, callback_group=data_group,
                 # No QoS-event handlers: each is one more entity in every wait of the
                 # executor, which wakes ~500 times a second for the plant's streams.
-                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False))
+                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False)))
         self.create_timer(TIMER_PERIOD, self._on_timer, callback_group=data_group)
         self.create_service(LAST_SUMMARY.type, LAST_SUMMARY.name, self._on_last_summary,
                             qos_profile=SERVICE_QOS,
@@ -533,7 +537,10 @@ class MonitorNode(Node):
 
     def close(self) -> None:
         """Finalise the open throw as stopped and wait for every record to be written
-        (called by :func:`run_node` after SIGTERM/SIGINT)."""
+        (called by :func:`run_node` after SIGTERM/SIGINT, the executor stopped). What DDS
+        delivered before the signal goes into the record first."""
+        for subscription in self._subscriptions_in:
+            take_delivered(subscription, DRAIN_LIMIT)
         with self._lock:
             if self._throw is not None:
                 self._close(END_STOPPED, "the monitor was shut down mid-throw")

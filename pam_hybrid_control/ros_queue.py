@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from rclpy.subscription import Subscription
+
 
 def take_delivered(subscription: Any, limit: int) -> int:
     """Run ``subscription``'s callback for each message already delivered to it (at most
@@ -28,6 +30,10 @@ def take_delivered(subscription: Any, limit: int) -> int:
             return taken_count
         if taken is None:
             break
-        subscription.callback(taken[0])
+        # As the executor calls it: with the message info if the callback takes it.
+        if subscription._callback_type is Subscription.CallbackType.MessageOnly:
+            subscription.callback(taken[0])
+        else:
+            subscription.callback(*taken)
         taken_count += 1
     return taken_count
