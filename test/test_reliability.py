@@ -1011,7 +1011,9 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
     # One timeout after the last command, rounded up to a whole tick (command stamps are
     # float seconds: +-0.1 us).
     assert TIMEOUT_TICKS - 1e-3 <= ticks <= TIMEOUT_TICKS + 1 + 1e-3, (ticks, values)
-    assert seen_ticks >= ticks - 0.01, (seen_ticks, ticks)
+    # The plant's view is never newer than the commands sent; a killed publisher's very last
+    # sample may reach this client and not the plant (or the other way round): one tick.
+    assert seen_ticks >= ticks - 1.01, (seen_ticks, ticks)
     # Venting: the measured pressure only falls from then on.
     pressures = client.wait_for_messages(PAM_PRESSURE, 10, 30.0, process=cluster.procs["plant"],
                                          predicate=lambda m: ns(m.header.stamp) > safe_ns)
