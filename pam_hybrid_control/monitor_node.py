@@ -81,6 +81,7 @@ from pam_hybrid_msgs_py import (
     parse_plant_status,
     parse_pressure,
     parse_trajectory,
+    recorder_qos,
 )
 
 TIMER_PERIOD = 0.05  # s: how often open throws are checked for their end
@@ -212,7 +213,7 @@ class MonitorNode(Node):
             self._subscriptions_in.append(self.create_subscription(
                 topic.type, topic.name,
                 lambda data, info, t=topic, n=resolved: self._on_message(t, n, data, info),
-                topic.qos, raw=True, callback_group=data_group,
+                recorder_qos(topic), raw=True, callback_group=data_group,
                 # No QoS-event handlers: each is one more entity in every wait of the
                 # executor, which wakes ~500 times a second for the plant's streams.
                 event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False)))

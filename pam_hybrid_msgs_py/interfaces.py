@@ -6,6 +6,7 @@ N m, pressures in Pa, stamps in ROS time. See docs/interfaces.md for the table.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from dataclasses import dataclass
@@ -24,7 +25,8 @@ __all__ = [
     "PAM_CHANNELS", "Topic", "Service", "JOINT_STATES", "PAM_PRESSURE",
     "PRESSURE_COMMAND", "MOTOR_COMMAND", "PLAN_REFERENCE", "PLAN_PAM", "PLAN_EVENTS",
     "TRACKING_ERROR", "DIAGNOSTICS", "PLAN_THROW", "RESET", "LAST_SUMMARY", "STREAM_QOS",
-    "PLAN_QOS", "EVENT_QOS", "SERVICE_QOS", "TOPICS", "MessageError", "pa_from_mpa",
+    "PLAN_QOS", "EVENT_QOS", "SERVICE_QOS", "RECORDER_DEPTH", "recorder_qos", "TOPICS",
+    "MessageError", "pa_from_mpa",
     "mpa_from_pa", "to_time", "from_time", "to_duration", "from_duration", "pressure_msg",
     "parse_pressure",
     "joint_state_msg", "parse_joint_state", "motor_command_msg", "parse_motor_command",
@@ -55,6 +57,10 @@ PLAN_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 SERVICE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
+# A recorder's readers (the monitor): 10 s of a 250 Hz stream. DDS fills a reader's queue
+# in its own threads, so a pause of the recording process loses nothing shorter than this;
+# the depth of a reader does not affect QoS compatibility.
+RECORDER_DEPTH = 2500
 # Throw events: a few kept for a monitor that starts late.
 EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                        reliability=ReliabilityPolicy.RELIABLE,
@@ -119,6 +125,13 @@ TOPICS = (JOINT_STATES, PAM_PRESSURE, PRESSURE_COMMAND, MOTOR_COMMAND, PLAN_REFE
 PLAN_THROW = Service("~/plan_throw", Trigger, PLANNER_NODE)
 RESET = Service("~/reset", Trigger, PLANT_NODE)
 LAST_SUMMARY = Service("~/last_summary", Trigger, MONITOR_NODE)
+
+
+def recorder_qos(topic: Topic) -> QoSProfile:
+    """``topic``'s QoS with a reader queue at least :data:`RECORDER_DEPTH` deep."""
+    qos = copy.copy(topic.qos)
+    qos.depth = max(qos.depth, RECORDER_DEPTH)
+    return qos
 
 
 class MessageError(ValueError):

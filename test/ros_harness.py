@@ -308,8 +308,12 @@ class RosTestClient:
         if topic.name not in self._subscriptions:
             store = Collector(self._keep)
             self._messages[topic.name] = store
+            # A recorder's deep reader queue: DDS fills it in its own threads, so this
+            # client loses nothing while busy (publishing a flood, checking a record).
+            from pam_hybrid_msgs_py import recorder_qos
+
             self._subscriptions[topic.name] = self.node.create_subscription(
-                topic.type, topic.name, store.append, topic.qos)
+                topic.type, topic.name, store.append, recorder_qos(topic))
         return self._messages[topic.name]
 
     def messages(self, topic: Any) -> list:

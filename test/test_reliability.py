@@ -21,6 +21,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -973,6 +974,11 @@ def unreachable_target(client: RosTestClient, cluster: Cluster, overrides: dict[
 # Faults
 
 
+class PlantPaused(AssertionError):
+    """The plant process paused for over a second (a clock jump): the trial measured the
+    machine, not the logic (docs/reliability.md, "What the figures mean ...")."""
+
+
 def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
                        mode: str = "pressure") -> dict[str, Any]:
     """SIGKILL the planner ``into`` s into a throw: the plant must go to the safe state
@@ -996,8 +1002,9 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
     sent = [ns(m.header.stamp) for t in (MOTOR_COMMAND, PRESSURE_COMMAND)
             for m in client.subscribe(t).items if ns(m.header.stamp) >= start_ns]
     values = diag_values(diag)
-    assert values["clock_jumps"] == jumps_before, \
-        f"the plant was starved and skipped time during the trial: {values}"
+    if values["clock_jumps"] != jumps_before:
+        raise PlantPaused(f"the plant process paused for over 1 s and skipped time during "
+                          f"the trial: {values}")
     # Both in plant time, from the plant's own view: the tick the safe state began at, and
     # what its last command covers (its stamp, or its arrival if later). The newest command
     # this client saw may be older: what the planner had not yet delivered to this slower
@@ -1129,10 +1136,12 @@ def monitor_stop_trial(client: RosTestClient, cluster: Cluster, sig: int,
     before = digest(earlier)
     answer = request_throw(client, cluster, "torque")
     start, throw_id = answer["start_time"], answer["throw_id"]
-    wait_into_throw(client, cluster, start, into)
+    # A monitor restarted by the previous trial may hear of the throw late (discovery):
+    # the signal comes `into` s after it opened the record, or after the start if later.
+    partial = client.wait_until(lambda: next(iter(root.glob(".*.partial")), None), 30.0,
+                                "the open record's partial folder", cluster.procs["monitor"])
+    wait_into_throw(client, cluster, max(start, now_ns(client) * 1e-9), into)
     if sig == signal.SIGKILL:
-        partial = client.wait_until(lambda: next(iter(root.glob(".*.partial")), None), 30.0,
-                                    "the open record's partial folder")
         # Killed once part of the throw is on disk (the bag is flushed every 0.5 s), not in
         # the instant the folder appears (then only an empty, nameless record is salvaged).
         client.wait_until(lambda: flushed_messages(partial) > 0, 30.0,
@@ -1423,7 +1432,18 @@ def test_an_unreachable_target_is_refused_and_nothing_streams(
 @pytest.mark.parametrize("into", [0.5, 2.2])
 def test_planner_killed_mid_throw_leaves_the_plant_safe_within_its_timeout(
         nodes: Cluster, ros_client: RosTestClient, into: float) -> None:
-    planner_kill_trial(ros_client, nodes, into)
+    # A planner's death pauses the plant process for whole seconds in a few % of the kills
+    # here (DDS, not our logic; the soak counts them as failures): then the trial is run
+    # again, at most twice, and the pause is reported.
+    for attempt in range(3):
+        try:
+            planner_kill_trial(ros_client, nodes, into)
+            return
+        except PlantPaused as paused:
+            if attempt == 2:
+                raise
+            warnings.warn(f"trial repeated: {paused}", stacklevel=1)
+            nodes.heal(ros_client)
 
 
 def test_plant_restarted_mid_throw_aborts_the_throw_and_its_record(
