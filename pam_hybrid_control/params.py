@@ -103,6 +103,10 @@ def _mismatch() -> dict[str, Spec]:
     }
 
 
+# Every node's own: keep the process's pages resident (pam_hybrid_control.realtime).
+_LOCK_MEMORY = Spec(bool, "", "lock the process's memory in RAM (mlockall), so that no page "
+                    "fault pauses it")
+
 MODEL_SCHEMA: dict[str, Spec] = {
     "model.mass": _pos("kg", "arm mass m"),
     "model.com_length": _pos("m", "centre-of-mass length l"),
@@ -134,8 +138,7 @@ MODEL_SCHEMA: dict[str, Spec] = {
 }
 
 PLANNER_SCHEMA: dict[str, Spec] = {
-    "lock_memory": Spec(bool, "", "lock the process's memory in RAM (mlockall), so that "
-                        "no page fault pauses it"),
+    "lock_memory": _LOCK_MEMORY,
     "task.mode": Spec(str, "", "cost mode", choices=COST_MODES),
     "task.horizon": _pos("s", "horizon T_f", high=60.0),
     "task.via_time": _pos("s", "via-point time T_th"),
@@ -200,8 +203,7 @@ PLANNER_SCHEMA: dict[str, Spec] = {
 }
 
 PLANT_SCHEMA: dict[str, Spec] = {
-    "lock_memory": Spec(bool, "", "lock the process's memory in RAM (mlockall), so that "
-                        "no page fault pauses it"),
+    "lock_memory": _LOCK_MEMORY,
     "substeps": Spec(int, "", "RK4 substeps per control period", low=1, high=1000),
     "command_timeout": _pos("s", "command silence that triggers the safe state"),
     "extra_delay_ticks": Spec(int, "ticks", "deliberate input delay", low=0, high=1000),
@@ -217,8 +219,7 @@ PLANT_SCHEMA: dict[str, Spec] = {
 }
 
 MONITOR_SCHEMA: dict[str, Spec] = {
-    "lock_memory": Spec(bool, "", "lock the process's memory in RAM (mlockall), so that "
-                        "no page fault pauses it"),
+    "lock_memory": _LOCK_MEMORY,
     "record_dir": Spec(str, "", "folder that receives one record folder per throw"),
     "end_margin": _pos("s", "how long after the plan's horizon to wait for the 'finished' "
                        "event and the last samples before closing a throw", high=60.0),

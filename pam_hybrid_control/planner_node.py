@@ -38,6 +38,7 @@ from pam_hybrid_msgs_py import (
     SERVICE_QOS,
     MessageError,
     event_msg,
+    from_time,
     motor_command_msg,
     pa_from_mpa,
     parse_joint_state,
@@ -149,8 +150,8 @@ class PlannerNode(Node):
             return
         previous, self._plant_status = self._plant_status, status
         stream = self._stream
-        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-        if stream is not None and previous is not None and stamp >= stream.start - 1e-9:
+        if stream is not None and previous is not None and \
+                from_time(msg.header.stamp) >= stream.start - 1e-9:
             self._plant_problem = self._plant_problem or plant_change(previous, status)
 
     def _start_state_problem(self) -> str:

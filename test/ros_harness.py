@@ -427,6 +427,31 @@ class RosTestClient:
             raise future.exception()
         return future.result()
 
+    def call_resending(self, service: Any, make_request: Callable[[], Any] | None = None,
+                       timeout: float = 120.0, process: NodeProcess | None = None,
+                       every: float = 2.0) -> Any:
+        """Call an idempotent ``service``, sending the request again every ``every`` s until
+        one is answered: after a SIGKILL, discovery lists the dead server for a while, and a
+        request matched only to it is never answered (service requests are volatile).
+        ``make_request()`` builds each request (default: an empty one)."""
+        srv_type, name = self._service(service)
+        proxy = self.wait_for_service(service, timeout, process)
+        state: dict[str, Any] = {"future": None, "sent": 0.0}
+
+        def answered() -> Any:
+            future = state["future"]
+            if future is not None and future.done():
+                return future.result()
+            if time.monotonic() - state["sent"] >= every:
+                if future is not None:
+                    proxy.remove_pending_request(future)
+                state["future"] = proxy.call_async(
+                    make_request() if make_request else srv_type.Request())
+                state["sent"] = time.monotonic()
+            return None
+
+        return self.wait_until(answered, timeout, f"an answer of '{name}'", process)
+
     def set_parameters(self, node_name: str, values: dict[str, Any],
                        timeout: float = DEFAULT_TIMEOUT) -> list:
         """Set parameters of ``node_name`` through its real ``set_parameters``

@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import json
 import signal
-import time
 from collections import Counter
 from pathlib import Path
 
@@ -127,27 +126,6 @@ def wait_summary(client, throw_id: str, monitor, timeout: float = 60.0) -> dict:
 
     client.wait_until(check, timeout, f"the summary of throw {throw_id}", monitor)
     return found
-
-
-def call_resending(client, service, process, timeout: float = 120.0, every: float = 2.0):
-    """Call ``service``, sending the request again every ``every`` s until answered: after
-    a SIGKILL, discovery lists the dead server for a while, and a request sent before the
-    new server was matched is never answered (service requests are volatile)."""
-    proxy = client.client(service)
-    state = {"future": None, "sent": 0.0}
-
-    def answered():
-        future = state["future"]
-        if future is not None and future.done():
-            return future.result()
-        if time.monotonic() - state["sent"] >= every:
-            if future is not None:
-                proxy.remove_pending_request(future)
-            state["future"] = proxy.call_async(service.type.Request())
-            state["sent"] = time.monotonic()
-        return None
-
-    return client.wait_until(answered, timeout, f"an answer of {service.full_name}", process)
 
 
 def records(root: Path) -> list[Path]:
@@ -324,7 +302,7 @@ def test_sigkill_leaves_earlier_records_intact_and_the_next_start_recovers(
     # (Discovery still lists the killed monitor's service for a while: wait on the folder.)
     ros_client.wait_until(lambda: not partial.exists(), 120.0, "the partial record salvaged",
                           second)
-    answer = call_resending(ros_client, LAST_SUMMARY, second)
+    answer = ros_client.call_resending(LAST_SUMMARY, process=second)
     assert answer.success is False and answer.message == "no throw recorded yet"
     recovered = [r for r in records(root) if r != done]
     assert len(recovered) == 1 and recovered[0].name.endswith("_torque")

@@ -130,8 +130,9 @@ class Cluster:
         request matched only to them is never answered) and its main service is up."""
         for name in names or tuple(MODULES):
             proc, node = self.procs[name], NODE_NAMES[name]
-            call_resending(client, (GetParameters, f"/{node}/get_parameters"),
-                           lambda: GetParameters.Request(names=["model.mass"]), timeout, proc)
+            client.call_resending((GetParameters, f"/{node}/get_parameters"),
+                                  lambda: GetParameters.Request(names=["model.mass"]), timeout,
+                                  proc)
             client.wait_for_service(SERVICES[name], timeout, process=proc)
             if name == "plant":
                 client.wait_for_messages(JOINT_STATES, 1, timeout, process=proc)
@@ -167,28 +168,6 @@ class Cluster:
     def stop_all(self) -> dict[str, int | None]:
         return {name: (proc.stop() if proc.running else proc.returncode)
                 for name, proc in self.procs.items()}
-
-
-def call_resending(client: RosTestClient, service: Any, make_request: Any,
-                   timeout: float = 120.0, process: NodeProcess | None = None,
-                   every: float = 2.0) -> Any:
-    """Call an idempotent ``service`` (a Service or (type, name)), sending the request again
-    every ``every`` s until one is answered."""
-    proxy = client.wait_for_service(service, timeout, process)
-    state: dict[str, Any] = {"future": None, "sent": 0.0}
-
-    def answered() -> Any:
-        future = state["future"]
-        if future is not None and future.done():
-            return future.result()
-        if time.monotonic() - state["sent"] >= every:
-            if future is not None:
-                proxy.remove_pending_request(future)
-            state["future"] = proxy.call_async(make_request())
-            state["sent"] = time.monotonic()
-        return None
-
-    return client.wait_until(answered, timeout, f"an answer of {service}", process)
 
 
 # --------------------------------------------------------------------------------------
