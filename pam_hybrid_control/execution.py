@@ -177,6 +177,11 @@ class CommandStream:
     def stamp(self, index: int) -> float:
         return self.start + index * self.period
 
+    def lag(self, now: float) -> float:
+        """How far [s] ``now`` is past the time of the next unreleased command (negative:
+        not due yet; -inf once every command is out)."""
+        return -math.inf if self.done else now - self.stamp(self.next_index)
+
     def due(self, now: float) -> list[Command]:
         """Every command not yet released whose release time (stamp - lead) has come."""
         out = []
@@ -194,10 +199,13 @@ class CommandStream:
 # -- what ends a running throw early --------------------------------------------------
 
 # Plant status keys (diagnostics) whose change mid-throw means the plant is not the one,
-# or not in the state, that the plan was started on.
+# or not in the state, that the plan was started on. A command timeout counts too: the
+# plant vented and zeroed the motor for a while, so the rest of the plan no longer fits.
 _PLANT_CHANGES = {"instance": "the plant restarted (new instance {after})",
                   "resets": "the plant was reset mid-throw",
-                  "clock_jumps": "the plant fell behind its clock and skipped time"}
+                  "clock_jumps": "the plant fell behind its clock and skipped time",
+                  "command_timeouts": "the plant timed out waiting for commands and went "
+                                      "to the safe state"}
 
 
 def plant_change(before: dict[str, str], after: dict[str, str]) -> str:
@@ -206,6 +214,17 @@ def plant_change(before: dict[str, str], after: dict[str, str]) -> str:
     for key, text in _PLANT_CHANGES.items():
         if key in before and key in after and before[key] != after[key]:
             return text.format(before=before[key], after=after[key])
+    return ""
+
+
+def lag_problem(stream: CommandStream, now: float, limit: float) -> str:
+    """Why ``stream`` must stop at ``now`` [s] instead of releasing what is due: its next
+    command's time is more than ``limit`` [s] past (the planner fell behind: a paused
+    process or an overloaded machine), so the plant would apply it late, or ""."""
+    lag = stream.lag(now)
+    if lag > limit:
+        return (f"the planner fell {lag:.3f} s behind its command stream at step "
+                f"{stream.next_index} (execution.max_command_lag = {limit:g} s)")
     return ""
 
 

@@ -55,6 +55,7 @@ from .execution import (
     Controller,
     ExecutionConfig,
     deviation_problem,
+    lag_problem,
     plant_change,
 )
 from .model import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT, rk4_step
@@ -143,8 +144,8 @@ class PlannerNode(Node):
         self._measured.pressure, self._measured.pressure_received = pressure, time.monotonic()
 
     def _on_plant_status(self, msg: Any) -> None:
-        """A restart, reset or clock jump of the plant stamped after the throw's start
-        ends the throw (on the next stream tick); earlier ones are the past."""
+        """A restart, reset, clock jump or command timeout of the plant stamped after the
+        throw's start ends the throw (on the next stream tick); earlier ones are the past."""
         status = parse_plant_status(msg)
         if status is None:
             return
@@ -361,12 +362,16 @@ class PlannerNode(Node):
 
     def _execution_problem(self, stream: CommandStream, now: float) -> str:
         """Why the running throw must stop now, or "": the measurements stopped, the plant
-        restarted, was reset or skipped time, or the arm left the plan."""
+        restarted, was reset, skipped time or timed out, this planner fell behind its
+        stream, or the arm left the plan."""
         silent = time.monotonic() - self._measured.joint_received
         if silent > self.store.get("execution.measurement_timeout") and now > stream.start:
             return f"no joint state for {silent:.3f} s (plant lost?)"
         if self._plant_problem:
             return self._plant_problem
+        late = lag_problem(stream, now, self.store.get("execution.max_command_lag"))
+        if late:
+            return late
         measured, controller = self._measured_step(), self._controller
         if measured is None or controller is None:
             return ""

@@ -9,6 +9,7 @@ from pam_hybrid_control.execution import (
     Controller,
     ExecutionConfig,
     deviation_problem,
+    lag_problem,
     plant_change,
 )
 
@@ -99,12 +100,14 @@ def test_stream_never_releases_a_non_finite_command():
     assert all((c.p_ref, c.tau_m) == SAFE_COMMAND for c in stream.due(1.0))
 
 
-def test_a_restart_reset_or_clock_jump_of_the_plant_ends_a_throw():
-    before = {"instance": "12-100", "resets": "3", "clock_jumps": "0", "saturations": "0"}
+def test_a_restart_reset_clock_jump_or_timeout_of_the_plant_ends_a_throw():
+    before = {"instance": "12-100", "resets": "3", "clock_jumps": "0", "saturations": "0",
+              "command_timeouts": "2"}
     assert plant_change(before, dict(before, saturations="5")) == ""  # not a change of plant
     assert "restarted" in plant_change(before, dict(before, instance="13-200"))
     assert "reset" in plant_change(before, dict(before, resets="4"))
     assert "skipped time" in plant_change(before, dict(before, clock_jumps="1"))
+    assert "safe state" in plant_change(before, dict(before, command_timeouts="3"))
     assert plant_change({}, before) == ""  # an older plant without these keys: no judgement
 
 
@@ -116,3 +119,14 @@ def test_the_arm_leaving_the_plan_ends_a_throw():
     assert deviation_problem(theta_plan, -1, 5.0, 0.1) == ""  # before the start
     assert deviation_problem(theta_plan, N + 1, 5.0, 0.1) == ""  # after the end
     assert "nan" in deviation_problem(theta_plan, 2, float("nan"), 0.1)
+
+
+def test_a_planner_that_falls_behind_its_stream_stops_instead_of_sending_late_commands():
+    stream = CommandStream(10, 1.0, 0.004, 0.004, source=lambda k: (0.1, 0.0))
+    assert lag_problem(stream, 0.9, 0.1) == ""  # before the start: nothing due yet
+    assert stream.lag(1.0) == 0.0
+    assert lag_problem(stream, 1.09, 0.1) == ""  # under 0.1 s late: tolerated
+    assert "0.150 s behind" in lag_problem(stream, 1.15, 0.1)
+    stream.due(1.15)  # once released, lateness counts from the next command
+    assert lag_problem(stream, 1.16, 0.1) == ""
+    assert "step 0" in lag_problem(CommandStream(10, 1.0, 0.004, 0.0, lambda k: (0, 0)), 2.0, 0.1)

@@ -23,6 +23,7 @@ import sys
 import time
 import warnings
 from collections import Counter
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -59,7 +60,9 @@ from pam_hybrid_msgs_py import (
     MessageError,
     motor_command_msg,
     parse_event,
+    parse_motor_command,
     parse_plant_status,
+    parse_pressure,
     pressure_msg,
 )
 
@@ -264,19 +267,20 @@ def wait_summary(client: RosTestClient, cluster: Cluster, throw_id: str,
 def wait_event(client: RosTestClient, throw_id: str, kinds: tuple[str, ...],
                timeout: float = 60.0, process: NodeProcess | None = None) -> dict:
     """A plan event of ``throw_id`` whose kind is in ``kinds`` (seen since subscribing)."""
-    store = client.subscribe(PLAN_EVENTS)
+    return client.wait_until(lambda: seen_event(client, throw_id, kinds), timeout,
+                             f"event {kinds} of {throw_id}", process)
 
-    def find() -> dict | None:
-        for msg in list(store.items):
-            try:
-                event = parse_event(msg)
-            except MessageError:
-                continue
-            if event.get("throw_id") == throw_id and event.get("event") in kinds:
-                return event
-        return None
 
-    return client.wait_until(find, timeout, f"event {kinds} of {throw_id}", process)
+def seen_event(client: RosTestClient, throw_id: str, kinds: tuple[str, ...]) -> dict | None:
+    """The first plan event of ``throw_id`` of a kind in ``kinds`` this client has seen."""
+    for msg in list(client.subscribe(PLAN_EVENTS).items):
+        try:
+            event = parse_event(msg)
+        except MessageError:
+            continue
+        if event.get("throw_id") == throw_id and event.get("event") in kinds:
+            return event
+    return None
 
 
 def finished_records(root: Path) -> list[Path]:
@@ -953,9 +957,42 @@ def unreachable_target(client: RosTestClient, cluster: Cluster, overrides: dict[
 # Faults
 
 
-class PlantPaused(AssertionError):
-    """The plant process paused for over a second (a clock jump): the trial measured the
-    machine, not the logic (docs/reliability.md, "What the figures mean ...")."""
+class NodePaused(AssertionError):
+    """A node process paused long enough to spoil the trial (the plant skipped time, or
+    the throw was aborted for a silence before the trial's fault came): the trial measured
+    the machine, not the logic (docs/reliability.md, "What the figures mean ...")."""
+
+
+# Abort reasons that mean a node process paused (the planner heard no joint state for its
+# measurement timeout, or the plant fell behind its clock), not a fault of the logic.
+PAUSE_REASONS = ("no joint state", "the plant fell behind its clock",
+                 "the plant timed out waiting for commands", "the planner fell")
+
+
+def repeat_on_pause(client: RosTestClient, cluster: Cluster, trial: Callable[..., Any],
+                    *args: Any, attempts: int = 3) -> Any:
+    """Run ``trial(client, cluster, *args)``; on NodePaused run it again (at most
+    ``attempts`` times in all), each repeat reported as a warning."""
+    for attempt in range(attempts):
+        try:
+            return trial(client, cluster, *args)
+        except NodePaused as paused:
+            if attempt == attempts - 1:
+                raise
+            warnings.warn(f"trial repeated: {paused}", stacklevel=2)
+            cluster.heal(client)
+
+
+def ended_before_fault(client: RosTestClient, throw_id: str) -> None:
+    """Raise if ``throw_id`` already ended although the trial's fault is still to come:
+    NodePaused when it was aborted for a pause (PAUSE_REASONS), else AssertionError."""
+    event = seen_event(client, throw_id, ("finished", "aborted"))
+    if event is None:
+        return
+    reason = event.get("reason", "")
+    if reason.startswith(PAUSE_REASONS):
+        raise NodePaused(f"throw {throw_id} aborted before the fault: {reason}")
+    raise AssertionError(f"throw {throw_id} ended before the fault: {event}")
 
 
 def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
@@ -982,7 +1019,7 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
             for m in client.subscribe(t).items if ns(m.header.stamp) >= start_ns]
     values = diag_values(diag)
     if values["clock_jumps"] != jumps_before:
-        raise PlantPaused(f"the plant process paused for over 1 s and skipped time during "
+        raise NodePaused(f"the plant process paused for over 1 s and skipped time during "
                           f"the trial: {values}")
     # Both in plant time, from the plant's own view: the tick the safe state began at, and
     # what its last command covers (its stamp, or its arrival if later). The newest command
@@ -1018,6 +1055,69 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
             "ticks_since_last_command_seen_here": round(seen_ticks, 2),
             "record": summary.get("record_path"),
             "diagnostics_after": len(later)}
+
+
+def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | None = 0.8,
+                        pause: float = 0.5) -> dict[str, Any]:
+    """Freeze the planner (SIGSTOP) for ``pause`` s, as a starved or swapped-out process
+    would be, ``into`` s into a throw (None: as soon as it answers, before the first
+    command). On waking it must abort the throw with the safe command instead of sending
+    the commands it owed (the plant could only apply them late). Mid-throw the plant goes
+    to the safe state after its command timeout meanwhile. The record: complete false, end
+    aborted. The planner's measurement timeout is lifted meanwhile, so that its own lag
+    check (``execution.max_command_lag``) is what catches the pause (mid-throw, the
+    plant's timeout report may come first)."""
+    for topic in (MOTOR_COMMAND, PRESSURE_COMMAND):
+        client.subscribe(topic)
+    set_param(client, PLANNER_NODE, "execution.measurement_timeout", 10 * pause)
+    try:
+        timeouts_before = int(plant_counters(client, cluster)["command_timeouts"])
+        answer = request_throw(client, cluster, "pressure")
+        start, throw_id = answer["start_time"], answer["throw_id"]
+        if into is not None:
+            wait_into_throw(client, cluster, start, into)
+        planner = cluster.procs["planner"].proc
+        assert planner is not None
+        planner.send_signal(signal.SIGSTOP)
+        stopped_ns = now_ns(client)
+        try:
+            client.spin_for(pause)
+        finally:
+            planner.send_signal(signal.SIGCONT)
+        event = wait_event(client, throw_id, ("aborted", "finished"), 60.0,
+                           cluster.procs["planner"])
+    finally:
+        set_param(client, PLANNER_NODE, "execution.measurement_timeout",
+                  DEFAULTS.planner["execution.measurement_timeout"])
+    assert event["event"] == "aborted", f"the planner did not abort: {event}"
+    counters = plant_counters(client, cluster)
+    if into is None:
+        assert stopped_ns < start * 1e9, "the planner was stopped after the throw began"
+        assert event["reason"].startswith("the planner fell"), event
+        assert "at step 0 " in event["reason"], event
+        assert int(counters["command_timeouts"]) == timeouts_before, counters
+    else:
+        assert event["reason"].startswith(("the planner fell", "the plant timed out")), event
+        assert int(counters["command_timeouts"]) == timeouts_before + 1, counters
+    client.drain()
+    # What the planner sent after it woke: only the safe command (the commands it released
+    # before the stop apply at most lead_time after it).
+    late = [(t.name, ns(m.header.stamp)) for t in (MOTOR_COMMAND, PRESSURE_COMMAND)
+            for m in client.subscribe(t).items
+            if ns(m.header.stamp) > stopped_ns + 50_000_000 and command_value(t, m) != 0.0]
+    assert not late, f"the planner sent commands it owed after waking: {late[:5]}"
+    summary = wait_summary(client, cluster, throw_id)
+    assert summary["complete"] is False and summary["end_reason"] == "aborted", summary
+    check_record(Path(summary["record_path"]))
+    return {"into_s": into, "pause_s": pause, "throw_id": throw_id, "reason": event["reason"],
+            "abort_after_stop_ms": round((event["end_time"] - stopped_ns * 1e-9) * 1e3, 1)}
+
+
+def command_value(topic: Any, msg: Any) -> float:
+    """P_ref [MPa] or tau_m [N m] of a command message of ``topic``."""
+    if topic is PRESSURE_COMMAND:
+        return parse_pressure(msg)[1]
+    return parse_motor_command(msg)[1]
 
 
 def plant_restart_trial(client: RosTestClient, cluster: Cluster, into: float = 1.0,
@@ -1117,14 +1217,26 @@ def monitor_stop_trial(client: RosTestClient, cluster: Cluster, sig: int,
     start, throw_id = answer["start_time"], answer["throw_id"]
     # A monitor restarted by the previous trial may hear of the throw late (discovery):
     # the signal comes `into` s after it opened the record, or after the start if later.
-    partial = client.wait_until(lambda: next(iter(root.glob(".*.partial")), None), 30.0,
-                                "the open record's partial folder", cluster.procs["monitor"])
+    client.subscribe(PLAN_EVENTS)
+
+    def unless_ended(predicate: Callable[[], Any]) -> Callable[[], Any]:
+        def check() -> Any:
+            value = predicate()
+            if not value:
+                ended_before_fault(client, throw_id)
+            return value
+        return check
+
+    partial = client.wait_until(unless_ended(lambda: next(iter(root.glob(".*.partial")), None)),
+                                30.0, "the open record's partial folder", cluster.procs["monitor"])
     wait_into_throw(client, cluster, max(start, now_ns(client) * 1e-9), into)
     if sig == signal.SIGKILL:
         # Killed once part of the throw is on disk (the bag is flushed every 0.5 s), not in
         # the instant the folder appears (then only an empty, nameless record is salvaged).
-        client.wait_until(lambda: flushed_messages(partial) > 0, 30.0,
+        client.wait_until(unless_ended(lambda: flushed_messages(partial) > 0), 30.0,
                           "the partial bag flushed", cluster.procs["monitor"])
+    client.drain()
+    ended_before_fault(client, throw_id)
     code = cluster.kill("monitor", sig)
     out: dict[str, Any] = {"signal": signal.Signals(sig).name, "throw_id": throw_id,
                            "exit": code}
@@ -1414,15 +1526,13 @@ def test_planner_killed_mid_throw_leaves_the_plant_safe_within_its_timeout(
     # A planner's death pauses the plant process for whole seconds in a few % of the kills
     # here (DDS, not our logic; the soak counts them as failures): then the trial is run
     # again, at most twice, and the pause is reported.
-    for attempt in range(3):
-        try:
-            planner_kill_trial(ros_client, nodes, into)
-            return
-        except PlantPaused as paused:
-            if attempt == 2:
-                raise
-            warnings.warn(f"trial repeated: {paused}", stacklevel=1)
-            nodes.heal(ros_client)
+    repeat_on_pause(ros_client, nodes, planner_kill_trial, into)
+
+
+@pytest.mark.parametrize("into", [None, 0.8], ids=["before the first command", "mid-throw"])
+def test_a_paused_planner_aborts_instead_of_sending_late_commands(
+        nodes: Cluster, ros_client: RosTestClient, into: float | None) -> None:
+    planner_pause_trial(ros_client, nodes, into)
 
 
 def test_plant_restarted_mid_throw_aborts_the_throw_and_its_record(
@@ -1443,7 +1553,9 @@ def test_the_arm_leaving_the_plan_aborts_the_throw(
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
 def test_monitor_stopped_mid_throw_leaves_only_whole_records(
         nodes: Cluster, ros_client: RosTestClient, sig: int) -> None:
-    monitor_stop_trial(ros_client, nodes, sig)
+    # A node process that pauses before the signal (a few % of the trials here) spoils the
+    # throw: the trial is then run again, at most twice, and the pause reported.
+    repeat_on_pause(ros_client, nodes, monitor_stop_trial, sig)
 
 
 @pytest.mark.parametrize("how", ["not a folder", "file size limit"])
@@ -1469,3 +1581,4 @@ def test_service_spam_runs_one_throw_and_refuses_the_others(spam: dict[str, Any]
 def test_service_spam_answers_every_caller(spam: dict[str, Any]) -> None:
     # Needs a service request queue deeper than rclpy's default of 10 (SERVICE_QOS).
     assert spam["unanswered"] == 0, spam
+
