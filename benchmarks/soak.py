@@ -176,6 +176,13 @@ class Soak:
         for limit in (0.02, 0.1)[:self.scale(2, 1)]:
             self.trial(row, lambda x=limit: self.R.deviation_trial(self.client, self.cluster, x))
 
+    def planner_pauses(self, row: Row) -> None:
+        for k in range(self.scale(6, 2)):
+            # Alternately before the first command and mid-throw, pauses of 0.5-1.0 s.
+            into = None if k % 2 == 0 else 0.4 + 0.4 * k
+            self.trial(row, lambda t=into, p=0.5 + 0.1 * k: self.R.planner_pause_trial(
+                self.client, self.cluster, t, p))
+
     def monitor_stops(self, sig: int) -> Callable[[Row], None]:
         def body(row: Row) -> None:
             row.records_lost = 0
@@ -252,6 +259,7 @@ class Soak:
             ("plant restarted mid-throw", self.plant_restarts),
             ("plant reset mid-throw", self.plant_resets),
             ("arm leaves the plan", self.deviations),
+            ("planner paused (SIGSTOP)", self.planner_pauses),
             ("monitor SIGTERM mid-throw", self.monitor_stops(signal.SIGTERM)),
             ("monitor SIGINT mid-throw", self.monitor_stops(signal.SIGINT)),
             ("monitor SIGKILL mid-throw", self.monitor_stops(signal.SIGKILL)),
