@@ -983,6 +983,18 @@ def repeat_on_pause(client: RosTestClient, cluster: Cluster, trial: Callable[...
             cluster.heal(client)
 
 
+def wait_abort(client: RosTestClient, cluster: Cluster, throw_id: str, expected: str) -> dict:
+    """The planner's end event of ``throw_id``: it must be an abort whose reason contains
+    ``expected``; NodePaused when it was aborted for a pause (PAUSE_REASONS) instead."""
+    event = wait_event(client, throw_id, ("aborted", "finished"), 60.0, cluster.procs["planner"])
+    assert event["event"] == "aborted", f"the planner did not abort: {event}"
+    reason = event.get("reason", "")
+    if expected not in reason and reason.startswith(PAUSE_REASONS):
+        raise NodePaused(f"throw {throw_id} aborted for a pause, not the fault: {reason}")
+    assert expected in reason, event
+    return event
+
+
 def ended_before_fault(client: RosTestClient, throw_id: str) -> None:
     """Raise if ``throw_id`` already ended although the trial's fault is still to come:
     NodePaused when it was aborted for a pause (PAUSE_REASONS), else AssertionError."""
@@ -1009,6 +1021,8 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
     jumps_before = plant_counters(client, cluster)["clock_jumps"]
     diag_mark = client.subscribe(DIAGNOSTICS).total
     wait_into_throw(client, cluster, start, into)
+    client.drain()
+    ended_before_fault(client, throw_id)
     assert cluster.kill("planner") == -signal.SIGKILL
     [diag] = client.wait_for_messages(
         DIAGNOSTICS, 1, 30.0, process=cluster.procs["plant"],
@@ -1164,9 +1178,7 @@ def plant_reset_trial(client: RosTestClient, cluster: Cluster, into: float = 1.0
     response = client.call(RESET, process=cluster.procs["plant"])
     assert response.success, response.message
     reset_ns = now_ns(client)
-    event = wait_event(client, throw_id, ("aborted", "finished"), 60.0, cluster.procs["planner"])
-    assert event["event"] == "aborted", f"the planner did not abort: {event}"
-    assert "reset" in event.get("reason", ""), event
+    event = wait_abort(client, cluster, throw_id, "reset")
     summary = wait_summary(client, cluster, throw_id)
     assert summary["complete"] is False and summary["end_reason"] == "aborted", summary
     check_record(Path(summary["record_path"]))
@@ -1184,10 +1196,7 @@ def deviation_trial(client: RosTestClient, cluster: Cluster,
     try:
         answer = request_throw(client, cluster, "pressure")
         throw_id = answer["throw_id"]
-        event = wait_event(client, throw_id, ("aborted", "finished"), 60.0,
-                           cluster.procs["planner"])
-        assert event["event"] == "aborted", f"the planner did not abort: {event}"
-        assert "off the plan" in event.get("reason", ""), event
+        event = wait_abort(client, cluster, throw_id, "off the plan")
         summary = wait_summary(client, cluster, throw_id)
         assert summary["end_reason"] == "aborted" and summary["complete"] is False, summary
         # Measured before the abort: within one tick of the limit (plus the one-tick delay).
@@ -1542,12 +1551,12 @@ def test_plant_restarted_mid_throw_aborts_the_throw_and_its_record(
 
 def test_plant_reset_mid_throw_aborts_the_throw_and_its_record(
         nodes: Cluster, ros_client: RosTestClient) -> None:
-    plant_reset_trial(ros_client, nodes)
+    repeat_on_pause(ros_client, nodes, plant_reset_trial)
 
 
 def test_the_arm_leaving_the_plan_aborts_the_throw(
         nodes: Cluster, ros_client: RosTestClient) -> None:
-    deviation_trial(ros_client, nodes)
+    repeat_on_pause(ros_client, nodes, deviation_trial)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
