@@ -963,8 +963,9 @@ class NodePaused(AssertionError):
     the machine, not the logic (docs/reliability.md, "What the figures mean ...")."""
 
 
-# Abort reasons that mean a node process paused (the planner heard no joint state for its
-# measurement timeout, or the plant fell behind its clock), not a fault of the logic.
+# Abort reasons that mean a node process paused, not a fault of the logic: the planner
+# heard no joint state for its measurement timeout, the plant fell behind its clock or
+# timed out waiting for commands, the planner fell behind its own command stream.
 PAUSE_REASONS = ("no joint state", "the plant fell behind its clock",
                  "the plant timed out waiting for commands", "the planner fell")
 
@@ -1034,7 +1035,7 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
     values = diag_values(diag)
     if values["clock_jumps"] != jumps_before:
         raise NodePaused(f"the plant process paused for over 1 s and skipped time during "
-                          f"the trial: {values}")
+                         f"the trial: {values}")
     # Both in plant time, from the plant's own view: the tick the safe state began at, and
     # what its last command covers (its stamp, or its arrival if later). The newest command
     # this client saw may be older: what the planner had not yet delivered to this slower
@@ -1222,11 +1223,9 @@ def monitor_stop_trial(client: RosTestClient, cluster: Cluster, sig: int,
     root = cluster.record_dir
     earlier = finished_records(root)
     before = digest(earlier)
+    client.subscribe(PLAN_EVENTS)
     answer = request_throw(client, cluster, "torque")
     start, throw_id = answer["start_time"], answer["throw_id"]
-    # A monitor restarted by the previous trial may hear of the throw late (discovery):
-    # the signal comes `into` s after it opened the record, or after the start if later.
-    client.subscribe(PLAN_EVENTS)
 
     def unless_ended(predicate: Callable[[], Any]) -> Callable[[], Any]:
         def check() -> Any:
@@ -1236,6 +1235,8 @@ def monitor_stop_trial(client: RosTestClient, cluster: Cluster, sig: int,
             return value
         return check
 
+    # A monitor restarted by the previous trial may hear of the throw late (discovery):
+    # the signal comes `into` s after it opened the record, or after the start if later.
     partial = client.wait_until(unless_ended(lambda: next(iter(root.glob(".*.partial")), None)),
                                 30.0, "the open record's partial folder", cluster.procs["monitor"])
     wait_into_throw(client, cluster, max(start, now_ns(client) * 1e-9), into)
