@@ -959,8 +959,9 @@ def unreachable_target(client: RosTestClient, cluster: Cluster, overrides: dict[
 
 class NodePaused(AssertionError):
     """A node process paused long enough to spoil the trial (the plant skipped time, or
-    the throw was aborted for a silence before the trial's fault came): the trial measured
-    the machine, not the logic (docs/reliability.md, "What the figures mean ...")."""
+    the throw was aborted for a pause, PAUSE_REASONS, instead of the trial's fault): the
+    trial measured the machine, not the logic (docs/reliability.md, "What the figures
+    mean ...")."""
 
 
 # Abort reasons that mean a node process paused, not a fault of the logic: the planner
