@@ -78,8 +78,13 @@ class Measurement:
     theta_dot: float = float("nan")
     pressure: float = float("nan")  # MPa
     joint_stamp_ns: int = 0  # the plant's time of the latest joint state
+    pressure_stamp_ns: int = 0  # ... and of the latest pressure
     joint_received: float = -np.inf
     pressure_received: float = -np.inf
+
+    def stamped_since(self, since_ns: int) -> bool:
+        """Both the joint state and the pressure are stamped at or after ``since_ns``."""
+        return min(self.joint_stamp_ns, self.pressure_stamp_ns) >= since_ns
 
 
 class PlannerNode(Node):
@@ -93,7 +98,7 @@ class PlannerNode(Node):
         self._busy_lock = threading.Lock()
         self._busy = ""  # "" | "planning" | "executing"
         self._measured = Measurement()
-        self._fresh = threading.Event()  # set by every joint state
+        self._fresh = threading.Event()  # set by every joint state and pressure
         self._stream: CommandStream | None = None
         self._controller: Controller | None = None
         self._cache: tuple[str, Plan] | None = None  # (what it was planned for, the plan)
@@ -136,12 +141,15 @@ class PlannerNode(Node):
             return
         m = self._measured
         m.theta, m.theta_dot, m.joint_received = theta, theta_dot, time.monotonic()
-        m.joint_stamp_ns = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        m.joint_stamp_ns = _stamp_ns(msg)
         self._fresh.set()
 
     def _on_pressure(self, msg: Any) -> None:
         _, pressure = parse_pressure(msg)
-        self._measured.pressure, self._measured.pressure_received = pressure, time.monotonic()
+        m = self._measured
+        m.pressure, m.pressure_received = pressure, time.monotonic()
+        m.pressure_stamp_ns = _stamp_ns(msg)
+        self._fresh.set()
 
     def _on_plant_status(self, msg: Any) -> None:
         """A restart, reset, clock jump or command timeout of the plant stamped after the
@@ -203,17 +211,18 @@ class PlannerNode(Node):
         return (await done).result()
 
     async def _fresh_measurement(self) -> None:
-        """Wait (off the executor) for a joint state stamped after this call, so that a
-        reset just before the request is seen (a sample still in flight is not)."""
+        """Wait (off the executor) for a joint state and a pressure stamped after this
+        call, so that a reset just before the request is seen (a sample still in flight
+        is not)."""
         since_ns = self.get_clock().now().nanoseconds
         timeout = self.store.get("execution.measurement_timeout")
-        if self._measured.joint_stamp_ns == 0:
+        if not self._measured.stamped_since(1):  # not heard both yet
             timeout = max(timeout, DISCOVERY_TIMEOUT)  # the plant may just be discovered
         await self._in_worker(self._wait_for_stamp, since_ns, timeout)
 
     def _wait_for_stamp(self, since_ns: int, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
-        while self._measured.joint_stamp_ns < since_ns:
+        while not self._measured.stamped_since(since_ns):
             self._fresh.clear()
             remaining = deadline - time.monotonic()
             if remaining <= 0 or not self._fresh.wait(remaining):
@@ -410,6 +419,11 @@ class PlannerNode(Node):
         if self._stream is not None:
             self._end_stream("aborted", "planner shutting down")
         self._worker.shutdown(wait=False, cancel_futures=True)
+
+
+def _stamp_ns(msg: Any) -> int:
+    """A stamped message's header time [ns]."""
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
 def _plan_key(params: P.Params) -> str:
