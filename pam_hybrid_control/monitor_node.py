@@ -10,7 +10,8 @@ Thin wiring of :mod:`pam_hybrid_control.tracking` (alignment, summary) and
   folder and a :class:`ThrowTracker`; messages of the last ``pre_roll`` seconds
   (the plan, commands sent ahead of their time) go into it first;
 - publishes ``tracking/error`` for every joint state aligned with the plan;
-- closes the throw on ``aborted``, on ``finished`` once the last sample is in
+- closes the throw on ``aborted`` once the joint states up to the abort's time are
+  in (or ``close_delay`` after it), on ``finished`` once the last sample is in
   (plus ``close_delay``), or ``end_margin`` after the horizon without
   ``finished`` (``end_reason: timeout``); the record is finalised in a worker
   thread so that streams keep flowing, then its summary (with
@@ -28,6 +29,7 @@ and dropped; tracking and summaries go on, the summary then carries
 from __future__ import annotations
 
 import json
+import math
 import queue
 import threading
 import time
@@ -126,6 +128,8 @@ class _OpenThrow:
     finished: bool = False
     closable_at: float | None = None  # s, node clock: when the close_delay started
     flushed_at: float = 0.0  # s, node clock
+    abort: tuple[str, float, float] | None = None  # reason, its end_time, heard at (s)
+    newest_joint_stamp: float = -math.inf  # s, plant time of the newest joint state taken
 
 
 @dataclass
@@ -143,6 +147,15 @@ def _ended_before(event: dict[str, Any], now: float) -> bool:
         return float(event["start_time"]) + int(event["horizon"]) * float(event["period"]) < now
     except (KeyError, TypeError, ValueError):
         return False
+
+
+def _end_time(event: dict[str, Any]) -> float:
+    """An end event's ``end_time`` [s]; -inf when it has none (nothing to wait for)."""
+    try:
+        end = float(event["end_time"])
+    except (KeyError, TypeError, ValueError):
+        return -math.inf
+    return end if math.isfinite(end) else -math.inf
 
 
 def _qos_dict(topic: Topic) -> dict[str, int]:
@@ -290,6 +303,7 @@ class MonitorNode(Node):
             msg = item.msg
             if topic is JOINT_STATES:
                 stamp, theta, theta_dot = parse_joint_state(msg)
+                throw.newest_joint_stamp = max(throw.newest_joint_stamp, stamp)
                 i = list(msg.name).index(JOINT_NAME)
                 effort = float(msg.effort[i]) if len(msg.effort) > i else float("nan")
                 sample = tracker.add_joint_state(stamp, theta, theta_dot, effort)
@@ -336,7 +350,8 @@ class MonitorNode(Node):
                 self._done_ids.append(throw_id)
                 return
             if throw is not None:
-                self._close(END_ABORTED, f"superseded by throw {throw_id}")
+                self._close(END_ABORTED, throw.abort[0] if throw.abort is not None
+                            else f"superseded by throw {throw_id}")
             self._pending = _Pending(event, self._now(), item)
             self._try_open(self._now())
             return
@@ -348,7 +363,9 @@ class MonitorNode(Node):
                 throw.finished = True
                 self._check_end(self._now())
             elif kind == "aborted":
-                self._close(END_ABORTED, str(event.get("reason") or "aborted by the planner"))
+                throw.abort = (str(event.get("reason") or "aborted by the planner"),
+                               _end_time(event), self._now())
+                self._check_end(self._now())
             return
         if self._pending is not None and self._pending.event.get("throw_id") == throw_id:
             if kind == "aborted":
@@ -459,7 +476,14 @@ class MonitorNode(Node):
             return
         plan = throw.tracker.plan
         late = now > plan.end_time + self._store.get("end_margin")
-        if throw.finished:
+        if throw.abort is not None:
+            # Closed once the samples up to the abort are in (the one the planner judged,
+            # too), or close_delay after the event if none come (a plant that died).
+            reason, end_time, heard_at = throw.abort
+            if throw.newest_joint_stamp >= end_time or \
+                    now >= heard_at + self._store.get("close_delay"):
+                self._close(END_ABORTED, reason)
+        elif throw.finished:
             if throw.closable_at is None and (throw.tracker.has_step(plan.horizon) or late):
                 throw.closable_at = now
             if throw.closable_at is not None and \
@@ -543,7 +567,10 @@ class MonitorNode(Node):
         for subscription in self._subscriptions_in:
             take_delivered(subscription, DRAIN_LIMIT)
         with self._lock:
-            if self._throw is not None:
+            throw = self._throw
+            if throw is not None and throw.abort is not None:
+                self._close(END_ABORTED, throw.abort[0])  # was only waiting for samples
+            elif throw is not None:
                 self._close(END_STOPPED, "the monitor was shut down mid-throw")
         self._jobs.put(None)
         self._worker.join(timeout=60.0)

@@ -244,6 +244,39 @@ def test_sigterm_mid_throw_finalises_an_incomplete_readable_record(ros_client, n
     assert counts["/plan/events"] == 1
 
 
+def test_an_aborted_throw_keeps_the_samples_up_to_the_abort(ros_client, node_process, tmp_path):
+    # The planner aborts on a joint state that may reach the monitor after the aborted
+    # event (different topics): the record must still hold it, so the monitor waits for a
+    # joint state stamped at the abort's end_time, or close_delay if none comes.
+    root = tmp_path / "runs"
+    monitor = start_monitor(node_process, root)
+    connect(ros_client, monitor)
+    start = ros_client.node.get_clock().now().nanoseconds * 1e-9 + 0.3
+    start_throw(ros_client, "throw-f", start)
+    play_plant(ros_client, start, range(10))
+    wait_errors(ros_client, start, 10, monitor)
+    ros_client.publish(PLAN_EVENTS, event_msg({
+        "event": "aborted", "throw_id": "throw-f", "end_time": start + 20 * PERIOD,
+        "reason": "measured angle is off the plan at step 20"}))
+    play_plant(ros_client, start, range(10, 30))
+    summary = wait_summary(ros_client, "throw-f", monitor)
+    assert summary["end_reason"] == "aborted" and summary["complete"] is False, summary
+    assert "step 20" in summary["aborted_reason"], summary
+    assert 21 <= summary["samples"] <= 30, summary  # steps 0-20 at least, then closed
+
+    # A plant that died with the throw: nothing more comes; closed after close_delay.
+    start = ros_client.node.get_clock().now().nanoseconds * 1e-9 + 0.3
+    start_throw(ros_client, "throw-g", start)
+    play_plant(ros_client, start, range(5))
+    wait_errors(ros_client, start, 5, monitor)
+    ros_client.publish(PLAN_EVENTS, event_msg({
+        "event": "aborted", "throw_id": "throw-g", "end_time": start + 1.0,
+        "reason": "no joint state for 0.2 s"}))
+    summary = wait_summary(ros_client, "throw-g", monitor)
+    assert summary["end_reason"] == "aborted" and summary["samples"] == 5, summary
+    assert len(records(root)) == 2
+
+
 def test_an_unwritable_record_dir_is_reported_once_and_tracking_goes_on(
         ros_client, node_process, tmp_path):
     blocker = tmp_path / "not_a_folder"
