@@ -378,7 +378,10 @@ class PlannerNode(Node):
             return f"no joint state for {silent:.3f} s (plant lost?)"
         if self._plant_problem:
             return self._plant_problem
-        late = lag_problem(stream, now, self.store.get("execution.max_command_lag"))
+        # Late for the plant, so judged in its time (the newest joint state's stamp): a
+        # simulated plant that paused together with this planner is not behind.
+        plant_now = self._measured.joint_stamp_ns * 1e-9 or now
+        late = lag_problem(stream, plant_now, self.store.get("execution.max_command_lag"))
         if late:
             return late
         measured, controller = self._measured_step(), self._controller
