@@ -378,10 +378,8 @@ class PlannerNode(Node):
             return f"no joint state for {silent:.3f} s (plant lost?)"
         if self._plant_problem:
             return self._plant_problem
-        # Late for the plant, so judged in its time (the newest joint state's stamp): a
-        # simulated plant that paused together with this planner is not behind.
-        plant_now = self._measured.joint_stamp_ns * 1e-9 or now
-        late = lag_problem(stream, plant_now, self.store.get("execution.max_command_lag"))
+        late = lag_problem(stream, self._plant_time(now),
+                           self.store.get("execution.max_command_lag"))
         if late:
             return late
         measured, controller = self._measured_step(), self._controller
@@ -390,6 +388,16 @@ class PlannerNode(Node):
         step, x = measured
         return deviation_problem(controller.x_plan[:, THETA], step, float(x[THETA]),
                                  self.store.get("execution.abort_deviation_theta"))
+
+    def _plant_time(self, now: float) -> float:
+        """The plant's time now [s] if it kept running since its newest joint state (its
+        stamp plus the time since it arrived), at most ``now``: a simulated plant whose
+        catch-up samples show it paused together with this planner is not ahead of it,
+        while a planner whose own reception stalled with it judges by ``now``."""
+        m = self._measured
+        if m.joint_stamp_ns == 0:
+            return now
+        return min(now, m.joint_stamp_ns * 1e-9 + (time.monotonic() - m.joint_received))
 
     def _send(self, stamp: float, p_ref: float, tau_m: float) -> None:
         self._pub_pressure.publish(pressure_msg(stamp, p_ref))
