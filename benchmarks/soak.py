@@ -190,7 +190,8 @@ class Soak:
                 before = len(self.R.finished_records(self.cluster.record_dir))
                 figures = self.trial(row, lambda t=0.6 + 0.8 * k: self.R.monitor_stop_trial(
                     self.client, self.cluster, sig, t))
-                if figures is not None and figures["records"] != before + 1:
+                # More than one new record: a record of an earlier (failed) trial came late.
+                if figures is not None and figures["records"] < before + 1:
                     row.lost(before + 1 - figures["records"])
         return body
 

@@ -985,6 +985,14 @@ def repeat_on_pause(client: RosTestClient, cluster: Cluster, trial: Callable[...
             cluster.heal(client)
 
 
+def no_clock_jump(jumps_before: str, status: dict[str, str]) -> None:
+    """NodePaused if the plant ``status`` (diagnostics) counts a clock jump since
+    ``jumps_before``: it paused for over a second during the trial."""
+    if status["clock_jumps"] != jumps_before:
+        raise NodePaused(f"the plant process paused for over 1 s and skipped time during "
+                         f"the trial: {status}")
+
+
 def wait_abort(client: RosTestClient, cluster: Cluster, throw_id: str, expected: str) -> dict:
     """The planner's end event of ``throw_id``: it must be an abort whose reason contains
     ``expected``; NodePaused when it was aborted for a pause (PAUSE_REASONS) instead."""
@@ -1034,9 +1042,7 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
     sent = [ns(m.header.stamp) for t in (MOTOR_COMMAND, PRESSURE_COMMAND)
             for m in client.subscribe(t).items if ns(m.header.stamp) >= start_ns]
     values = diag_values(diag)
-    if values["clock_jumps"] != jumps_before:
-        raise NodePaused(f"the plant process paused for over 1 s and skipped time during "
-                         f"the trial: {values}")
+    no_clock_jump(jumps_before, values)
     # Both in plant time, from the plant's own view: the tick the safe state began at, and
     # what its last command covers (its stamp, or its arrival if later). The newest command
     # this client saw may be older: what the planner had not yet delivered to this slower
@@ -1087,7 +1093,8 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
         client.subscribe(topic)
     set_param(client, PLANNER_NODE, "execution.measurement_timeout", 10 * pause)
     try:
-        timeouts_before = int(plant_counters(client, cluster)["command_timeouts"])
+        before = plant_counters(client, cluster)
+        timeouts_before = int(before["command_timeouts"])
         answer = request_throw(client, cluster, "pressure")
         start, throw_id = answer["start_time"], answer["throw_id"]
         if into is not None:
@@ -1107,6 +1114,7 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
                   DEFAULTS.planner["execution.measurement_timeout"])
     assert event["event"] == "aborted", f"the planner did not abort: {event}"
     counters = plant_counters(client, cluster)
+    no_clock_jump(before["clock_jumps"], counters)
     if into is None:
         assert stopped_ns < start * 1e9, "the planner was stopped after the throw began"
         assert event["reason"].startswith("the planner fell"), event
@@ -1543,7 +1551,7 @@ def test_planner_killed_mid_throw_leaves_the_plant_safe_within_its_timeout(
 @pytest.mark.parametrize("into", [None, 0.8], ids=["before the first command", "mid-throw"])
 def test_a_paused_planner_aborts_instead_of_sending_late_commands(
         nodes: Cluster, ros_client: RosTestClient, into: float | None) -> None:
-    planner_pause_trial(ros_client, nodes, into)
+    repeat_on_pause(ros_client, nodes, planner_pause_trial, into)
 
 
 def test_plant_restarted_mid_throw_aborts_the_throw_and_its_record(
