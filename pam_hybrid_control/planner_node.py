@@ -40,6 +40,7 @@ from pam_hybrid_msgs_py import (
     event_msg,
     from_time,
     motor_command_msg,
+    ns_from_time,
     pa_from_mpa,
     parse_joint_state,
     parse_plant_status,
@@ -141,14 +142,14 @@ class PlannerNode(Node):
             return
         m = self._measured
         m.theta, m.theta_dot, m.joint_received = theta, theta_dot, time.monotonic()
-        m.joint_stamp_ns = _stamp_ns(msg)
+        m.joint_stamp_ns = ns_from_time(msg.header.stamp)
         self._fresh.set()
 
     def _on_pressure(self, msg: Any) -> None:
         _, pressure = parse_pressure(msg)
         m = self._measured
         m.pressure, m.pressure_received = pressure, time.monotonic()
-        m.pressure_stamp_ns = _stamp_ns(msg)
+        m.pressure_stamp_ns = ns_from_time(msg.header.stamp)
         self._fresh.set()
 
     def _on_plant_status(self, msg: Any) -> None:
@@ -430,11 +431,6 @@ class PlannerNode(Node):
         if self._stream is not None:
             self._end_stream("aborted", "planner shutting down")
         self._worker.shutdown(wait=False, cancel_futures=True)
-
-
-def _stamp_ns(msg: Any) -> int:
-    """A stamped message's header time [ns]."""
-    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
 def _plan_key(params: P.Params) -> str:

@@ -27,7 +27,8 @@ __all__ = [
     "TRACKING_ERROR", "DIAGNOSTICS", "PLAN_THROW", "RESET", "LAST_SUMMARY", "STREAM_QOS",
     "PLAN_QOS", "EVENT_QOS", "SERVICE_QOS", "RECORDER_DEPTH", "recorder_qos", "TOPICS",
     "MessageError", "pa_from_mpa",
-    "mpa_from_pa", "to_time", "from_time", "to_duration", "from_duration", "pressure_msg",
+    "mpa_from_pa", "to_time", "from_time", "ns_from_time", "to_duration", "from_duration",
+    "pressure_msg",
     "parse_pressure",
     "joint_state_msg", "parse_joint_state", "motor_command_msg", "parse_motor_command",
     "trajectory_msg", "parse_trajectory", "event_msg", "parse_event", "parse_plant_status",
@@ -157,6 +158,11 @@ def to_time(seconds: float) -> Time:
 def from_time(stamp: Time) -> float:
     """builtin_interfaces/Time -> seconds."""
     return stamp.sec + stamp.nanosec * 1e-9
+
+
+def ns_from_time(stamp: Time) -> int:
+    """builtin_interfaces/Time -> integer nanoseconds (exact)."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
 def to_duration(seconds: float) -> Duration:

@@ -32,6 +32,7 @@ from pam_hybrid_msgs_py import (
     SERVICE_QOS,
     MessageError,
     joint_state_msg,
+    ns_from_time,
     pa_from_mpa,
     parse_motor_command,
     parse_pressure,
@@ -63,10 +64,6 @@ STREAM_DEPTH = 1000  # bound on the messages taken per topic before one tick
 def _time_msg(stamp_ns: int) -> Time:
     """Exact builtin_interfaces/Time from integer ns (no float rounding)."""
     return Time(sec=stamp_ns // NS_PER_S, nanosec=stamp_ns % NS_PER_S)
-
-
-def _stamp_ns(stamp: Time) -> int:
-    return stamp.sec * NS_PER_S + stamp.nanosec
 
 
 class PlantNode(Node):
@@ -149,7 +146,7 @@ class PlantNode(Node):
         except (MessageError, TypeError, ValueError) as err:
             self._reject(f"malformed pressure command: {err}")
             return
-        if not self._plant.command_pressure(None, p_ref, stamp_ns=_stamp_ns(msg.header.stamp)):
+        if not self._plant.command_pressure(None, p_ref, stamp_ns=ns_from_time(msg.header.stamp)):
             self.get_logger().warning(f"rejected a pressure command ({p_ref!r} MPa): "
                                       f"{self._plant.last_rejection}", throttle_duration_sec=1.0)
         self._after_change()
@@ -160,7 +157,7 @@ class PlantNode(Node):
         except (MessageError, TypeError, ValueError) as err:
             self._reject(f"malformed motor command: {err}")
             return
-        if not self._plant.command_torque(None, tau_m, stamp_ns=_stamp_ns(msg.header.stamp)):
+        if not self._plant.command_torque(None, tau_m, stamp_ns=ns_from_time(msg.header.stamp)):
             self.get_logger().warning(f"rejected a motor command ({tau_m!r} N m): "
                                       f"{self._plant.last_rejection}", throttle_duration_sec=1.0)
         self._after_change()

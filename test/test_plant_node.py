@@ -23,6 +23,7 @@ from pam_hybrid_msgs_py import (
     PRESSURE_COMMAND,
     RESET,
     motor_command_msg,
+    ns_from_time,
     pressure_msg,
 )
 
@@ -31,8 +32,7 @@ DT_NS = int(round(DEFAULTS.model["model.control_period"] * 1e9))
 TIMEOUT_NS = int(round(DEFAULTS.plant["command_timeout"] * 1e9))
 
 
-def ns(stamp: Time) -> int:
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
+ns = ns_from_time
 
 
 def time_msg(stamp_ns: int) -> Time:

@@ -59,6 +59,7 @@ from pam_hybrid_msgs_py import (
     TRACKING_ERROR,
     MessageError,
     motor_command_msg,
+    ns_from_time,
     parse_event,
     parse_motor_command,
     parse_plant_status,
@@ -177,8 +178,7 @@ class Cluster:
 # Small helpers
 
 
-def ns(stamp: Any) -> int:
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
+ns = ns_from_time
 
 
 def now_ns(client: RosTestClient) -> int:
