@@ -121,6 +121,13 @@ class _Item:
         return self._msg
 
 
+@dataclass(frozen=True)
+class _Abort:
+    reason: str
+    end_time: float  # s, the planner's time of the abort (-inf: not given)
+    heard_at: float  # s, node clock
+
+
 @dataclass
 class _OpenThrow:
     tracker: ThrowTracker
@@ -128,7 +135,7 @@ class _OpenThrow:
     finished: bool = False
     closable_at: float | None = None  # s, node clock: when the close_delay started
     flushed_at: float = 0.0  # s, node clock
-    abort: tuple[str, float, float] | None = None  # reason, its end_time, heard at (s)
+    abort: _Abort | None = None  # the planner's abort, its last samples still to come
     newest_joint_stamp: float = -math.inf  # s, plant time of the newest joint state taken
 
 
@@ -350,8 +357,7 @@ class MonitorNode(Node):
                 self._done_ids.append(throw_id)
                 return
             if throw is not None:
-                self._close(END_ABORTED, throw.abort[0] if throw.abort is not None
-                            else f"superseded by throw {throw_id}")
+                self._close(END_ABORTED, f"superseded by throw {throw_id}")
             self._pending = _Pending(event, self._now(), item)
             self._try_open(self._now())
             return
@@ -363,8 +369,8 @@ class MonitorNode(Node):
                 throw.finished = True
                 self._check_end(self._now())
             elif kind == "aborted":
-                throw.abort = (str(event.get("reason") or "aborted by the planner"),
-                               _end_time(event), self._now())
+                throw.abort = _Abort(str(event.get("reason") or "aborted by the planner"),
+                                     _end_time(event), self._now())
                 self._check_end(self._now())
             return
         if self._pending is not None and self._pending.event.get("throw_id") == throw_id:
@@ -479,10 +485,9 @@ class MonitorNode(Node):
         if throw.abort is not None:
             # Closed once the samples up to the abort are in (the one the planner judged,
             # too), or close_delay after the event if none come (a plant that died).
-            reason, end_time, heard_at = throw.abort
-            if throw.newest_joint_stamp >= end_time or \
-                    now >= heard_at + self._store.get("close_delay"):
-                self._close(END_ABORTED, reason)
+            if throw.newest_joint_stamp >= throw.abort.end_time or \
+                    now >= throw.abort.heard_at + self._store.get("close_delay"):
+                self._close(END_ABORTED)
         elif throw.finished:
             if throw.closable_at is None and (throw.tracker.has_step(plan.horizon) or late):
                 throw.closable_at = now
@@ -505,11 +510,14 @@ class MonitorNode(Node):
                 throw.record.flush()
 
     def _close(self, reason: str, detail: str = "") -> None:
-        """Close the open throw and hand its record to the writer thread."""
+        """Close the open throw (as the planner's abort if one came: that reason wins) and
+        hand its record to the writer thread."""
         throw = self._throw
         if throw is None:
             return
         self._throw = None
+        if throw.abort is not None:  # aborted by the planner, only its last samples awaited
+            reason, detail = END_ABORTED, throw.abort.reason
         tracker = throw.tracker
         tracker.close(reason, detail)
         self._done_ids.append(tracker.plan.throw_id)
@@ -567,10 +575,7 @@ class MonitorNode(Node):
         for subscription in self._subscriptions_in:
             take_delivered(subscription, DRAIN_LIMIT)
         with self._lock:
-            throw = self._throw
-            if throw is not None and throw.abort is not None:
-                self._close(END_ABORTED, throw.abort[0])  # was only waiting for samples
-            elif throw is not None:
+            if self._throw is not None:
                 self._close(END_STOPPED, "the monitor was shut down mid-throw")
         self._jobs.put(None)
         self._worker.join(timeout=60.0)

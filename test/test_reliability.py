@@ -998,11 +998,17 @@ def wait_abort(client: RosTestClient, cluster: Cluster, throw_id: str, expected:
     ``expected``; NodePaused when it was aborted for a pause (PAUSE_REASONS) instead."""
     event = wait_event(client, throw_id, ("aborted", "finished"), 60.0, cluster.procs["planner"])
     assert event["event"] == "aborted", f"the planner did not abort: {event}"
-    reason = event.get("reason", "")
-    if expected not in reason and reason.startswith(PAUSE_REASONS):
-        raise NodePaused(f"throw {throw_id} aborted for a pause, not the fault: {reason}")
-    assert expected in reason, event
+    if expected not in event.get("reason", ""):
+        raise_if_paused(event, "for a pause, not the fault")
+    assert expected in event.get("reason", ""), event
     return event
+
+
+def raise_if_paused(event: dict, when: str) -> None:
+    """NodePaused if the end ``event`` is an abort for a pause (PAUSE_REASONS)."""
+    reason = event.get("reason", "")
+    if event.get("event") == "aborted" and reason.startswith(PAUSE_REASONS):
+        raise NodePaused(f"throw {event.get('throw_id')} aborted {when}: {reason}")
 
 
 def ended_before_fault(client: RosTestClient, throw_id: str) -> None:
@@ -1011,9 +1017,7 @@ def ended_before_fault(client: RosTestClient, throw_id: str) -> None:
     event = seen_event(client, throw_id, ("finished", "aborted"))
     if event is None:
         return
-    reason = event.get("reason", "")
-    if reason.startswith(PAUSE_REASONS):
-        raise NodePaused(f"throw {throw_id} aborted before the fault: {reason}")
+    raise_if_paused(event, "before the fault")
     raise AssertionError(f"throw {throw_id} ended before the fault: {event}")
 
 
