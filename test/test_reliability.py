@@ -959,9 +959,9 @@ def unreachable_target(client: RosTestClient, cluster: Cluster, overrides: dict[
 
 class NodePaused(AssertionError):
     """A node process paused long enough to spoil the trial (the plant skipped time, or
-    the throw was aborted for a pause, PAUSE_REASONS, instead of the trial's fault): the
-    trial measured the machine, not the logic (docs/reliability.md, "What the figures
-    mean ...")."""
+    the throw was aborted for a pause, PAUSE_REASONS, instead of the trial's fault), or
+    DDS discovery left it no time: the trial measured the machine, not the logic
+    (docs/reliability.md, "What the figures mean ...")."""
 
 
 # Abort reasons that mean a node process paused, not a fault of the logic: the planner
@@ -1252,7 +1252,11 @@ def monitor_stop_trial(client: RosTestClient, cluster: Cluster, sig: int,
     # the signal comes `into` s after it opened the record, or after the start if later.
     partial = client.wait_until(unless_ended(lambda: next(iter(root.glob(".*.partial")), None)),
                                 30.0, "the open record's partial folder", cluster.procs["monitor"])
-    wait_into_throw(client, cluster, max(start, now_ns(client) * 1e-9), into)
+    heard = now_ns(client) * 1e-9
+    if heard + into + 0.5 > start + DEFAULTS.planner["task.horizon"]:  # 0.5 s: a bag flush
+        raise NodePaused(f"the monitor heard of throw {throw_id} only {heard - start:.2f} s "
+                         "after its start (DDS discovery): too late to stop it mid-throw")
+    wait_into_throw(client, cluster, max(start, heard), into)
     if sig == signal.SIGKILL:
         # Killed once part of the throw is on disk (the bag is flushed every 0.5 s), not in
         # the instant the folder appears (then only an empty, nameless record is salvaged).
