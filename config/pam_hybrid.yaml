@@ -102,7 +102,7 @@ pam_planner:
       lead_time: 0.004             # s, commands are sent this far ahead of the time they apply at
       start_delay: 0.2             # s, first command applies this long after planning ends
       measurement_timeout: 0.2     # s, no joint state this long: refuse to start / abort a throw
-      max_command_lag: 0.1         # s, a command due this long ago (plant time) when the stream gets to it aborts the throw (planner paused)
+      max_command_lag: 0.1         # s, a command due this long ago when the stream gets to it aborts the throw (planner paused)
       abort_deviation_theta: 1.0   # rad, |theta - theta_plan| beyond this aborts a throw (0: never)
       start_tolerance_theta: 0.01          # rad, the arm must rest this close to start.theta
       start_tolerance_theta_dot: 0.02      # rad/s

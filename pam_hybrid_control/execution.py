@@ -218,7 +218,7 @@ def plant_change(before: dict[str, str], after: dict[str, str]) -> str:
 
 
 def lag_problem(stream: CommandStream, now: float, limit: float) -> str:
-    """Why ``stream`` must stop at ``now`` [s, the plant's time] instead of releasing
+    """Why ``stream`` must stop at ``now`` [s] instead of releasing
     what is due: its next command's time is more than ``limit`` [s] past (the planner
     fell behind: a paused process or an overloaded machine), so the plant would apply it
     late, or ""."""

@@ -194,9 +194,8 @@ PLANNER_SCHEMA: dict[str, Spec] = {
     "execution.start_delay": _nonneg("s", "from the end of planning to the first command's time"),
     "execution.measurement_timeout": _pos("s", "measurement silence that refuses or aborts "
                                           "a throw"),
-    "execution.max_command_lag": _pos("s", "a command due this long ago (plant time) when "
-                                      "the stream gets to it aborts the throw (the planner "
-                                      "fell behind)"),
+    "execution.max_command_lag": _pos("s", "a command due this long ago when the stream "
+                                      "gets to it aborts the throw (the planner fell behind)"),
     "execution.abort_deviation_theta": _nonneg("rad", "a measured angle this far from the plan "
                                                "aborts the throw (0: never)"),
     "execution.start_tolerance_theta": _pos("rad", "allowed angle offset from the start state"),

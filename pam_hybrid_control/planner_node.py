@@ -379,8 +379,7 @@ class PlannerNode(Node):
             return f"no joint state for {silent:.3f} s (plant lost?)"
         if self._plant_problem:
             return self._plant_problem
-        late = lag_problem(stream, self._plant_time(now, silent),
-                           self.store.get("execution.max_command_lag"))
+        late = lag_problem(stream, now, self.store.get("execution.max_command_lag"))
         if late:
             return late
         measured, controller = self._measured_step(), self._controller
@@ -389,14 +388,6 @@ class PlannerNode(Node):
         step, x = measured
         return deviation_problem(controller.x_plan[:, THETA], step, float(x[THETA]),
                                  self.store.get("execution.abort_deviation_theta"))
-
-    def _plant_time(self, now: float, silent: float) -> float:
-        """The plant's time now [s] if it kept running since its newest joint state (its
-        stamp plus ``silent``, the s since it arrived), at most ``now``: a simulated plant
-        whose catch-up samples show it paused together with this planner is not ahead of
-        it, while a planner whose own reception stalled with it judges by ``now``."""
-        stamp_ns = self._measured.joint_stamp_ns
-        return now if stamp_ns == 0 else min(now, stamp_ns * 1e-9 + silent)
 
     def _send(self, stamp: float, p_ref: float, tau_m: float) -> None:
         self._pub_pressure.publish(pressure_msg(stamp, p_ref))
