@@ -7,7 +7,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 INSTALLED := $(VENV)/.installed
 WARMED := $(VENV)/.warmed
-KERNEL_SOURCES := $(wildcard pam_hybrid_control/*.py pam_hybrid_sim/*.py)
+KERNEL_SOURCES := $(wildcard pam_hybrid_control/*/*.py pam_hybrid_sim/*.py)
 
 # DDS stays on this machine; tests choose their own ROS_DOMAIN_ID.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
@@ -27,7 +27,7 @@ $(INSTALLED): setup.py setup.cfg pyproject.toml package.xml config/pam_hybrid.ya
 # Compiles the numba kernels into their cache once, so that later processes
 # (tests, nodes) start fast; redone when the kernels' sources change.
 $(WARMED): $(INSTALLED) $(KERNEL_SOURCES) config/pam_hybrid.yaml
-	$(VPY) -m pam_hybrid_control.warmup
+	$(VPY) -m pam_hybrid_control.tools.warmup
 	@touch $@
 
 test: setup
@@ -35,6 +35,7 @@ test: setup
 
 lint: setup
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
 
 demo: setup
 	$(VENV)/bin/pam-hybrid demo

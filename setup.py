@@ -12,7 +12,7 @@ install directories, so the shell wrappers in scripts/ travel as data files
 import re
 from pathlib import Path
 
-from setuptools import setup
+from setuptools import find_packages, setup
 from setuptools.dist import Distribution
 
 HERE = Path(__file__).resolve().parent
@@ -41,7 +41,8 @@ setup(
     description="iLQG planning and simulated execution for a pneumatic-electric hybrid arm",
     license="Apache-2.0",
     python_requires=">=3.10",
-    packages=["pam_hybrid_control", "pam_hybrid_sim", "pam_hybrid_msgs_py"],
+    packages=find_packages(include=["pam_hybrid_control*", "pam_hybrid_sim*",
+                                    "pam_hybrid_msgs_py*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -63,14 +64,14 @@ setup(
         "matplotlib",
         "mcap-ros2-support",
     ],
-    extras_require={"test": ["pytest", "hypothesis", "ruff"]},
+    extras_require={"test": ["pytest", "hypothesis", "ruff", "import-linter"]},
     zip_safe=False,
     entry_points={
         "console_scripts": [
-            "pam-planner = pam_hybrid_control.planner_node:main",
+            "pam-planner = pam_hybrid_control.ros.planner_node:main",
             "pam-plant = pam_hybrid_sim.plant_node:main",
-            "pam-monitor = pam_hybrid_control.monitor_node:main",
-            "pam-hybrid = pam_hybrid_control.cli:main",
+            "pam-monitor = pam_hybrid_control.ros.monitor_node:main",
+            "pam-hybrid = pam_hybrid_control.tools.cli:main",
         ],
     },
 )

@@ -29,10 +29,10 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "test"))
+
 sys.path.insert(0, str(REPO))
 
-import ros_harness  # noqa: E402
+from pam_hybrid_testing import ros_harness  # noqa: E402
 
 PEER = r"""
 import sys, rclpy

@@ -22,10 +22,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from pam_hybrid_control import ilqg  # noqa: E402
-from pam_hybrid_control.params import COST_MODES, apply_overrides, load_params  # noqa: E402
-from pam_hybrid_control.planner import plan_throw  # noqa: E402
-from pam_hybrid_control.throw import make_problem, throw_spec  # noqa: E402
+from pam_hybrid_control.config.params import COST_MODES, apply_overrides, load_params  # noqa: E402
+from pam_hybrid_control.solver import ilqg  # noqa: E402
+from pam_hybrid_control.throw.cold_start import plan_throw  # noqa: E402
+from pam_hybrid_control.throw.problem import make_problem, throw_spec  # noqa: E402
 
 SIZES = (375, 750, 1500, 3000)
 

@@ -34,10 +34,10 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "test"))
+sys.path.insert(0, str(REPO / "test" / "reliability"))
 sys.path.insert(0, str(REPO))
 
-import ros_harness  # noqa: E402
+from pam_hybrid_testing import ros_harness  # noqa: E402
 
 
 @dataclass

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,15 +33,18 @@ __all__ = [
     "trajectory_msg", "parse_trajectory", "event_msg", "parse_event", "parse_plant_status",
 ]
 
-PACKAGE = "pam_hybrid"
-PLANNER_NODE = "pam_planner"
-PLANT_NODE = "pam_plant"
-MONITOR_NODE = "pam_monitor"
-JOINT_NAME = "pam_joint"
-# Channels of the pressure side of the plan (positions of plan/pam, SI units).
-PAM_CHANNELS = ("pam_pressure", "pam_pressure_command", "pam_torque")
-
-PA_PER_MPA = 1.0e6
+from pam_hybrid_msgs_py.wire import (  # noqa: E402,F401  (re-exported)
+    JOINT_NAME,
+    MONITOR_NODE,
+    PA_PER_MPA,
+    PACKAGE,
+    PAM_CHANNELS,
+    PLANNER_NODE,
+    PLANT_NODE,
+    mpa_from_pa,
+    pa_from_mpa,
+    to_json,
+)
 
 # Streams: reliable so the monitor records every sample; deep enough to hold
 # the commands sent one lead time ahead of when they apply.
@@ -137,16 +139,6 @@ def recorder_qos(topic: Topic) -> QoSProfile:
 
 class MessageError(ValueError):
     """A message that is badly formed for its topic (wrong joint, empty field)."""
-
-
-def pa_from_mpa(pressure_mpa: float) -> float:
-    """MPa (model) -> Pa (wire)."""
-    return pressure_mpa * PA_PER_MPA
-
-
-def mpa_from_pa(pressure_pa: float) -> float:
-    """Pa (wire) -> MPa (model)."""
-    return pressure_pa / PA_PER_MPA
 
 
 def to_time(seconds: float) -> Time:
@@ -261,7 +253,7 @@ def parse_trajectory(msg: JointTrajectory) -> dict[str, Any]:
 
 def event_msg(event: dict[str, Any]) -> String:
     """A throw event (JSON object) on plan/events."""
-    return String(data=json.dumps(event, allow_nan=False, default=_json_default))
+    return String(data=to_json(event))
 
 
 def parse_event(msg: String) -> dict[str, Any]:
@@ -281,11 +273,3 @@ def parse_plant_status(msg: DiagnosticArray) -> dict[str, str] | None:
         if status.name == PLANT_NODE:
             return {pair.key: pair.value for pair in status.values}
     return None
-
-
-def _json_default(value: Any) -> Any:
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

@@ -1,6 +1,6 @@
 """The simulated plant: executes stamped commands on the shared model (no ROS).
 
-The physics is :func:`pam_hybrid_control.model.plant_step` (RK4 at
+The physics is :func:`pam_hybrid_control.model.arm.plant_step` (RK4 at
 ``substeps`` per control period, inputs held, the valve lag's time constant
 re-evaluated at every substep, the exact force clamp), plus what a real plant
 adds around it: hard joint stops, command limits, a command timeout and a
@@ -31,7 +31,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from pam_hybrid_control.model import (
+from pam_hybrid_control.config.params import ParameterError, Params
+from pam_hybrid_control.model.arm import (
     FORCE_AFFINE,
     FORCE_CLAMPED,
     PRESSURE,
@@ -43,7 +44,6 @@ from pam_hybrid_control.model import (
     plant_force_law,
     plant_step,
 )
-from pam_hybrid_control.params import ParameterError, Params
 
 __all__ = ["PlantConfig", "Sample", "Counters", "Plant", "STAMP_TOLERANCE_NS",
            "MAX_COMMAND_LEAD_NS", "plant_arm", "check_start_state"]

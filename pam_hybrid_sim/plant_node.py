@@ -18,9 +18,9 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 
-from pam_hybrid_control import params as P
-from pam_hybrid_control.ros_params import declare_node_parameters, run_node
-from pam_hybrid_control.ros_queue import take_delivered
+from pam_hybrid_control.config import params as P
+from pam_hybrid_control.ros.parameters import declare_node_parameters, run_node
+from pam_hybrid_control.ros.queue import take_delivered
 from pam_hybrid_msgs_py import (
     DIAGNOSTICS,
     JOINT_STATES,
@@ -38,8 +38,7 @@ from pam_hybrid_msgs_py import (
     parse_pressure,
     pressure_msg,
 )
-
-from .plant import (
+from pam_hybrid_sim.plant import (
     NS_PER_S,
     Plant,
     PlantConfig,
@@ -136,7 +135,7 @@ class PlantNode(Node):
     def _take_delivered_commands(self) -> None:
         """Take every command already delivered before a tick: catching up after a late
         timer callback would otherwise apply commands stamped for the missed ticks too
-        late (see :mod:`pam_hybrid_control.ros_queue`)."""
+        late (see :mod:`pam_hybrid_control.ros.queue`)."""
         for sub in self._command_subs:
             take_delivered(sub, STREAM_DEPTH)
 

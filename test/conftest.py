@@ -1,4 +1,4 @@
-"""Shared fixtures. ROS tests run on a domain of their own (see ros_harness.py).
+"""Shared fixtures. ROS tests run on a domain of their own (see pam_hybrid_testing/ros_harness.py).
 
 The domain is reserved and exported at import, before any test module can
 call ``rclpy.init``; tests that need no ROS are unaffected.
@@ -12,12 +12,30 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # ros_harness importable
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the repo, uninstalled
 
-import ros_harness  # noqa: E402
+from pam_hybrid_testing import ros_harness  # noqa: E402
 
 ROS_DOMAIN_ID = ros_harness.configure_environment()
+
+
+_SUITES = ("unit", "ros", "reliability")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "unit: library tests, no ROS nodes or DDS (test/unit)")
+    config.addinivalue_line("markers", "ros: tests through real nodes over DDS (test/ros)")
+    config.addinivalue_line("markers", "reliability: fault trials through real nodes "
+                            "(test/reliability)")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Mark each test by the folder it lives in (``-m unit`` selects test/unit)."""
+    for item in items:
+        parts = Path(str(item.fspath)).parts
+        for suite in _SUITES:
+            if suite in parts:
+                item.add_marker(getattr(pytest.mark, suite))
 
 
 def pytest_report_header(config: pytest.Config) -> str:

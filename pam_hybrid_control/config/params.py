@@ -1,0 +1,472 @@
+"""Parameters: the schema, the loader of ``config/pam_hybrid.yaml`` and validation.
+
+The YAML file is the one home of every default; this module holds only what a
+value must satisfy (type, unit, range). The offline tools load the file with
+:func:`load_params`; the ROS nodes declare the same names with descriptors
+built from :data:`SCHEMA` and validate updates with :func:`validate_section`,
+so a value is judged the same way wherever it enters.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+ALL_NODES = "/**"
+PLANNER_NODE = "pam_planner"
+PLANT_NODE = "pam_plant"
+MONITOR_NODE = "pam_monitor"
+NODE_KEYS = (ALL_NODES, PLANNER_NODE, PLANT_NODE, MONITOR_NODE)
+COST_MODES = ("pressure", "torque")
+START_FAMILIES = ("motor_only", "terminal_burst", "precharge")
+EXECUTION_MODES = ("feedforward", "feedforward_scaled", "feedback")
+
+
+class ParameterError(ValueError):
+    """A parameter is unknown, missing, of the wrong type or out of range."""
+
+
+@dataclass(frozen=True)
+class Spec:
+    """What one parameter must be. ``low``/``high`` bound numbers (inclusive
+    unless ``open_low``/``open_high``); ``choices`` restricts strings."""
+
+    kind: type
+    unit: str
+    description: str
+    low: float | None = None
+    high: float | None = None
+    open_low: bool = False
+    open_high: bool = False
+    choices: tuple[str, ...] = ()
+    length: int = 0  # for lists: the required length, 0 = any non-empty
+    item: type = float  # for lists: float or str
+
+    def allowed(self) -> str:
+        """Human-readable statement of the allowed values."""
+        if self.choices:
+            return "one of " + ", ".join(self.choices)
+        if self.kind is list:
+            count = str(self.length) if self.length else "one or more"
+            if self.item is str:
+                return f"a list of {count} of " + ", ".join(self.choices)
+            bounds = "" if self.low is None else f" >= {self.low:g}" if not self.open_low \
+                else f" > {self.low:g}"
+            return f"a list of {count} finite numbers{bounds} [{self.unit}]"
+        if self.kind is bool:
+            return "true or false"
+        parts = [{float: "a finite number", int: "an integer", str: "a string"}[self.kind]]
+        if self.low is not None:
+            parts.append(f"{'>' if self.open_low else '>='} {self.low:g}")
+        if self.high is not None:
+            parts.append(f"{'<' if self.open_high else '<='} {self.high:g}")
+        return " ".join(parts) + (f" [{self.unit}]" if self.unit else "")
+
+
+def _pos(unit: str, text: str, high: float | None = None) -> Spec:
+    return Spec(float, unit, text, low=0.0, open_low=True, high=high)
+
+
+def _nonneg(unit: str, text: str) -> Spec:
+    return Spec(float, unit, text, low=0.0)
+
+
+def _num(unit: str, text: str, low: float | None = None, high: float | None = None) -> Spec:
+    return Spec(float, unit, text, low=low, high=high)
+
+
+def _weights() -> dict[str, Spec]:
+    return {
+        "w_via_theta": _nonneg("1/rad^2", "weight on the via-point angle error"),
+        "w_via_theta_dot": _nonneg("s^2/rad^2", "weight on the via-point velocity error"),
+        "w_final_theta": _nonneg("1/rad^2", "weight on the final angle error"),
+        "w_final_theta_dot": _nonneg("s^2/rad^2", "weight on the final velocity error"),
+        "w_pam": _nonneg("1/(unit^2 s)", "weight on the PAM effort (P^2 or tau_p^2)"),
+        "w_motor": _nonneg("1/(N^2 m^2 s)", "weight on tau_m^2"),
+    }
+
+
+def _mismatch() -> dict[str, Spec]:
+    return {
+        "inertia_scale": _pos("", "plant inertia = scale * model.inertia", high=100.0),
+        "friction_scale": _nonneg("", "plant viscous friction = scale * model.friction"),
+        "force_scale": _nonneg("", "plant PAM force = scale * modelled force"),
+        "pressure_noise_pa": _nonneg("Pa", "std of Gaussian noise on the measured pressure "
+                                     "(physics uses the true pressure)"),
+        "static_friction": _nonneg("N m", "Coulomb friction torque of the plant's joint "
+                                   "(the model has none)"),
+    }
+
+
+# Every node's own: keep the process's pages resident (pam_hybrid_control.ros.realtime).
+_LOCK_MEMORY = Spec(bool, "", "lock the process's memory in RAM (mlockall), so that no page "
+                    "fault pauses it")
+
+MODEL_SCHEMA: dict[str, Spec] = {
+    "model.mass": _pos("kg", "arm mass m"),
+    "model.com_length": _pos("m", "centre-of-mass length l"),
+    "model.inertia": _pos("kg m^2", "joint inertia I"),
+    "model.friction": _nonneg("N m s/rad", "viscous joint friction mu"),
+    "model.gravity": _nonneg("m/s^2", "gravity g"),
+    "model.gravity_sign": _num("", "sign s of the gravity torque s m g l sin(theta)",
+                               -1.0, 1.0),
+    # At least 1 ms: a node's timers cannot keep a faster period (rclpy, one thread).
+    "model.control_period": Spec(float, "s", "control and planning period dt", low=0.001,
+                                 high=1.0),
+    "model.pressure_low_mpa": _pos("MPa", "pressure P_l of the fitted curve f_l"),
+    "model.pressure_high_mpa": _pos("MPa", "pressure P_u of the fitted curve f_u"),
+    "model.force_low_coeffs": Spec(list, "N", "[a_l, b_l, c_l] of f_l(alpha)", length=3),
+    "model.force_high_coeffs": Spec(list, "N", "[a_u, b_u, c_u] of f_u(alpha)", length=3),
+    "model.tau_fill": _pos("s", "pressure time constant while filling"),
+    "model.tau_vent": _pos("s", "pressure time constant while venting"),
+    "model.pulley_radius": _pos("m", "pulley radius r"),
+    "model.pam_length": _pos("m", "PAM natural length l_pam"),
+    "model.theta_natural": _num("rad", "angle at which the PAM is at natural length"),
+    "model.theta_lower": _num("rad", "lower end of the movable range"),
+    "model.theta_upper": _num("rad", "upper end of the movable range"),
+    "model.p_ref_max_mpa": _pos("MPa", "valve command limit"),
+    "model.tau_motor_max": _pos("N m", "motor torque limit |tau_m|"),
+    "model.force_model": Spec(str, "", "force law", choices=("clamped", "paper_affine")),
+    "start.theta": _num("rad", "start (rest) angle of a throw"),
+    "start.theta_dot": _num("rad/s", "start velocity of a throw"),
+    "start.pressure_mpa": _nonneg("MPa", "start PAM pressure of a throw"),
+}
+
+PLANNER_SCHEMA: dict[str, Spec] = {
+    "lock_memory": _LOCK_MEMORY,
+    "task.mode": Spec(str, "", "cost mode", choices=COST_MODES),
+    "task.horizon": _pos("s", "horizon T_f", high=60.0),
+    "task.via_time": _pos("s", "via-point time T_th"),
+    "task.via_theta": _num("rad", "target angle at T_th"),
+    "task.via_theta_dot": _num("rad/s", "target velocity at T_th"),
+    "task.final_theta": _num("rad", "target angle at T_f"),
+    "task.final_theta_dot": _num("rad/s", "target velocity at T_f"),
+    **{f"cost.pressure.{k}": v for k, v in _weights().items()},
+    **{f"cost.torque.{k}": v for k, v in _weights().items()},
+    "cost.w_range": _nonneg("1/(rad^2 s)", "movable-range penalty weight"),
+    "solver.smoothing_force": _pos("N", "softplus width eps_F of the planner's force"),
+    "solver.max_iterations": Spec(int, "", "iLQG iterations per stage", low=1, high=100000),
+    "solver.tolerance": _pos("", "relative cost change that ends a stage", high=1.0),
+    "solver.gradient_tolerance": _pos("", "feed-forward step size that ends a stage"),
+    "solver.stage_tolerance": _pos("", "relative cost change that ends an intermediate stage",
+                                   high=1.0),
+    "solver.ranking_tolerance": _pos("", "relative cost change that ends a burst ranking "
+                                     "solve", high=1.0),
+    "solver.starts.pressure": Spec(list, "", "cold-start families in pressure mode",
+                                   item=str, choices=START_FAMILIES),
+    "solver.starts.torque": Spec(list, "", "cold-start families in torque mode",
+                                 item=str, choices=START_FAMILIES),
+    "solver.continuation_widths": Spec(list, "N", "softplus widths of the precharge "
+                                       "continuation, wide to narrow", low=0.0, open_low=True),
+    "solver.precharge_levels_mpa": Spec(list, "MPa", "valve levels of the precharge starts",
+                                        low=0.0),
+    "solver.burst_min_duration": _pos("s", "shortest terminal burst tried"),
+    "solver.burst_max_duration": _pos("s", "longest terminal burst tried"),
+    "solver.burst_stride": Spec(int, "periods", "step between the burst durations tried",
+                                low=1, high=1000),
+    "solver.burst_candidates": Spec(int, "", "best bursts solved in full", low=1, high=100),
+    "task.tolerance_theta": _pos("rad", "largest planned target angle error of a usable plan"),
+    "task.tolerance_theta_dot": _pos("rad/s", "largest planned target velocity error of a "
+                                     "usable plan"),
+    "execution.lead_time": _nonneg("s", "how far ahead of its time a command is sent"),
+    "execution.mode": Spec(str, "", "how a plan is executed", choices=EXECUTION_MODES),
+    "execution.ff_gain_pressure": _nonneg("", "P_ref multiplier of feedforward_scaled"),
+    "execution.ff_gain_motor": _nonneg("", "tau_m multiplier of feedforward_scaled"),
+    "execution.feedback_prediction": Spec(bool, "", "feedback predicts the state over the "
+                                          "command delay (false: plain iLQG gains)"),
+    "execution.feedback_valve": Spec(bool, "", "feedback acts on P_ref too, not only on the "
+                                     "motor"),
+    "execution.feedback_gains": Spec(str, "", "tracking: TV-LQR gains that hold the plan; "
+                                     "plan: the iLQG's own gains", choices=("tracking", "plan")),
+    "execution.tracking.w_theta": _pos("1/(rad^2 s)", "tracking gains: angle deviation weight"),
+    "execution.tracking.w_theta_dot": _nonneg("s/rad^2", "tracking gains: velocity deviation "
+                                              "weight"),
+    "execution.tracking.w_valve": _pos("1/(MPa^2 s)", "tracking gains: P_ref correction weight"),
+    "execution.tracking.w_motor": _pos("1/(N^2 m^2 s)", "tracking gains: tau_m correction "
+                                       "weight"),
+    "execution.max_measurement_age": _pos("s", "older measurements make a feedback tick fall "
+                                          "back to feed-forward"),
+    "execution.start_delay": _nonneg("s", "from the end of planning to the first command's time"),
+    "execution.measurement_timeout": _pos("s", "measurement silence that refuses or aborts "
+                                          "a throw"),
+    "execution.max_command_lag": _pos("s", "a command due this long ago when the stream "
+                                      "gets to it aborts the throw (the planner fell behind)"),
+    "execution.abort_deviation_theta": _nonneg("rad", "a measured angle this far from the plan "
+                                               "aborts the throw (0: never)"),
+    "execution.start_tolerance_theta": _pos("rad", "allowed angle offset from the start state"),
+    "execution.start_tolerance_theta_dot": _pos("rad/s", "allowed velocity at the start"),
+    "execution.start_tolerance_pressure_mpa": _pos("MPa", "allowed pressure offset at the "
+                                                   "start"),
+}
+
+PLANT_SCHEMA: dict[str, Spec] = {
+    "lock_memory": _LOCK_MEMORY,
+    "substeps": Spec(int, "", "RK4 substeps per control period", low=1, high=1000),
+    "command_timeout": _pos("s", "command silence that triggers the safe state"),
+    "extra_delay_ticks": Spec(int, "ticks", "deliberate input delay", low=0, high=1000),
+    "stop_margin": Spec(float, "rad", "hard joint stops sit this far outside the movable range",
+                        low=0.0, high=1.0),
+    "seed": Spec(int, "", "seed of the pressure-sensor noise (re-seeded at every reset)",
+                 low=0, high=2**31 - 1),
+    "mismatch.preset": Spec(str, "", "the mismatch in force: a named preset, or custom "
+                            "(the mismatch.* values)", choices=("custom", "nominal",
+                                                                "hardware_like")),
+    **{f"{prefix}.{k}": v for prefix in ("mismatch", "presets.nominal", "presets.hardware_like")
+       for k, v in _mismatch().items()},
+}
+
+MONITOR_SCHEMA: dict[str, Spec] = {
+    "lock_memory": _LOCK_MEMORY,
+    "record_dir": Spec(str, "", "folder that receives one record folder per throw"),
+    "end_margin": _pos("s", "how long after the plan's horizon to wait for the 'finished' "
+                       "event and the last samples before closing a throw", high=60.0),
+    "close_delay": _num("s", "trailing messages recorded after a throw has finished",
+                        0.0, 10.0),
+    "pre_roll": _num("s", "messages kept from before a throw's 'started' event (the plan, "
+                     "commands sent ahead) and written into its record", 0.0, 60.0),
+}
+
+SCHEMA: dict[str, dict[str, Spec]] = {
+    ALL_NODES: MODEL_SCHEMA,
+    PLANNER_NODE: PLANNER_SCHEMA,
+    PLANT_NODE: PLANT_SCHEMA,
+    MONITOR_NODE: MONITOR_SCHEMA,
+}
+
+
+def default_params_path() -> Path:
+    """The default ``pam_hybrid.yaml``.
+
+    In a source checkout (running from the tree, an editable pip install or
+    colcon --symlink-install) the repository's ``config/pam_hybrid.yaml``, so
+    that edits there take effect; otherwise the installed copy in
+    ``share/pam_hybrid/config`` of the package's ament prefix, of the prefix
+    the package is installed in, or of ``sys.prefix``. If none exists, the
+    repository path (reading it then fails with an error that names it).
+    """
+    import sys
+
+    relative = Path("config") / "pam_hybrid.yaml"
+    source_root = Path(str(resources.files("pam_hybrid_control"))).resolve().parent
+    in_checkout = source_root / relative
+    if in_checkout.is_file() and (source_root / "package.xml").is_file():
+        return in_checkout
+    candidates = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        candidates.append(Path(get_package_share_directory("pam_hybrid")) / relative)
+    except (ImportError, LookupError, OSError, ValueError):
+        pass  # not in the ament index (or no AMENT_PREFIX_PATH): try the prefixes
+    # <prefix>/lib/pythonX.Y/site-packages/pam_hybrid_control: the prefix it was
+    # installed into (colcon's install/pam_hybrid, a venv), then the interpreter's.
+    for prefix in (source_root.parent.parent.parent, Path(sys.prefix)):
+        candidates.append(prefix / "share" / "pam_hybrid" / relative)
+    for candidate in candidates:
+        if candidate.is_file():
+            return candidate
+    return in_checkout
+
+
+def flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested YAML mapping -> dotted names, as ROS 2 does for a params file."""
+    flat: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(flatten(value, name + "."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def check_value(name: str, value: Any, spec: Spec) -> Any:
+    """Return ``value`` coerced to the spec's type, or raise ParameterError naming ``name``."""
+
+    def bad(why: str) -> ParameterError:
+        return ParameterError(f"parameter '{name}': {why}; allowed: {spec.allowed()}")
+
+    if spec.kind is bool:
+        if not isinstance(value, bool):
+            raise bad(f"expected true or false, got {value!r}")
+        return value
+    if spec.kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise bad(f"expected a number, got {type(value).__name__} {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise bad(f"{value} is not finite")
+    elif spec.kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad(f"expected an integer, got {type(value).__name__} {value!r}")
+    elif spec.kind is str:
+        if not isinstance(value, str) or not value:
+            raise bad(f"expected a non-empty string, got {value!r}")
+        if spec.choices and value not in spec.choices:
+            raise bad(f"{value!r} is not a known value")
+        return value
+    elif spec.kind is list:
+        if not isinstance(value, (list, tuple)) or not value or \
+                (spec.length and len(value) != spec.length):
+            raise bad(f"got {value!r}")
+        item = Spec(spec.item, spec.unit, "", low=spec.low, high=spec.high,
+                    open_low=spec.open_low, open_high=spec.open_high, choices=spec.choices)
+        try:
+            return [check_value(f"{name}[{i}]", v, item) for i, v in enumerate(value)]
+        except ParameterError as err:
+            raise bad(str(err).split(": ", 1)[1].split("; allowed")[0]) from None
+    if spec.low is not None and (value < spec.low or (spec.open_low and value == spec.low)):
+        raise bad(f"{value:g} is out of range")
+    if spec.high is not None and (value > spec.high or (spec.open_high and value == spec.high)):
+        raise bad(f"{value:g} is out of range")
+    return value
+
+
+def _check_model(p: dict[str, Any]) -> None:
+    if p["model.gravity_sign"] not in (-1.0, 1.0):
+        raise ParameterError("parameter 'model.gravity_sign': must be -1 or +1")
+    if p["model.pressure_high_mpa"] <= p["model.pressure_low_mpa"]:
+        raise ParameterError("parameter 'model.pressure_high_mpa': must exceed "
+                             "model.pressure_low_mpa (P_u > P_l)")
+    if p["model.theta_upper"] <= p["model.theta_lower"]:
+        raise ParameterError("parameter 'model.theta_upper': must exceed model.theta_lower")
+
+
+def _check_planner(p: dict[str, Any], period: float) -> None:
+    if p["solver.burst_max_duration"] < p["solver.burst_min_duration"]:
+        raise ParameterError("parameter 'solver.burst_max_duration': must be at least "
+                             "solver.burst_min_duration")
+    if p["solver.burst_max_duration"] > p["task.horizon"]:
+        raise ParameterError(f"parameter 'solver.burst_max_duration': "
+                             f"{p['solver.burst_max_duration']:g} s is longer than the horizon "
+                             f"(task.horizon = {p['task.horizon']:g} s)")
+    horizon, via = p["task.horizon"], p["task.via_time"]
+    if via >= horizon:
+        raise ParameterError(f"parameter 'task.via_time': {via:g} s must lie inside the "
+                             f"horizon (0, {horizon:g}) s of task.horizon")
+    for name in ("task.horizon", "task.via_time"):
+        steps = p[name] / period
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+            raise ParameterError(f"parameter '{name}': {p[name]:g} s is not a whole number "
+                                 f"of control periods (model.control_period = {period:g} s)")
+    if p["task.horizon"] / period > 100000:
+        raise ParameterError("parameter 'task.horizon': more than 100000 control periods")
+
+
+def validate_section(node_key: str, values: dict[str, Any],
+                     model: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Check one node's section; returns the values coerced to their types.
+
+    Raises ParameterError on an unknown or missing key, a wrong type, a
+    non-finite or out-of-range value, or an inconsistent pair. ``model`` is the
+    validated shared section, needed for cross-checks such as the horizon
+    being a whole number of control periods.
+    """
+    schema = SCHEMA[node_key]
+    unknown = sorted(set(values) - set(schema))
+    if unknown:
+        raise ParameterError(f"unknown parameter '{unknown[0]}' under '{node_key}'")
+    missing = sorted(set(schema) - set(values))
+    if missing:
+        raise ParameterError(f"missing parameter '{missing[0]}' under '{node_key}'")
+    checked = {name: check_value(name, values[name], schema[name]) for name in schema}
+    if node_key == ALL_NODES:
+        _check_model(checked)
+    elif node_key == PLANNER_NODE:
+        period = (model or {}).get("model.control_period", 0.004)
+        _check_planner(checked, period)
+    return checked
+
+
+@dataclass(frozen=True)
+class Params:
+    """A validated configuration: the shared model and each node's section,
+    all as flat dotted-name dicts."""
+
+    model: dict[str, Any]
+    planner: dict[str, Any]
+    plant: dict[str, Any]
+    monitor: dict[str, Any]
+
+    def model_dict(self) -> dict[str, Any]:
+        """The ``model.*`` parameters without the prefix."""
+        return {k.removeprefix("model."): v for k, v in self.model.items()
+                if k.startswith("model.")}
+
+
+def _validate_all(sections: dict[str, dict[str, Any]]) -> Params:
+    """Every node section validated, the shared one first (the others check against it)."""
+    model = validate_section(ALL_NODES, sections[ALL_NODES])
+    return Params(
+        model=model,
+        planner=validate_section(PLANNER_NODE, sections[PLANNER_NODE], model),
+        plant=validate_section(PLANT_NODE, sections[PLANT_NODE], model),
+        monitor=validate_section(MONITOR_NODE, sections[MONITOR_NODE], model),
+    )
+
+
+def parse_params(document: dict[str, Any]) -> Params:
+    """Validate a parsed params-file mapping (see :func:`load_params`)."""
+    if not isinstance(document, dict):
+        raise ParameterError("the params file must be a mapping of node names")
+    unknown = sorted(set(document) - set(NODE_KEYS), key=str)
+    if unknown:
+        raise ParameterError(f"unknown node key '{unknown[0]}'; expected "
+                             + ", ".join(NODE_KEYS))
+    sections = {}
+    for key in NODE_KEYS:
+        node = document.get(key)
+        if not isinstance(node, dict) or not isinstance(node.get("ros__parameters"), dict):
+            raise ParameterError(f"missing '{key}: {{ros__parameters: ...}}'")
+        extra = sorted(set(node) - {"ros__parameters"})
+        if extra:
+            raise ParameterError(f"unknown key '{extra[0]}' under '{key}'")
+        sections[key] = flatten(node["ros__parameters"])
+    return _validate_all(sections)
+
+
+def coerce_override(text: str) -> Any:
+    """Parse the value of a ``--set key=value`` override as YAML (1.0, [1, 2], torque)."""
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ParameterError(f"cannot parse value {text!r}: {err}") from None
+
+
+def apply_overrides(params: Params, overrides: dict[str, Any]) -> Params:
+    """Return ``params`` with dotted-name overrides applied and re-validated.
+
+    A name is looked up in the model section first, then the planner's, the
+    plant's and the monitor's.
+    """
+    sections = {ALL_NODES: dict(params.model), PLANNER_NODE: dict(params.planner),
+                PLANT_NODE: dict(params.plant), MONITOR_NODE: dict(params.monitor)}
+    for name, value in overrides.items():
+        for key in NODE_KEYS:
+            if name in SCHEMA[key]:
+                sections[key][name] = value
+                break
+        else:
+            raise ParameterError(f"unknown parameter '{name}'")
+    return _validate_all(sections)
+
+
+def load_params(path: str | Path | None = None,
+                overrides: dict[str, Any] | None = None) -> Params:
+    """Load and validate a params file (default: the packaged one)."""
+    path = Path(path) if path is not None else default_params_path()
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ParameterError(f"cannot read params file {path}: {err.strerror}") from None
+    try:
+        document = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ParameterError(f"{path} is not valid YAML: {err}") from None
+    params = parse_params(document)
+    return apply_overrides(params, overrides) if overrides else params

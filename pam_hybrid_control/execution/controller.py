@@ -1,0 +1,243 @@
+"""Executing a plan: time-stamped commands and the feedback law (pure Python, no ROS).
+
+Every command carries the time it is meant to take effect, ``start + k dt``,
+and is sent ``lead`` seconds before it: transport and timer jitter then no
+longer delay the feed-forward, which matters because the best plans are sharp
+(shared/MODEL.md section 6). The plant holds, at each instant, the newest
+command whose stamp has come. After the last planned command the stream ends
+with the safe command (valve vented, no torque), stamped at the horizon.
+
+Execution modes (``execution.mode``):
+
+* ``feedforward``: the planned P_ref and tau_m;
+* ``feedforward_scaled``: the paper's practice, planned inputs times
+  ``ff_gain_pressure`` and ``ff_gain_motor`` (its Fig. 6: 1.3 and 1.4);
+* ``feedback``: ``u_k = u_plan,k + K_k (x_k - x_plan,k)``, saturated to the box,
+  with either the iLQG's own gains (``feedback_gains: plan``) or TV-LQR gains
+  that hold the whole trajectory (``tracking``, the default; see
+  ``Plan.tracking_gains``). Command k is computed before it applies, from a
+  measurement at least one period old. Plain gains would use that old error as
+  if it were now; with ``feedback_prediction`` the law first predicts x_k from
+  the measurement with the model and the commands already sent (the delay is
+  then compensated, not ignored). A measurement older than
+  ``max_measurement_age`` falls back to feed-forward for that tick. The iLQG's
+  own gains on P_ref reach 1e4-1e5 MPa per rad across the dead-zone edge and
+  make valve feedback bang the muscle between zero and tens of N m;
+  ``feedback_valve: false`` leaves the valve feed-forward.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pam_hybrid_control.config import params as P
+
+SAFE_COMMAND = (0.0, 0.0)  # P_ref [MPa], tau_m [N m]
+EXECUTION_MODES = P.EXECUTION_MODES
+
+Step = Callable[[np.ndarray, np.ndarray], np.ndarray]  # x_k, u_k -> x_k+1 (the model)
+
+
+@dataclass(frozen=True)
+class ExecutionConfig:
+    """How a plan is executed (the ``execution.*`` parameters)."""
+
+    mode: str = "feedforward"
+    ff_gain_pressure: float = 1.0
+    ff_gain_motor: float = 1.0
+    predict: bool = True  # delay-aware feedback
+    valve_feedback: bool = True  # feedback on P_ref too
+    max_measurement_age: float = 0.02  # s
+
+    @classmethod
+    def from_values(cls, values: dict) -> ExecutionConfig:
+        """From validated planner parameters (flat dotted names)."""
+        return cls(mode=values["execution.mode"],
+                   ff_gain_pressure=values["execution.ff_gain_pressure"],
+                   ff_gain_motor=values["execution.ff_gain_motor"],
+                   predict=values["execution.feedback_prediction"],
+                   valve_feedback=values["execution.feedback_valve"],
+                   max_measurement_age=values["execution.max_measurement_age"])
+
+
+@dataclass
+class ExecutionStats:
+    """What the feedback did during one throw."""
+
+    commands: int = 0
+    feedback: int = 0  # commands with a feedback correction
+    saturations: int = 0  # commands clipped to the box
+    stale_measurements: int = 0  # feedback ticks that fell back to feed-forward
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class Controller:
+    """Command k of a plan: states ``x_plan`` (N+1, 3), controls ``u_plan`` (N, 2),
+    gains (N, 2, 3), box ``u_min``/``u_max`` (N, 2), the model's ``step`` of one
+    ``period`` [s]."""
+
+    x_plan: np.ndarray
+    u_plan: np.ndarray
+    gains: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+    step: Step
+    period: float  # s
+    config: ExecutionConfig = ExecutionConfig()
+    stats: ExecutionStats = field(default_factory=ExecutionStats)
+
+    def __post_init__(self) -> None:
+        self.sent = np.array(self.u_plan, float)  # commands as sent, for the prediction
+
+    @property
+    def horizon(self) -> int:
+        return self.u_plan.shape[0]
+
+    def command(self, k: int, measured: tuple[int, np.ndarray] | None) -> tuple[float, float]:
+        """Command k [MPa, N m]; ``measured`` = (step index j of the measurement, x_j)."""
+        if k >= self.horizon:
+            return SAFE_COMMAND
+        cfg = self.config
+        u = self.u_plan[k].copy()
+        if cfg.mode == "feedforward_scaled":
+            u *= (cfg.ff_gain_pressure, cfg.ff_gain_motor)
+        elif cfg.mode == "feedback":
+            u += self._correction(k, measured)
+        clipped = np.minimum(np.maximum(u, self.u_min[k]), self.u_max[k])
+        if np.any(np.abs(clipped - u) > 1e-9):
+            self.stats.saturations += 1
+        self.sent[k] = clipped
+        self.stats.commands += 1
+        return float(clipped[0]), float(clipped[1])
+
+    def _correction(self, k: int, measured: tuple[int, np.ndarray] | None) -> np.ndarray:
+        if measured is None or not np.all(np.isfinite(measured[1])):
+            self.stats.stale_measurements += 1
+            return np.zeros(2)
+        j, x = measured
+        j = min(max(j, 0), k)  # before the start the arm rests at x_plan[0]
+        if (k - j) * self.period > self.config.max_measurement_age + 1e-9:
+            self.stats.stale_measurements += 1
+            return np.zeros(2)
+        if self.config.predict:
+            for i in range(j, k):  # the commands already on their way
+                x = self.step(x, self.sent[i])
+            error = x - self.x_plan[k]
+        else:
+            error = x - self.x_plan[j]
+        self.stats.feedback += 1
+        correction = self.gains[k] @ error
+        if not self.config.valve_feedback:
+            correction[0] = 0.0
+        return correction
+
+
+@dataclass(frozen=True)
+class Command:
+    """One command: index k (N = the final safe command), apply time [s], P_ref [MPa],
+    tau_m [N m]."""
+
+    index: int
+    stamp: float
+    p_ref: float
+    tau_m: float
+
+
+class CommandStream:
+    """The N commands of a plan applying from ``start`` [s] every ``period`` [s],
+    each released ``lead`` [s] ahead of its stamp, then the safe command.
+    ``source(k)`` gives command k [MPa, N m] at its release."""
+
+    def __init__(self, horizon: int, start: float, period: float, lead: float,
+                 source: Callable[[int], tuple[float, float]]) -> None:
+        self._horizon, self.source = horizon, source
+        self.start, self.period, self.lead = start, period, lead
+        self.next_index = 0
+
+    @property
+    def horizon(self) -> int:
+        return self._horizon
+
+    @property
+    def end_time(self) -> float:
+        """When the final safe command applies [s]."""
+        return self.start + self.horizon * self.period
+
+    @property
+    def done(self) -> bool:
+        return self.next_index > self.horizon
+
+    def stamp(self, index: int) -> float:
+        return self.start + index * self.period
+
+    def lag(self, now: float) -> float:
+        """How far [s] ``now`` is past the time of the next unreleased command (negative:
+        not due yet; -inf once every command is out)."""
+        return -math.inf if self.done else now - self.stamp(self.next_index)
+
+    def due(self, now: float) -> list[Command]:
+        """Every command not yet released whose release time (stamp - lead) has come."""
+        out = []
+        last = min(self.horizon, math.floor((now + self.lead - self.start) / self.period + 1e-9))
+        while self.next_index <= last:
+            k = self.next_index
+            p_ref, tau_m = SAFE_COMMAND if k == self.horizon else self.source(k)
+            if not (math.isfinite(p_ref) and math.isfinite(tau_m)):
+                p_ref, tau_m = SAFE_COMMAND  # never send a non-finite command
+            out.append(Command(k, self.stamp(k), float(p_ref), float(tau_m)))
+            self.next_index += 1
+        return out
+
+
+# -- what ends a running throw early --------------------------------------------------
+
+# Plant status keys (diagnostics) whose change mid-throw means the plant is not the one,
+# or not in the state, that the plan was started on. A command timeout counts too: the
+# plant vented and zeroed the motor for a while, so the rest of the plan no longer fits.
+_PLANT_CHANGES = {"instance": "the plant restarted (new instance {after})",
+                  "resets": "the plant was reset mid-throw",
+                  "clock_jumps": "the plant fell behind its clock and skipped time",
+                  "command_timeouts": "the plant timed out waiting for commands and went "
+                                      "to the safe state"}
+
+
+def plant_change(before: dict[str, str], after: dict[str, str]) -> str:
+    """Why the plant status ``after`` (diagnostics key/values) ends a throw started
+    with the plant at ``before``, or "" if it does not."""
+    for key, text in _PLANT_CHANGES.items():
+        if key in before and key in after and before[key] != after[key]:
+            return text.format(before=before[key], after=after[key])
+    return ""
+
+
+def lag_problem(stream: CommandStream, now: float, limit: float) -> str:
+    """Why ``stream`` must stop at ``now`` [s] instead of releasing
+    what is due: its next command's time is more than ``limit`` [s] past (the planner
+    fell behind: a paused process or an overloaded machine), so the plant would apply it
+    late, or ""."""
+    lag = stream.lag(now)
+    if lag > limit:
+        return (f"the planner fell {lag:.3f} s behind its command stream at step "
+                f"{stream.next_index} (execution.max_command_lag = {limit:g} s)")
+    return ""
+
+
+def deviation_problem(theta_plan: np.ndarray, step: int, theta: float, limit: float) -> str:
+    """Why a measured angle ``theta`` [rad] at plan step ``step`` ends the throw: farther
+    than ``limit`` [rad] from ``theta_plan`` (N+1,) (0: no limit), or not finite."""
+    if not math.isfinite(theta):
+        return f"measured angle is {theta!r}"
+    if limit <= 0 or not 0 <= step < len(theta_plan):
+        return ""
+    error = theta - float(theta_plan[step])
+    if abs(error) > limit:
+        return (f"measured angle {theta:+.3f} rad is {error:+.3f} rad off the plan at step "
+                f"{step} (execution.abort_deviation_theta = {limit:g} rad)")
+    return ""

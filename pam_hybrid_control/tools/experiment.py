@@ -1,0 +1,875 @@
+"""``pam-hybrid experiment``: the paper's hardware experiment (its Fig. 6) replayed in simulation.
+
+The paper executed its plans feed-forward on the real arm and saw 0.05 rad
+(pressure mode) and 0.07 rad (torque mode) mean tracking error from model
+mismatch. This runner starts the plant, planner and monitor as ``pam-hybrid
+demo`` does and throws, through the real nodes and their parameter services,
+every cell of the matrix
+
+    execution {feedforward, feedforward_scaled, feedback} x plant preset
+    {nominal, hardware_like} x cost mode {pressure, torque}
+
+``trials`` times each (trial ``i`` runs with the plant's noise seed ``seed + i``
+in every cell, so cells compare on the same noise). The cost mode is the
+outer loop: the planner caches its plan, so each mode is planned once and the
+other throws of that mode reuse it. ``feedback_plain`` (feedback without the
+delay-aware prediction) can be added with ``--execution``.
+
+Everything goes into one record folder ``<record_dir>/<UTC>_experiment/``,
+written as ``.<name>.tmp/`` and renamed at the end (it appears complete or not
+at all):
+
+    table.csv / table.md   one row per cell: means over the trials
+    trials.csv             one row per throw
+    experiment.json        the configuration, the rows and the trials
+    tracking.png           reference vs measured angle per execution, one panel per
+                           cost mode x preset (Fig. 6-like), error underneath
+    throws/                the monitor's record of every throw
+    logs/                  the nodes' output
+
+The pure parts (aggregation, formatting, files, figure) need no ROS and are
+tested on their own; :func:`run_experiment` is the part that runs the nodes.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import re
+import shutil
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pam_hybrid_control.analysis.tracking import json_safe
+from pam_hybrid_control.config.params import COST_MODES
+from pam_hybrid_control.recording.record import record_name
+
+EXECUTIONS = ("feedforward", "feedforward_scaled", "feedback", "feedback_plain")
+DEFAULT_EXECUTIONS = ("feedforward", "feedforward_scaled", "feedback")
+PRESETS = ("nominal", "hardware_like")
+# The paper's hardware result (Fig. 6): mean |e_theta| feed-forward, and the
+# hand-tuned gains it used (K_p on the pressure, K_m on the motor torque).
+PAPER_MEAN_ERROR_RAD = {"pressure": 0.05, "torque": 0.07}
+PAPER_FF_GAINS = {"pressure": (1.3, 1.4), "torque": (1.0, 1.0)}
+SEED_MAX = 2**31 - 1  # the plant's seed parameter range
+# Below this feed-forward error (a plan followed to within the pipeline's jitter)
+# a ratio to it says nothing: left empty.
+RATIO_FLOOR_RAD = 1e-3
+START_ATTEMPTS = 3  # reset + plan_throw tries when the planner refuses the start state
+FOLDER_SUFFIX = ".tmp"  # not the monitor's ".partial": its salvage must not touch ours
+
+# The planner's execution counters (``execution_stats`` of its finished event, which
+# the monitor copies into the summary) under the names of the table.
+_EXECUTION_STATS = {"feedback_saturations": "saturations",
+                    "stale_fallbacks": "stale_measurements"}
+# Per-throw numbers averaged over trials (nested: via/final errors).
+_NUMERIC = ("mean_abs_error_theta_rad", "max_abs_error_theta_rad", "sum_P_MPa",
+            "sum_abs_tau_m_Nm", "saturations", "feedback_saturations", "stale_fallbacks",
+            "command_timeouts")
+_ERRORS = (("via_error", "theta"), ("via_error", "theta_dot"), ("final_error", "theta"),
+           ("final_error", "theta_dot"))
+
+
+# ---------------------------------------------------------------------------- configuration
+
+@dataclass
+class ExperimentConfig:
+    """What to run. ``ff_gains``: the gains (K_p, K_m) of ``feedforward_scaled``:
+    ``"paper"`` the paper's per cost mode (:data:`PAPER_FF_GAINS`), ``"planner"``
+    the planner's own ``execution.ff_gain_*``, or a pair for both modes."""
+
+    trials: int = 1
+    modes: tuple[str, ...] = COST_MODES
+    presets: tuple[str, ...] = PRESETS
+    executions: tuple[str, ...] = DEFAULT_EXECUTIONS
+    seed: int = 0
+    record_dir: str = "runs"
+    params_file: str | None = None
+    ff_gains: str | tuple[float, float] = "paper"
+    extra_delay_ticks: int | None = None
+    timeout: float = 900.0  # s, per throw (planning included)
+    retries: int = 1  # repeats of a throw that ends incomplete (e.g. aborted: plant stalled)
+
+    def validate(self) -> None:
+        """Raise ValueError (one line) for a configuration that cannot run."""
+        if self.trials < 1:
+            raise ValueError(f"--trials must be at least 1, got {self.trials}")
+        if not 0 <= self.seed or self.seed + self.trials - 1 > SEED_MAX:
+            raise ValueError(f"--seed must be in 0..{SEED_MAX - self.trials + 1} for "
+                             f"{self.trials} trial(s), got {self.seed}")
+        for name, values, allowed in (("--mode", self.modes, COST_MODES),
+                                      ("--preset", self.presets, PRESETS),
+                                      ("--execution", self.executions, EXECUTIONS)):
+            if not values:
+                raise ValueError(f"{name} needs at least one value")
+            bad = [v for v in values if v not in allowed]
+            if bad:
+                raise ValueError(f"{name}: unknown {bad[0]!r} (choose from "
+                                 f"{', '.join(allowed)})")
+        if isinstance(self.ff_gains, str):
+            if self.ff_gains not in ("paper", "planner"):
+                raise ValueError(f"--ff-gains: expected paper, planner or K_P K_M, got "
+                                 f"{self.ff_gains!r}")
+        elif len(self.ff_gains) != 2 or any(not math.isfinite(g) or g < 0.0
+                                            for g in self.ff_gains):
+            raise ValueError(f"--ff-gains must be two finite gains >= 0, got "
+                             f"{' '.join(map(str, self.ff_gains))}")
+        if self.extra_delay_ticks is not None and not 0 <= self.extra_delay_ticks <= 1000:
+            raise ValueError(f"--extra-delay-ticks must be in 0..1000, got "
+                             f"{self.extra_delay_ticks}")
+        if not 0 <= self.retries <= 10:
+            raise ValueError(f"--retries must be in 0..10, got {self.retries}")
+        if not self.timeout > 0.0:
+            raise ValueError(f"--timeout must be positive, got {self.timeout}")
+
+    def cells(self) -> list[tuple[str, str, str]]:
+        """(mode, preset, execution) in run order: the cost mode outermost, so that
+        the planner's cached plan serves every throw of a mode."""
+        return [(m, p, e) for m in _unique(self.modes) for p in _unique(self.presets)
+                for e in _unique(self.executions)]
+
+
+def _unique(values: Iterable[str]) -> list[str]:
+    return list(dict.fromkeys(values))
+
+
+def planner_settings(execution: str) -> dict[str, Any]:
+    """The planner parameters that select ``execution``."""
+    if execution == "feedback":
+        return {"execution.mode": "feedback", "execution.feedback_prediction": True}
+    if execution == "feedback_plain":
+        return {"execution.mode": "feedback", "execution.feedback_prediction": False}
+    return {"execution.mode": execution}
+
+
+def ff_gain_settings(ff_gains: str | tuple[float, float], mode: str) -> dict[str, float]:
+    """The planner's ``execution.ff_gain_*`` for ``mode`` ({} = leave the planner's)."""
+    if ff_gains == "planner":
+        return {}
+    kp, km = PAPER_FF_GAINS[mode] if ff_gains == "paper" else ff_gains
+    return {"execution.ff_gain_pressure": float(kp), "execution.ff_gain_motor": float(km)}
+
+
+# ------------------------------------------------------------------------ trials and rows
+
+def trial_result(mode: str, preset: str, execution: str, trial: int, seed: int,
+                 summary: dict[str, Any], answer: dict[str, Any] | None = None,
+                 finished: dict[str, Any] | None = None,
+                 record: str | None = None) -> dict[str, Any]:
+    """One throw's numbers: the monitor's ``summary`` plus what only the planner
+    knows (``answer`` of plan_throw, its ``finished`` event): JSON-safe."""
+    answer, finished = answer or {}, finished or {}
+    result: dict[str, Any] = {
+        "mode": mode, "execution": execution, "preset": preset, "trial": trial, "seed": seed,
+        "throw_id": summary.get("throw_id"),
+        "execution_reported": summary.get("execution"),
+        "cached_plan": answer.get("cached"),
+        "complete": bool(summary.get("complete")),
+        "incomplete_reason": summary.get("incomplete_reason"),
+    }
+    for key in ("mean_abs_error_theta_rad", "max_abs_error_theta_rad", "sum_P_MPa",
+                "sum_abs_tau_m_Nm", "saturations", "command_timeouts"):
+        result[key] = summary.get(key)
+    for when in ("via_error", "final_error"):
+        err = summary.get(when) or {}
+        result[when] = {"theta": err.get("theta"), "theta_dot": err.get("theta_dot")}
+    stats = summary.get("execution_stats") or finished.get("execution_stats") or {}
+    for key, name in _EXECUTION_STATS.items():
+        result[key] = stats.get(name)
+    result["record"] = record if record is not None else summary.get("record_path")
+    result["targets"] = _targets(summary)
+    return json_safe(result)
+
+
+def _targets(summary: dict[str, Any]) -> dict[str, list[float]] | None:
+    """The task's via and final targets as {"via": [t_s, theta_rad], "final": [...]}."""
+    try:
+        period, targets = float(summary["period"]), summary["targets"]
+        return {"via": [summary["via_index"] * period, float(targets["via"]["theta"])],
+                "final": [summary["horizon"] * period, float(targets["final"]["theta"])]}
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _mean(values: Iterable[Any]) -> float | None:
+    present = [float(v) for v in values if v is not None]
+    return sum(present) / len(present) if present else None
+
+
+def _std(values: Iterable[Any]) -> float | None:
+    present = [float(v) for v in values if v is not None]
+    if len(present) < 2:
+        return None
+    m = sum(present) / len(present)
+    return math.sqrt(sum((v - m) ** 2 for v in present) / (len(present) - 1))
+
+
+def aggregate(trials: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (mode, execution, preset), in first-seen order: the means over
+    its complete trials (None where no trial measured it), their count, the sample
+    standard deviation of the mean error, and the mean error relative to the
+    feed-forward row of the same mode and preset (if that one is at least
+    :data:`RATIO_FLOOR_RAD`)."""
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for t in trials:
+        groups.setdefault((t["mode"], t["execution"], t["preset"]), []).append(t)
+    rows = []
+    for (mode, execution, preset), everything in groups.items():
+        # An incomplete throw's numbers cover part of it only: left out of the means
+        # (and counted) unless no trial of the cell is complete.
+        group = [t for t in everything if t.get("complete")] or everything
+        row: dict[str, Any] = {"mode": mode, "execution": execution, "preset": preset,
+                               "trials": len(group),
+                               "incomplete_trials": sum(not t.get("complete")
+                                                        for t in everything)}
+        for key in _NUMERIC:
+            row[key] = _mean(t.get(key) for t in group)
+        row["mean_abs_error_theta_std_rad"] = _std(t.get("mean_abs_error_theta_rad")
+                                                   for t in group)
+        for when, q in _ERRORS:
+            row.setdefault(when, {})[q] = _mean((t.get(when) or {}).get(q) for t in group)
+        row["complete"] = all(t.get("complete") for t in everything)
+        row["ff_gains"] = group[0].get("ff_gains")
+        row["seeds"] = [t.get("seed") for t in everything]
+        row["records"] = [t.get("record") for t in everything]
+        rows.append(row)
+    feedforward = {(r["mode"], r["preset"]): r["mean_abs_error_theta_rad"]
+                   for r in rows if r["execution"] == "feedforward"}
+    for row in rows:
+        base, value = feedforward.get((row["mode"], row["preset"])), \
+            row["mean_abs_error_theta_rad"]
+        row["error_ratio_to_feedforward"] = (
+            value / base if base is not None and base >= RATIO_FLOOR_RAD and value is not None
+            else None)
+        row["paper_mean_abs_error_theta_rad"] = PAPER_MEAN_ERROR_RAD.get(row["mode"])
+    return rows
+
+
+# ----------------------------------------------------------------------------- formatting
+
+@dataclass(frozen=True)
+class Column:
+    """A table column: CSV name, Markdown header, how to read and show it, and a
+    short two-line header for the terminal."""
+
+    csv: str
+    header: str
+    get: Callable[[dict[str, Any]], Any]
+    show: Callable[[Any], str]
+    short: str = ""
+
+
+def _num(fmt: str, scale: float = 1.0) -> Callable[[Any], str]:
+    return lambda v: "" if v is None else format(v * scale, fmt)
+
+
+def _counter(v: Any) -> str:
+    if v is None:
+        return ""
+    return str(int(v)) if float(v).is_integer() else f"{v:.1f}"
+
+
+def _gains(gains: Sequence[float] | None) -> str:
+    return "" if not gains else f"{gains[0]:g} / {gains[1]:g}"
+
+
+def _mean_with_std(row: dict[str, Any]) -> str:
+    mean, std = row.get("mean_abs_error_theta_rad"), row.get("mean_abs_error_theta_std_rad")
+    if mean is None:
+        return ""
+    return f"{mean * 1e3:.2f}" + (f" ± {std * 1e3:.2f}" if std is not None else "")
+
+
+TABLE_COLUMNS = (
+    Column("mode", "mode", lambda r: r["mode"], str),
+    Column("execution", "execution", lambda r: r["execution"], str),
+    Column("preset", "preset", lambda r: r["preset"], str),
+    Column("ff_gains", "K_p / K_m", lambda r: _gains(r.get("ff_gains")), str,
+           short="K_p/K_m"),
+    Column("trials", "trials", lambda r: r["trials"], str),
+    Column("incomplete_trials", "incomplete", lambda r: r.get("incomplete_trials"), _counter),
+    Column("mean_abs_error_theta_rad", "mean abs e_theta [mrad]",
+           lambda r: r["mean_abs_error_theta_rad"], _num(".2f", 1e3),
+           short="mean |e|\n[mrad]"),
+    Column("mean_abs_error_theta_std_rad", "std [mrad]",
+           lambda r: r.get("mean_abs_error_theta_std_rad"), _num(".1f", 1e3)),
+    Column("error_ratio_to_feedforward", "/ feedforward",
+           lambda r: r.get("error_ratio_to_feedforward"), _num(".2f"),
+           short="vs\nff"),
+    Column("max_abs_error_theta_rad", "max abs e_theta [mrad]",
+           lambda r: r["max_abs_error_theta_rad"], _num(".1f", 1e3),
+           short="max |e|\n[mrad]"),
+    Column("via_error_theta_rad", "via e_theta [mrad]",
+           lambda r: r["via_error"]["theta"], _num("+.1f", 1e3),
+           short="via e\n[mrad]"),
+    Column("via_error_theta_dot_rad_s", "via e_theta_dot [rad/s]",
+           lambda r: r["via_error"]["theta_dot"], _num("+.3f"),
+           short="via de\n[rad/s]"),
+    Column("final_error_theta_rad", "final e_theta [mrad]",
+           lambda r: r["final_error"]["theta"], _num("+.1f", 1e3),
+           short="final e\n[mrad]"),
+    Column("final_error_theta_dot_rad_s", "final e_theta_dot [rad/s]",
+           lambda r: r["final_error"]["theta_dot"], _num("+.3f"),
+           short="final de\n[rad/s]"),
+    Column("sum_P_MPa", "sum P [MPa]", lambda r: r["sum_P_MPa"], _num(".2f"),
+           short="sum P\n[MPa]"),
+    Column("sum_abs_tau_m_Nm", "sum abs tau_m [N m]", lambda r: r["sum_abs_tau_m_Nm"],
+           _num(".1f"),
+           short="sum|tau_m|\n[N m]"),
+    Column("saturations", "plant saturations", lambda r: r["saturations"], _counter,
+           short="plant\nsat."),
+    Column("feedback_saturations", "command saturations",
+           lambda r: r.get("feedback_saturations"), _counter,
+           short="cmd\nsat."),
+    Column("stale_fallbacks", "stale fallbacks", lambda r: r.get("stale_fallbacks"),
+           _counter,
+           short="stale\nticks"),
+    Column("command_timeouts", "command timeouts", lambda r: r.get("command_timeouts"),
+           _counter),
+    Column("complete", "complete", lambda r: r["complete"], lambda v: "yes" if v else "NO",
+           short="done"),
+)
+
+TRIAL_COLUMNS = (
+    Column("mode", "", lambda t: t["mode"], str),
+    Column("execution", "", lambda t: t["execution"], str),
+    Column("preset", "", lambda t: t["preset"], str),
+    Column("trial", "", lambda t: t["trial"], str),
+    Column("seed", "", lambda t: t["seed"], str),
+    Column("throw_id", "", lambda t: t.get("throw_id"), str),
+    Column("cached_plan", "", lambda t: t.get("cached_plan"), str),
+    *(c for c in TABLE_COLUMNS if c.csv not in ("mode", "execution", "preset", "trials",
+                                               "ff_gains",
+                                               "incomplete_trials",
+                                               "mean_abs_error_theta_std_rad",
+                                               "error_ratio_to_feedforward", "complete")),
+    Column("complete", "", lambda t: t["complete"], str),
+    Column("attempts", "", lambda t: t.get("attempts"), str),
+    Column("record", "", lambda t: t.get("record"), str),
+)
+
+
+def _csv_value(value: Any) -> Any:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return repr(value)  # full precision, round-trips
+    return value
+
+
+def table_csv(rows: Sequence[dict[str, Any]], columns: Sequence[Column] = TABLE_COLUMNS) -> str:
+    """The rows as CSV (SI units, full precision; empty cell = not measured)."""
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow([c.csv for c in columns])
+    for row in rows:
+        writer.writerow([_csv_value(c.get(row)) for c in columns])
+    return out.getvalue()
+
+
+def table_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """The rows as a GitHub Markdown table (mrad for angles), with the paper's
+    feed-forward hardware errors underneath."""
+    columns = [c for c in TABLE_COLUMNS
+               if c.csv not in ("mean_abs_error_theta_std_rad", "incomplete_trials")]
+    lines = ["| " + " | ".join(c.header.replace("abs e_theta", "\\|e_θ\\|")
+                               .replace("e_theta_dot", "e_θ̇").replace("e_theta", "e_θ")
+                               .replace("abs tau_m", "\\|τ_m\\|") for c in columns) + " |",
+             "|" + "|".join("---" if c.show is str else "---:" for c in columns) + "|"]
+    for row in rows:
+        cells = [_mean_with_std(row) if c.csv == "mean_abs_error_theta_rad" else c.show(c.get(row))
+                 for c in columns]
+        lines.append("| " + " | ".join(cells) + " |")
+    paper = ", ".join(f"{mode} mode {PAPER_MEAN_ERROR_RAD[mode] * 1e3:.0f} mrad "
+                      f"(K_p = {PAPER_FF_GAINS[mode][0]}, K_m = {PAPER_FF_GAINS[mode][1]})"
+                      for mode in COST_MODES)
+    lines.append("")
+    lines.append(f"Paper (hardware, feed-forward, Fig. 6): mean |e_θ| {paper}.")
+    return "\n".join(lines) + "\n"
+
+
+def table_text(rows: Sequence[dict[str, Any]]) -> str:
+    """The rows as an aligned plain-text table for the terminal."""
+    columns = [c for c in TABLE_COLUMNS if c.csv not in (
+        "mean_abs_error_theta_std_rad", "incomplete_trials", "command_timeouts")]
+    headers = [c.short or c.header for c in columns]
+    cells = [[(_mean_with_std(r) if c.csv == "mean_abs_error_theta_rad" else c.show(c.get(r)))
+              or "-" for c in columns] for r in rows]
+    split = [h.split("\n") for h in headers]
+    depth = max(len(s) for s in split)
+    widths = [max([len(x) for x in s] + [len(row[i]) for row in cells])
+              for i, s in enumerate(split)]
+    lines = []
+    for level in range(depth):
+        parts = []
+        for i, s in enumerate(split):
+            text = s[level] if level < len(s) else ""
+            parts.append(text.ljust(widths[i]) if columns[i].show is str
+                         else text.rjust(widths[i]))
+        lines.append("  ".join(parts).rstrip())
+    lines.append("  ".join("-" * w for w in widths))
+    for row in cells:
+        lines.append("  ".join(v.ljust(widths[i]) if columns[i].show is str
+                               else v.rjust(widths[i]) for i, v in enumerate(row)).rstrip())
+    lines.append("paper (hardware, feed-forward): mean |e_theta| "
+                 + ", ".join(f"{m} {PAPER_MEAN_ERROR_RAD[m]:.2f} rad" for m in COST_MODES))
+    return "\n".join(lines)
+
+
+def json_rows(rows: Sequence[dict[str, Any]]) -> str:
+    """``--json``: the rows as one strict JSON list."""
+    return json.dumps(json_safe(list(rows)), allow_nan=False)
+
+
+# --------------------------------------------------------------------------------- figure
+
+EXECUTION_STYLES = {"feedforward": ("tab:blue", "-"), "feedforward_scaled": ("tab:green", "--"),
+                    "feedback": ("tab:purple", "-"), "feedback_plain": ("tab:orange", ":")}
+
+
+def read_tracking_csv(path: str | os.PathLike[str]) -> dict[str, list[float]]:
+    """The columns of a monitor's tracking.csv as float lists (empty cell = NaN)."""
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        columns: dict[str, list[float]] = {name: [] for name in reader.fieldnames or ()}
+        for row in reader:
+            for name, value in row.items():
+                if name in columns:
+                    columns[name].append(float(value) if value not in ("", None) else math.nan)
+    for needed in ("t_s", "theta_planned_rad", "theta_measured_rad"):
+        if needed not in columns:
+            raise ValueError(f"{path}: no column {needed!r}")
+    return columns
+
+
+def plot_experiment(series: dict[tuple[str, str], dict[str, dict[str, list[float]]]],
+                    path: str | os.PathLike[str], title: str = "",
+                    targets: dict[str, dict[str, list[float]]] | None = None) -> Path:
+    """The Fig. 6-like figure: for every (cost mode, preset) a panel of the
+    reference angle (red, as in the paper) and the measured angle of each
+    execution, with the tracking error e_theta [mrad] in a strip underneath.
+    ``series[(mode, preset)][execution]`` holds tracking.csv columns
+    (:func:`read_tracking_csv`); ``targets[mode]`` the task's via and final
+    targets ({"via": [t_s, theta_rad], "final": [...]}), drawn as triangles.
+    Writes a PNG at ``path`` and returns it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    modes = _unique(m for m, _ in series)
+    presets = _unique(p for _, p in series)
+    if not modes:
+        raise ValueError("nothing to plot")
+    fig = plt.figure(figsize=(6.0 * len(presets), 4.6 * len(modes)), layout="constrained")
+    grid = fig.add_gridspec(2 * len(modes), len(presets),
+                            height_ratios=[3, 1.3] * len(modes))
+    for i, mode in enumerate(modes):
+        for j, preset in enumerate(presets):
+            ax = fig.add_subplot(grid[2 * i, j])
+            err_ax = fig.add_subplot(grid[2 * i + 1, j], sharex=ax)
+            runs = series.get((mode, preset), {})
+            reference_drawn = False
+            for execution, columns in runs.items():
+                t = np.asarray(columns["t_s"])
+                ref = np.asarray(columns["theta_planned_rad"])
+                measured = np.asarray(columns["theta_measured_rad"])
+                if not reference_drawn:
+                    ax.plot(t, ref, color="tab:red", lw=2.2, label="reference (plan)")
+                    reference_drawn = True
+                color, style = EXECUTION_STYLES.get(execution, (None, "-"))
+                error = measured - ref
+                seen = np.isfinite(error)
+                mean = "n/a"
+                if seen.any():
+                    value = float(np.mean(np.abs(error[seen]))) * 1e3
+                    mean = f"{value:.1f} mrad" if value >= 10.0 else f"{value:.2f} mrad"
+                gaps = "" if seen.all() else f", {np.count_nonzero(~seen)} samples missing"
+                ax.plot(t, measured, color=color, ls=style, lw=1.2,
+                        label=f"{execution} (mean |e| {mean}{gaps})")
+                err_ax.plot(t, error * 1e3, color=color, ls=style, lw=1.0)
+            task = (targets or {}).get(mode) or {}
+            for name, marker in (("via", "k^"), ("final", "kv")):
+                if task.get(name):
+                    ax.plot([task[name][0]], [task[name][1]], marker, ms=7,
+                            label=f"{name} target")
+            ax.set_title(f"{mode} mode, {preset} plant")
+            ax.set_ylabel("angle θ [rad]")
+            ax.grid(alpha=0.3)
+            ax.tick_params(labelbottom=False)
+            if runs:
+                ax.legend(fontsize=7.5, loc="upper left", framealpha=0.85)
+            else:
+                ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
+            err_ax.axhline(0.0, color="k", lw=0.6)
+            err_ax.set_ylabel("e_θ [mrad]")
+            err_ax.grid(alpha=0.3)
+            if i == len(modes) - 1:
+                err_ax.set_xlabel("time [s]")
+    if title:
+        fig.suptitle(title)
+    path = Path(path)
+    partial = path.with_name(f".{path.name}.partial")
+    fig.savefig(partial, dpi=110, format="png")
+    plt.close(fig)
+    partial.replace(path)
+    return path
+
+
+def figure_series(trials: Sequence[dict[str, Any]], folder: Path
+                  ) -> dict[tuple[str, str], dict[str, dict[str, list[float]]]]:
+    """The first complete trial of every cell (its tracking.csv under ``folder``) as
+    :func:`plot_experiment` input; cells without a readable record are left out."""
+    series: dict[tuple[str, str], dict[str, dict[str, list[float]]]] = {}
+    chosen: dict[tuple[str, str, str], dict[str, Any]] = {}
+    for t in trials:
+        key = (t["mode"], t["preset"], t["execution"])
+        if t.get("record") and (key not in chosen or (t["complete"]
+                                                      and not chosen[key]["complete"])):
+            chosen[key] = t
+    for (mode, preset, execution), t in chosen.items():
+        try:
+            columns = read_tracking_csv(folder / t["record"] / "tracking.csv")
+        except (OSError, ValueError):
+            continue
+        series.setdefault((mode, preset), {})[execution] = columns
+    return series
+
+
+# ------------------------------------------------------------------------- record folder
+
+class ExperimentFolder:
+    """``<record_dir>/<UTC>_experiment/``, built as ``.<name>.tmp/`` and renamed
+    when :meth:`finalise` is called."""
+
+    def __init__(self, record_dir: str | os.PathLike[str], name: str | None = None) -> None:
+        self.root = Path(record_dir)
+        self.name = name or record_name("experiment")
+        self.final = self.root / self.name
+        self.path = self.root / f".{self.name}{FOLDER_SUFFIX}"
+        if self.final.exists() or self.path.exists():
+            raise FileExistsError(f"{self.final} exists already")
+        self.path.mkdir(parents=True)
+
+    def write(self, name: str, data: str | bytes) -> Path:
+        """Write one file into the folder (fsynced)."""
+        target = self.path / name
+        payload = data.encode() if isinstance(data, str) else data
+        with open(target, "wb") as f:
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        return target
+
+    def relative(self, path: str | os.PathLike[str] | None) -> str | None:
+        """``path`` relative to the folder (a record the monitor wrote inside it)."""
+        if path is None:
+            return None
+        try:
+            return str(Path(path).resolve().relative_to(self.path.resolve()))
+        except ValueError:
+            return str(path)
+
+    def finalise(self) -> Path:
+        """Rename the folder to its final name (one atomic rename) and return it."""
+        self.path.rename(self.final)
+        try:
+            fd = os.open(self.root, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        except OSError:
+            pass  # some file systems cannot fsync a folder; the rename stands
+        return self.final
+
+    def discard(self) -> None:
+        shutil.rmtree(self.path, ignore_errors=True)
+
+
+def write_results(folder: ExperimentFolder, config: ExperimentConfig,
+                  trials: Sequence[dict[str, Any]], rows: Sequence[dict[str, Any]],
+                  error: str | None = None) -> None:
+    """table.csv, table.md, trials.csv, experiment.json and tracking.png (if any
+    record can be read) into ``folder``."""
+    folder.write("table.csv", table_csv(rows))
+    md = table_markdown(rows)
+    if error:
+        md = f"**Incomplete: {error}**\n\n" + md
+    folder.write("table.md", md)
+    folder.write("trials.csv", table_csv(trials, TRIAL_COLUMNS))
+    folder.write("experiment.json", json.dumps(json_safe({
+        "config": asdict(config), "error": error, "rows": list(rows), "trials": list(trials),
+        "paper_mean_abs_error_theta_rad": PAPER_MEAN_ERROR_RAD,
+        "paper_ff_gains": PAPER_FF_GAINS}), indent=1, allow_nan=False) + "\n")
+    series = figure_series(trials, folder.path)
+    if series:
+        targets = {t["mode"]: t["targets"] for t in trials if t.get("targets")}
+        plot_experiment(series, folder.path / "tracking.png",
+                        "Reference vs measured angle per execution mode (cf. the paper's Fig. 6)",
+                        targets)
+
+
+# ------------------------------------------------------------------------- the live runner
+
+@dataclass
+class _Events:
+    """The planner's events by throw id (from ``plan/events``)."""
+
+    by_id: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
+
+    def add(self, msg: Any) -> None:
+        from pam_hybrid_msgs_py import MessageError, parse_event
+
+        try:
+            event = parse_event(msg)
+        except MessageError:
+            return
+        self.by_id.setdefault(str(event["throw_id"]), {})[str(event["event"])] = event
+
+
+def _progress(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def _check_alive(processes: dict[str, Any]) -> None:
+    for name, process in processes.items():
+        code = process.poll()
+        if code is not None:
+            raise RuntimeError(f"the {name} node exited (status {code}); see "
+                               f"logs/{name}.log")
+
+
+class _Runner:
+    """The matrix through the live nodes (a :class:`~pam_hybrid_control.tools.demo.ThrowClient`)."""
+
+    def __init__(self, client: Any, processes: dict[str, Any], config: ExperimentConfig,
+                 folder: ExperimentFolder) -> None:
+        from pam_hybrid_msgs_py import JOINT_STATES, PLAN_EVENTS
+
+        self.client, self.processes, self.config, self.folder = client, processes, config, folder
+        self.events = _Events()
+        client.node.create_subscription(PLAN_EVENTS.type, PLAN_EVENTS.name, self.events.add,
+                                        PLAN_EVENTS.qos)
+        self.joint_stamp = -math.inf  # s, of the newest joint state seen
+        client.node.create_subscription(JOINT_STATES.type, JOINT_STATES.name,
+                                        self._on_joint_state, JOINT_STATES.qos)
+        self.trials: list[dict[str, Any]] = []
+
+    def _on_joint_state(self, msg: Any) -> None:
+        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        self.joint_stamp = max(self.joint_stamp, stamp)
+
+    def _reset(self) -> None:
+        """Reset the arm and wait until a joint state stamped after the reset is
+        here: the planner, on the same stream, then judges the start state on it
+        (not on a sample from before the reset still in flight)."""
+        import rclpy
+
+        ok, message = self._call(self.client.reset, 30.0)
+        if not ok:
+            raise RuntimeError(f"reset refused: {message}")
+        found = re.search(r"at t=([0-9.]+) s", message)
+        since = float(found.group(1)) if found else \
+            self.client.node.get_clock().now().nanoseconds * 1e-9
+        deadline = time.monotonic() + 30.0
+        while self.joint_stamp < since:
+            _check_alive(self.processes)
+            if time.monotonic() > deadline:
+                raise TimeoutError("no joint state from after the reset within 30 s")
+            rclpy.spin_once(self.client.node, timeout_sec=0.1)
+
+    def _call(self, service: Any, timeout: float) -> tuple[bool, str]:
+        """A Trigger call that gives up early if a node process dies."""
+        import rclpy
+
+        future = service.call_async(service.srv_type.Request())
+        deadline = time.monotonic() + timeout
+        while not future.done():
+            _check_alive(self.processes)
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no answer from {service.srv_name} within {timeout:g} s")
+            rclpy.spin_until_future_complete(self.client.node, future, timeout_sec=1.0)
+        response = future.result()
+        return response.success, response.message
+
+    def throw(self) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any] | None]:
+        """Reset the arm (re-seeds the plant's noise), throw, and wait for the
+        monitor's summary: (plan_throw answer, summary, finished event or None)."""
+        import rclpy
+
+        timeout = self.config.timeout
+        for attempt in range(START_ATTEMPTS):
+            self._reset()
+            ok, message = self._call(self.client.plan_throw, timeout)
+            # A start-state refusal right after a reset is a race with samples in
+            # flight, not a verdict on the arm: reset and ask again.
+            if ok or "start state" not in message or attempt == START_ATTEMPTS - 1:
+                break
+            _progress(f"  refused ({message}); resetting again")
+        if not ok:
+            raise RuntimeError(f"throw refused: {message}")
+        answer = json.loads(message)
+        throw_id = str(answer["throw_id"])
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            ok, text = self._call(self.client.last_summary, 30.0)
+            if ok:
+                summary = json.loads(text)
+                if str(summary.get("throw_id")) == throw_id and "record_path" in summary:
+                    # The finished event precedes the monitor's close; take a last look.
+                    rclpy.spin_once(self.client.node, timeout_sec=0.05)
+                    return answer, summary, self.events.by_id.get(throw_id, {}).get("finished")
+            rclpy.spin_once(self.client.node, timeout_sec=0.25)  # the throw runs meanwhile
+        raise TimeoutError(f"the monitor did not report throw {throw_id} in {timeout:g} s")
+
+    def run(self) -> None:
+        from pam_hybrid_msgs_py import PLANNER_NODE, PLANT_NODE
+
+        config, client = self.config, self.client
+        cells = config.cells()
+        total = len(cells) * config.trials
+        if config.extra_delay_ticks is not None:
+            client.set_parameters(PLANT_NODE, {"extra_delay_ticks": config.extra_delay_ticks})
+        current: dict[str, Any] = {}
+        done = 0
+        for mode, preset, execution in cells:
+            planner = {"task.mode": mode, **planner_settings(execution),
+                       **ff_gain_settings(config.ff_gains, mode)}
+            changed = {k: v for k, v in planner.items() if current.get(k) != v}
+            if changed:  # only what changes: a set task.mode must not cost a re-plan
+                client.set_parameters(PLANNER_NODE, changed)
+                current.update(changed)
+            if current.get("mismatch.preset") != preset:
+                client.set_parameters(PLANT_NODE, {"mismatch.preset": preset})
+                current["mismatch.preset"] = preset
+            for trial in range(config.trials):
+                seed = config.seed + trial
+                client.set_parameters(PLANT_NODE, {"seed": seed})
+                done += 1
+                label = (f"[{done}/{total}] {mode} mode, {preset}, {execution}, trial "
+                         f"{trial + 1}/{config.trials} (seed {seed})")
+                _progress(f"{label} ...")
+                for attempt in range(1, config.retries + 2):
+                    started = time.monotonic()
+                    answer, summary, finished = self.throw()
+                    result = trial_result(mode, preset, execution, trial, seed, summary,
+                                          answer, finished,
+                                          self.folder.relative(summary.get("record_path")))
+                    result["attempts"] = attempt
+                    gains = ff_gain_settings(config.ff_gains, mode)
+                    if execution == "feedforward_scaled" and gains:
+                        result["ff_gains"] = [gains["execution.ff_gain_pressure"],
+                                              gains["execution.ff_gain_motor"]]
+                    if result["complete"] or attempt > config.retries:
+                        break
+                    # An incomplete throw says nothing about the execution mode (on a
+                    # loaded machine the plant can stall and the planner aborts): again,
+                    # with the same seed; the trials table keeps the attempt count.
+                    _progress(f"  incomplete ({result['incomplete_reason']}); again")
+                self.trials.append(result)
+                if result["execution_reported"] not in (None, planner["execution.mode"]):
+                    _progress(f"  warning: the monitor reports execution "
+                              f"{result['execution_reported']!r}")
+                mean = result["mean_abs_error_theta_rad"]
+                _progress(f"  {'cached plan' if answer.get('cached') else 'planned'}, "
+                          f"{time.monotonic() - started:.1f} s: mean |e_theta| = "
+                          + ("n/a" if mean is None else f"{mean * 1e3:.1f} mrad")
+                          + ("" if result["complete"] else
+                             f" INCOMPLETE ({result['incomplete_reason']})"))
+
+
+class _Terminated(Exception):
+    """SIGTERM received."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise _Terminated("SIGTERM")
+
+
+def _wait_for_nodes(client: Any, processes: dict[str, Any], timeout: float) -> None:
+    """Until every service the runner calls is discovered; gives up at once if a
+    node process exits (its log says why) and after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    for service in (client.plan_throw, client.reset, client.last_summary,
+                    client.set_planner_params):
+        while not service.wait_for_service(timeout_sec=0.5):
+            _check_alive(processes)
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"service {service.srv_name} not found within {timeout:g} s")
+
+
+def run_experiment(config: ExperimentConfig, as_json: bool = False) -> int:
+    """``pam-hybrid experiment``: run the matrix, write the folder, print the table
+    (or, with ``as_json``, only the JSON rows) on stdout. 0 if every throw was
+    complete, 1 otherwise or on an error (what was measured is still written)."""
+    from pam_hybrid_control.tools.demo import ThrowClient, ros_environment, start_nodes, stop_nodes
+
+    config.validate()
+    folder = ExperimentFolder(config.record_dir)
+    env = ros_environment()
+    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
+    _progress(f"experiment: {len(config.cells())} cells x {config.trials} trial(s); starting "
+              f"plant, planner and monitor (ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in "
+              f"{folder.final / 'logs'}/)")
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    # Our own SIGTERM handling (not rclpy's, which would only invalidate the context
+    # under a waiting call): the nodes are stopped and the folder written either way.
+    if not rclpy.ok():
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    processes = start_nodes(str(folder.path / "throws"), config.params_file, env,
+                            folder.path / "logs")
+    client = runner = None
+    error = None
+    try:
+        client = ThrowClient()
+        _wait_for_nodes(client, processes, 180.0)
+        runner = _Runner(client, processes, config, folder)
+        runner.run()
+    except (TimeoutError, RuntimeError) as err:
+        error = str(err)
+    except (KeyboardInterrupt, _Terminated) as err:
+        error = f"stopped ({type(err).__name__ if isinstance(err, KeyboardInterrupt) else err})"
+    finally:
+        try:
+            if client is not None:
+                client.close()
+        finally:
+            stop_nodes(processes)
+            signal.signal(signal.SIGTERM, previous)
+    trials = runner.trials if runner is not None else []
+    rows = aggregate(trials)
+    write_results(folder, config, trials, rows, error)
+    final = folder.finalise()
+    if error:
+        print(f"pam-hybrid experiment: error: {error} (what was measured is in {final})",
+              file=sys.stderr)
+    if as_json:
+        print(json_rows(rows))
+        _progress(f"experiment record: {final}")
+    else:
+        if rows:
+            print(table_text(rows))
+        print(f"\nexperiment record: {final}")
+    if error:
+        return 1
+    incomplete = [t for t in trials if not t["complete"]]
+    if incomplete:
+        print(f"pam-hybrid experiment: {len(incomplete)} throw(s) incomplete, e.g. "
+              f"{incomplete[0]['mode']}/{incomplete[0]['preset']}/"
+              f"{incomplete[0]['execution']}: {incomplete[0]['incomplete_reason']}",
+              file=sys.stderr)
+        return 1
+    return 0

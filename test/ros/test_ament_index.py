@@ -1,0 +1,154 @@
+"""The ament index after install: what ``ros2 run pam_hybrid EXE`` relies on.
+
+``ros2 run`` finds ``share/ament_index/resource_index/packages/pam_hybrid``
+under a prefix on AMENT_PREFIX_PATH and executes ``<prefix>/lib/pam_hybrid/EXE``.
+There is no ros2 CLI here, so these tests do the same lookup with
+ament_index_python, with AMENT_PREFIX_PATH set to the virtualenv that
+``make setup`` installed the project into, and start what they find as a real
+process over real (localhost-only) DDS.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+PACKAGE = "pam_hybrid"
+PREFIX = Path(sys.prefix)
+MARKER = PREFIX / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE
+# executable -> (module that holds its main(), node name it brings up)
+EXECUTABLES = {
+    "planner": ("pam_hybrid_control.ros.planner_node", "pam_planner"),
+    "plant": ("pam_hybrid_sim.plant_node", "pam_plant"),
+    "monitor": ("pam_hybrid_control.ros.monitor_node", "pam_monitor"),
+}
+CONSOLE_SCRIPTS = ("pam-planner", "pam-plant", "pam-monitor", "pam-hybrid")
+# Generous: a node's first start may compile numba kernels, and CI is slow.
+START_TIMEOUT_S = 180.0
+STOP_TIMEOUT_S = 30.0
+
+pytestmark = pytest.mark.skipif(
+    not MARKER.is_file(),
+    reason=f"{PACKAGE} is not installed in sys.prefix={sys.prefix} (no {MARKER}); "
+           "run `make setup` and the suite with .venv/bin/python (`make test`)",
+)
+
+
+@pytest.fixture(autouse=True)
+def ament_prefix(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Only the virtualenv on the index path, as after `pip install` + sourcing nothing."""
+    monkeypatch.setenv("AMENT_PREFIX_PATH", sys.prefix)
+
+
+def _installed_prefix() -> Path:
+    from ament_index_python.packages import get_package_prefix
+
+    return Path(get_package_prefix(PACKAGE))
+
+
+def _executable(exe: str) -> Path:
+    return _installed_prefix() / "lib" / PACKAGE / exe
+
+
+def test_index_finds_the_package() -> None:
+    from ament_index_python.packages import (
+        get_package_share_directory,
+        get_packages_with_prefixes,
+    )
+
+    assert PACKAGE in get_packages_with_prefixes()
+    assert _installed_prefix().resolve() == PREFIX.resolve()
+    share = Path(get_package_share_directory(PACKAGE))
+    assert f"<name>{PACKAGE}</name>" in (share / "package.xml").read_text()
+
+
+def test_installed_config_is_valid() -> None:
+    """The params file shipped in share/ loads and validates (nodes get it via
+    --params-file, tools via default_params_path())."""
+    from ament_index_python.packages import get_package_share_directory
+
+    from pam_hybrid_control.config.params import default_params_path, load_params
+
+    installed = Path(get_package_share_directory(PACKAGE)) / "config" / "pam_hybrid.yaml"
+    source = Path(__file__).resolve().parents[2] / "config" / "pam_hybrid.yaml"
+    if source.is_file():  # a source checkout: the installed copy must be current
+        assert installed.read_bytes() == source.read_bytes(), (
+            f"{installed} differs from {source}: the install is stale, run `make setup`")
+    params = load_params(installed)
+    assert params.planner["task.mode"] in ("pressure", "torque")
+    assert default_params_path().is_file()
+
+
+@pytest.mark.parametrize("exe", sorted(EXECUTABLES))
+def test_executable_is_installed(exe: str) -> None:
+    path = _executable(exe)
+    assert path.is_file(), f"{path} missing: ros2 run {PACKAGE} {exe} would fail"
+    assert os.access(path, os.X_OK), f"{path} is not executable"
+
+
+@pytest.mark.parametrize("script", CONSOLE_SCRIPTS)
+def test_console_script_is_installed(script: str) -> None:
+    path = PREFIX / "bin" / script
+    assert path.is_file() and os.access(path, os.X_OK), f"{path} missing or not executable"
+
+
+# --------------------------------------------------------------------------
+# Starting the executables (domain and test client from conftest.py / ros_harness.py)
+
+
+def _tail(log: Path, lines: int = 40) -> str:
+    text = log.read_text(errors="replace") if log.exists() else ""
+    return "\n".join(text.splitlines()[-lines:])
+
+
+@pytest.mark.parametrize("exe", sorted(EXECUTABLES))
+def test_executable_starts_its_node(exe: str, request: pytest.FixtureRequest,
+                                    tmp_path: Path) -> None:
+    """Run ``lib/pam_hybrid/EXE`` as ros2 run would, with the installed params
+    file: its node appears on the graph, and it exits 0 on SIGTERM and leaves."""
+    module, node_name = EXECUTABLES[exe]
+    if importlib.util.find_spec(module) is None:
+        pytest.skip(f"{module} does not exist yet (the {exe} node is being written)")
+    # Looked up only now, so that a node not written yet skips rather than errors.
+    ros_client = request.getfixturevalue("ros_client")
+    ros_domain = request.getfixturevalue("ros_domain")
+    from ament_index_python.packages import get_package_share_directory
+
+    def on_graph() -> bool:
+        return (node_name, "/") in ros_client.node.get_node_names_and_namespaces()
+
+    params_file = Path(get_package_share_directory(PACKAGE)) / "config" / "pam_hybrid.yaml"
+    assert not on_graph(), f"{node_name} already on domain {ros_domain}"
+    env = dict(os.environ, ROS_DOMAIN_ID=str(ros_domain),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", AMENT_PREFIX_PATH=sys.prefix,
+               PYTHONUNBUFFERED="1")
+    env.pop("PYTHONPATH", None)  # the process must import the installed package ...
+    log = tmp_path / f"{exe}.log"
+    with open(log, "wb") as out:  # ... so it also runs outside the source tree
+        proc = subprocess.Popen([str(_executable(exe)), "--ros-args", "--params-file",
+                                 str(params_file)], cwd=tmp_path, env=env,
+                                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        ros_client.wait_until(lambda: on_graph() or proc.poll() is not None,
+                              START_TIMEOUT_S, f"node {node_name} on the graph")
+        assert on_graph(), (f"{exe} exited with {proc.poll()} before {node_name} appeared; "
+                            f"output:\n{_tail(log)}")
+        proc.send_signal(signal.SIGTERM)
+        try:
+            code = proc.wait(timeout=STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{exe} did not exit within {STOP_TIMEOUT_S:.0f} s of SIGTERM; "
+                        f"output:\n{_tail(log)}")
+        assert code == 0, f"{exe} exited with {code} on SIGTERM; output:\n{_tail(log)}"
+        ros_client.wait_until(lambda: not on_graph(), STOP_TIMEOUT_S,
+                              f"{node_name} to leave the graph after its process exited")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

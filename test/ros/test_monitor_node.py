@@ -1,0 +1,350 @@
+"""The real ``pam_monitor`` node in a subprocess; this test plays planner and plant over DDS."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+from mcap_ros2.reader import read_ros2_messages
+
+from pam_hybrid_msgs_py import (
+    DIAGNOSTICS,
+    JOINT_NAME,
+    JOINT_STATES,
+    LAST_SUMMARY,
+    MOTOR_COMMAND,
+    PAM_CHANNELS,
+    PAM_PRESSURE,
+    PLAN_EVENTS,
+    PLAN_PAM,
+    PLAN_REFERENCE,
+    PLANT_NODE,
+    PRESSURE_COMMAND,
+    TRACKING_ERROR,
+    event_msg,
+    joint_state_msg,
+    motor_command_msg,
+    pressure_msg,
+    trajectory_msg,
+)
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # mcap_ros2.reader
+
+MODULE = "pam_hybrid_control.ros.monitor_node"
+N = 50
+PERIOD = 0.004
+VIA = 40
+OFFSET = 0.002  # rad: the "plant" follows the plan this far above it
+DOT_OFFSET = -0.01  # rad/s
+P_MPA = 0.1
+TAU_M = 0.5
+FED = (JOINT_STATES, PAM_PRESSURE, MOTOR_COMMAND, PRESSURE_COMMAND, PLAN_REFERENCE, PLAN_PAM,
+       PLAN_EVENTS, DIAGNOSTICS)
+
+
+def plan_theta(k: int) -> float:
+    return 0.01 * k
+
+
+def diagnostics(saturations: int, timeouts: int) -> DiagnosticArray:
+    values = {"saturations": saturations, "rejected_commands": 0, "command_timeouts": timeouts,
+              "safe_state": "false", "ticks": 1000}
+    status = DiagnosticStatus(name=PLANT_NODE, level=DiagnosticStatus.OK,
+                              values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+    return DiagnosticArray(status=[status])
+
+
+def start_monitor(node_process, record_dir: Path, **params):
+    # No params file: a node-specific value in it would win over -p (rcl's precedence);
+    # the defaults come from the packaged YAML anyway.
+    return node_process(MODULE, params_file=None,
+                        params={"record_dir": str(record_dir), "close_delay": 0.5, **params})
+
+
+def connect(client, monitor) -> None:
+    """Wait until the monitor is up and matched with everything this test publishes."""
+    client.wait_for_service(LAST_SUMMARY, timeout=120.0, process=monitor)
+    for topic in FED:
+        client.wait_for_subscribers(topic)
+    client.wait_for_publishers(TRACKING_ERROR)
+
+
+def start_throw(client, throw_id: str, start: float, mode: str = "pressure") -> None:
+    """Publish the plan (both topics) and the started event, as the planner does."""
+    k = range(N + 1)
+    reference = trajectory_msg(start, PERIOD, [JOINT_NAME], [[plan_theta(i)] for i in k],
+                               [[0.5] for _ in k], [[TAU_M if i < N else 0.0] for i in k])
+    pam = trajectory_msg(start, PERIOD, PAM_CHANNELS,
+                         [[0.2e6, 0.3e6, 1.0] for _ in k])
+    client.publish(PLAN_REFERENCE, reference)
+    client.publish(PLAN_PAM, pam)
+    client.publish(PLAN_EVENTS, event_msg({
+        "event": "started", "throw_id": throw_id, "mode": mode, "execution": "feedforward",
+        "start_time": start, "period": PERIOD, "horizon": N, "via_index": VIA,
+        "targets": {"via": {"theta": plan_theta(VIA), "theta_dot": 0.5},
+                    "final": {"theta": plan_theta(N), "theta_dot": 0.5}},
+        "plan": {"status": "test", "iterations": 0}}))
+
+
+def play_plant(client, start: float, steps: range) -> None:
+    """Commands for each tick and the measured state, OFFSET above the plan."""
+    for k in steps:
+        t = start + k * PERIOD
+        if k < N:
+            client.publish(MOTOR_COMMAND, motor_command_msg(t, TAU_M))
+            client.publish(PRESSURE_COMMAND, pressure_msg(t, 0.3))
+        client.publish(PAM_PRESSURE, pressure_msg(t, P_MPA))
+        client.publish(JOINT_STATES, joint_state_msg(t, plan_theta(k) + OFFSET,
+                                                     0.5 + DOT_OFFSET, TAU_M + 1.0))
+
+
+def wait_errors(client, throw_start: float, count: int, monitor) -> list:
+    return client.wait_for_messages(
+        TRACKING_ERROR, count, timeout=60.0, process=monitor,
+        predicate=lambda m: m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
+        >= throw_start - 1e-6)
+
+
+def wait_summary(client, throw_id: str, monitor, timeout: float = 60.0) -> dict:
+    found: dict = {}
+
+    def check() -> bool:
+        response = client.call(LAST_SUMMARY, process=monitor)
+        if response.success:
+            summary = json.loads(response.message)
+            if summary.get("throw_id") == throw_id:
+                found.update(summary)
+                return True
+        return False
+
+    client.wait_until(check, timeout, f"the summary of throw {throw_id}", monitor)
+    return found
+
+
+def records(root: Path) -> list[Path]:
+    return sorted(p for p in root.iterdir() if not p.name.startswith(".")) if root.exists() \
+        else []
+
+
+def flushed_joint_states(partial: Path) -> int:
+    """Joint states that reached the file of a bag still being written."""
+    channels, count = set(), 0
+    for path in (partial / "bag").glob("*.mcap"):
+        with open(path, "rb") as handle:
+            try:
+                for record in StreamReader(handle).records:
+                    if isinstance(record, Channel) and record.topic == "/joint_states":
+                        channels.add(record.id)
+                    elif isinstance(record, Message) and record.channel_id in channels:
+                        count += 1
+            except Exception:  # noqa: BLE001 - the file ends mid-record: count what is there
+                pass
+    return count
+
+
+def bag_messages(record: Path) -> list:
+    return list(read_ros2_messages(str(next((record / "bag").glob("*.mcap")))))
+
+
+def test_a_throw_is_tracked_summarised_and_recorded(ros_client, node_process, tmp_path):
+    root = tmp_path / "runs"
+    monitor = start_monitor(node_process, root)
+    connect(ros_client, monitor)
+    answer = ros_client.call(LAST_SUMMARY, process=monitor)
+    assert answer.success is False and answer.message == "no throw recorded yet"
+
+    start = ros_client.node.get_clock().now().nanoseconds * 1e-9 + 0.3
+    ros_client.publish(DIAGNOSTICS, diagnostics(saturations=4, timeouts=0))
+    start_throw(ros_client, "throw-a", start)
+    play_plant(ros_client, start, range(N + 1))
+    errors = wait_errors(ros_client, start, N + 1, monitor)
+    ros_client.publish(DIAGNOSTICS, diagnostics(saturations=7, timeouts=0))
+    ros_client.publish(PLAN_EVENTS, event_msg({"event": "finished", "throw_id": "throw-a",
+                                               "end_time": start + N * PERIOD}))
+
+    # The tracking error topic: one per aligned sample, measured minus planned.
+    assert sorted(round((e.header.stamp.sec + e.header.stamp.nanosec * 1e-9 - start) / PERIOD)
+                  for e in errors) == list(range(N + 1))
+    assert all(e.position[0] == pytest.approx(OFFSET, abs=1e-12) for e in errors)
+    assert all(e.velocity[0] == pytest.approx(DOT_OFFSET, abs=1e-12) for e in errors)
+
+    summary = wait_summary(ros_client, "throw-a", monitor)
+    assert summary["complete"] is True and summary["end_reason"] == "finished"
+    assert summary["mode"] == "pressure" and summary["execution"] == "feedforward"
+    assert summary["samples"] == N + 1
+    assert summary["mean_abs_error_theta_rad"] == pytest.approx(OFFSET, abs=1e-12)
+    assert summary["rms_error_theta_rad"] == pytest.approx(OFFSET, abs=1e-12)
+    assert summary["max_abs_error_theta_rad"] == pytest.approx(OFFSET, abs=1e-12)
+    assert summary["via_error"]["theta"] == pytest.approx(OFFSET, abs=1e-12)
+    assert summary["via_error"]["theta_dot"] == pytest.approx(DOT_OFFSET, abs=1e-12)
+    assert summary["final_error"]["theta"] == pytest.approx(OFFSET, abs=1e-12)
+    assert summary["sum_P_MPa"] == pytest.approx(N * P_MPA)
+    assert summary["planned_sum_P_MPa"] == pytest.approx(N * 0.2)
+    assert summary["sum_abs_tau_m_Nm"] == pytest.approx(N * TAU_M)
+    assert summary["saturations"] == 3 and summary["command_timeouts"] == 0
+    assert summary["plan"] == {"status": "test", "iterations": 0}
+
+    # The record folder, finalised (no partial left) and matching the service.
+    [record] = records(root)
+    assert record.name.endswith("_pressure")
+    assert summary["record_path"] == str(record.resolve())
+    assert not [p for p in root.iterdir() if p.name.startswith(".")]
+    assert json.loads((record / "summary.json").read_text()) == summary
+    with open(record / "tracking.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == N + 1
+    assert float(rows[VIA]["error_theta_rad"]) == pytest.approx(OFFSET, abs=1e-12)
+    assert float(rows[10]["tau_m_applied_Nm"]) == TAU_M
+    assert float(rows[10]["tau_p_measured_Nm"]) == pytest.approx(1.0)
+    assert (record / "tracking.png").read_bytes()[:4] == b"\x89PNG"
+
+    messages = bag_messages(record)
+    counts = Counter(m.channel.topic for m in messages)
+    assert counts == {"/joint_states": N + 1, "/pam/pressure": N + 1,
+                      "/motor/torque_command": N, "/pam/pressure_command": N,
+                      "/plan/reference": 1, "/plan/pam": 1, "/plan/events": 2,
+                      "/diagnostics": 2, "/tracking/error": N + 1}
+    schemas = {m.channel.topic: m.schema.name for m in messages}
+    assert schemas["/joint_states"] == "sensor_msgs/msg/JointState"
+    assert schemas["/plan/reference"] == "trajectory_msgs/msg/JointTrajectory"
+    assert schemas["/diagnostics"] == "diagnostic_msgs/msg/DiagnosticArray"
+    assert schemas["/plan/events"] == "std_msgs/msg/String"
+    states = [m.ros_msg for m in messages if m.channel.topic == "/joint_states"]
+    assert [s.position[0] for s in states] == pytest.approx(
+        [plan_theta(k) + OFFSET for k in range(N + 1)])
+    assert summary["bag_messages"]["/joint_states"] == N + 1
+
+
+def test_sigterm_mid_throw_finalises_an_incomplete_readable_record(ros_client, node_process,
+                                                                   tmp_path):
+    root = tmp_path / "runs"
+    monitor = start_monitor(node_process, root)
+    connect(ros_client, monitor)
+    start = ros_client.node.get_clock().now().nanoseconds * 1e-9 + 0.3
+    start_throw(ros_client, "throw-b", start, mode="torque")
+    play_plant(ros_client, start, range(25))
+    wait_errors(ros_client, start, 25, monitor)
+
+    assert monitor.stop() == 0, monitor.log_tail()
+    [record] = records(root)
+    assert record.name.endswith("_torque")
+    assert not [p for p in root.iterdir() if p.name.startswith(".")]
+    summary = json.loads((record / "summary.json").read_text())
+    assert summary["complete"] is False and summary["end_reason"] == "stopped"
+    assert summary["samples"] == 25 and summary["throw_id"] == "throw-b"
+    counts = Counter(m.channel.topic for m in bag_messages(record))
+    assert counts["/joint_states"] == 25 and counts["/tracking/error"] == 25
+    assert counts["/plan/events"] == 1
+
+
+def test_an_aborted_throw_keeps_the_samples_up_to_the_abort(ros_client, node_process, tmp_path):
+    # The planner aborts on a joint state that may reach the monitor after the aborted
+    # event (different topics): the record must still hold it, so the monitor waits for a
+    # joint state stamped at the abort's end_time, or close_delay if none comes.
+    root = tmp_path / "runs"
+    monitor = start_monitor(node_process, root)
+    connect(ros_client, monitor)
+    start = ros_client.node.get_clock().now().nanoseconds * 1e-9 + 0.3
+    start_throw(ros_client, "throw-f", start)
+    play_plant(ros_client, start, range(10))
+    wait_errors(ros_client, start, 10, monitor)
+    ros_client.publish(PLAN_EVENTS, event_msg({
+        "event": "aborted", "throw_id": "throw-f", "end_time": start + 20 * PERIOD,
+        "reason": "measured angle is off the plan at step 20"}))
+    play_plant(ros_client, start, range(10, 30))
+    summary = wait_summary(ros_client, "throw-f", monitor)
+    assert summary["end_reason"] == "aborted" and summary["complete"] is False, summary
+    assert "step 20" in summary["aborted_reason"], summary
+    assert 21 <= summary["samples"] <= 30, summary  # steps 0-20 at least, then closed
+
+    # A plant that died with the throw: nothing more comes; closed after close_delay.
+    start = ros_client.node.get_clock().now().nanoseconds * 1e-9 + 0.3
+    start_throw(ros_client, "throw-g", start)
+    play_plant(ros_client, start, range(5))
+    wait_errors(ros_client, start, 5, monitor)
+    ros_client.publish(PLAN_EVENTS, event_msg({
+        "event": "aborted", "throw_id": "throw-g", "end_time": start + 1.0,
+        "reason": "no joint state for 0.2 s"}))
+    summary = wait_summary(ros_client, "throw-g", monitor)
+    assert summary["end_reason"] == "aborted" and summary["samples"] == 5, summary
+    assert len(records(root)) == 2
+
+
+def test_an_unwritable_record_dir_is_reported_once_and_tracking_goes_on(
+        ros_client, node_process, tmp_path):
+    blocker = tmp_path / "not_a_folder"
+    blocker.write_text("a file where the record folder should be")
+    monitor = start_monitor(node_process, blocker / "runs")
+    connect(ros_client, monitor)
+    for throw_id in ("throw-c1", "throw-c2"):
+        start = ros_client.node.get_clock().now().nanoseconds * 1e-9 + 0.3
+        start_throw(ros_client, throw_id, start)
+        play_plant(ros_client, start, range(N + 1))
+        errors = wait_errors(ros_client, start, N + 1, monitor)
+        assert all(e.position[0] == pytest.approx(OFFSET, abs=1e-12) for e in errors)
+        ros_client.publish(PLAN_EVENTS, event_msg({"event": "finished", "throw_id": throw_id,
+                                                   "end_time": start + N * PERIOD}))
+        summary = wait_summary(ros_client, throw_id, monitor)
+        assert summary["complete"] is True and summary["record_path"] is None
+        assert "Not a directory" in summary["record_error"]
+        assert summary["mean_abs_error_theta_rad"] == pytest.approx(OFFSET, abs=1e-12)
+    assert monitor.stop() == 0
+    assert monitor.log_text().count("cannot create the record folder") == 1
+
+
+def test_sigkill_leaves_earlier_records_intact_and_the_next_start_recovers(
+        ros_client, node_process, tmp_path):
+    root = tmp_path / "runs"
+    first = start_monitor(node_process, root)
+    connect(ros_client, first)
+    start = ros_client.node.get_clock().now().nanoseconds * 1e-9 + 0.3
+    start_throw(ros_client, "throw-d1", start)
+    play_plant(ros_client, start, range(N + 1))
+    wait_errors(ros_client, start, N + 1, first)
+    ros_client.publish(PLAN_EVENTS, event_msg({"event": "finished", "throw_id": "throw-d1",
+                                               "end_time": start + N * PERIOD}))
+    wait_summary(ros_client, "throw-d1", first)
+    [done] = records(root)
+
+    start = ros_client.node.get_clock().now().nanoseconds * 1e-9 + 0.3
+    start_throw(ros_client, "throw-d2", start, mode="torque")
+    play_plant(ros_client, start, range(20))
+    wait_errors(ros_client, start, 20, first)
+    partial = ros_client.wait_until(
+        lambda: next((p for p in root.glob(".*.partial")), None), 30.0, "a partial record")
+    # The open bag is flushed periodically: wait until the 20 states reached the file.
+    ros_client.wait_until(lambda: flushed_joint_states(partial) == 20, 30.0,
+                          "the partial bag to be flushed", first)
+    first.proc.send_signal(signal.SIGKILL)
+    assert first.wait() == -signal.SIGKILL
+
+    # The earlier record is intact; the killed one is no finished record.
+    assert records(root) == [done]
+    assert json.loads((done / "summary.json").read_text())["complete"] is True
+    assert Counter(m.channel.topic for m in bag_messages(done))["/joint_states"] == N + 1
+    assert partial.exists()
+
+    second = start_monitor(node_process, root)
+    # (Discovery still lists the killed monitor's service for a while: wait on the folder.)
+    ros_client.wait_until(lambda: not partial.exists(), 120.0, "the partial record salvaged",
+                          second)
+    answer = ros_client.call_resending(LAST_SUMMARY, process=second)
+    assert answer.success is False and answer.message == "no throw recorded yet"
+    recovered = [r for r in records(root) if r != done]
+    assert len(recovered) == 1 and recovered[0].name.endswith("_torque")
+    summary = json.loads((recovered[0] / "summary.json").read_text())
+    assert summary["complete"] is False and summary["end_reason"] == "killed"
+    assert summary["throw_id"] == "throw-d2"
+    states = [m for m in bag_messages(recovered[0]) if m.channel.topic == "/joint_states"]
+    assert len(states) == 20
+    assert [s.ros_msg.position[0] for s in states] == pytest.approx(
+        [plan_theta(k) + OFFSET for k in range(20)])
+    assert summary["recovered_messages"] == len(bag_messages(recovered[0]))
+    assert second.stop() == 0

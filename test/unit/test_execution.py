@@ -1,0 +1,132 @@
+"""Executing a plan: the command stream's timing and the feedback law."""
+
+import numpy as np
+import pytest
+
+from pam_hybrid_control.execution.controller import (
+    SAFE_COMMAND,
+    CommandStream,
+    Controller,
+    ExecutionConfig,
+    deviation_problem,
+    lag_problem,
+    plant_change,
+)
+
+N = 4
+X_PLAN = np.array([[0.0, 0.0, 0.0], [0.01, 0.5, 0.1], [0.03, 1.0, 0.2], [0.06, 1.5, 0.3],
+                   [0.1, 2.0, 0.4]])
+U_PLAN = np.array([[0.2, 0.5], [0.3, 0.6], [0.4, 0.7], [0.5, 0.8]])
+GAINS = np.array([[[-1.0, -0.1, -0.5], [-2.0, -0.2, 0.0]]] * N)
+U_MIN = np.tile([0.0, -2.0], (N, 1))
+U_MAX = np.tile([0.8, 2.0], (N, 1))
+
+
+def shift(x, u):
+    """A toy model: the state moves by the command (enough to check the prediction)."""
+    return x + np.array([u[1], u[0], 0.0])
+
+
+def controller(**config):
+    return Controller(X_PLAN, U_PLAN, GAINS, U_MIN, U_MAX, shift, 0.004,
+                      ExecutionConfig(**config))
+
+
+def test_feedforward_and_scaled():
+    assert controller(mode="feedforward").command(2, None) == (0.4, 0.7)
+    scaled = controller(mode="feedforward_scaled", ff_gain_pressure=1.3, ff_gain_motor=1.4)
+    assert scaled.command(2, None) == pytest.approx((0.52, 0.98))
+    assert scaled.command(N, None) == SAFE_COMMAND  # the horizon: vent, no torque
+
+
+def test_plain_feedback_by_hand():
+    ctl = controller(mode="feedback", predict=False, valve_feedback=True)
+    x_meas = X_PLAN[1] + np.array([0.01, -0.2, 0.0])  # measured at step 1, used for step 2
+    p_ref, tau = ctl.command(2, (1, x_meas))
+    # u = u_plan[2] + K (x_1 - x_plan[1]) = [0.4, 0.7] + [-0.01 + 0.02, -0.02 + 0.04]
+    assert (p_ref, tau) == pytest.approx((0.41, 0.72))
+    assert ctl.stats.feedback == 1 and ctl.stats.saturations == 0
+
+
+def test_predicted_feedback_by_hand():
+    ctl = controller(mode="feedback", predict=True, valve_feedback=True)
+    ctl.sent[1] = (0.3, 0.6)  # what was sent for step 1
+    x_meas = X_PLAN[1] + np.array([0.01, -0.2, 0.0])
+    # predicted x_2 = x_1 + [tau_1, p_ref_1, 0] = [0.62, 0.6, 0.1]; error vs x_plan[2]
+    error = x_meas + np.array([0.6, 0.3, 0.0]) - X_PLAN[2]
+    expected = U_PLAN[2] + GAINS[2] @ error
+    expected = np.clip(expected, U_MIN[2], U_MAX[2])
+    assert ctl.command(2, (1, x_meas)) == pytest.approx(tuple(expected))
+    assert ctl.stats.saturations == 1  # the correction hit the valve's lower limit
+
+
+def test_motor_only_feedback():
+    ctl = controller(mode="feedback", predict=False, valve_feedback=False)
+    p_ref, tau = ctl.command(2, (1, X_PLAN[1] + np.array([0.01, -0.2, 0.0])))
+    assert p_ref == 0.4 and tau == pytest.approx(0.72)
+
+
+def test_saturation_is_counted_and_the_box_holds():
+    ctl = controller(mode="feedback", predict=False, valve_feedback=True)
+    p_ref, tau = ctl.command(1, (0, X_PLAN[0] + np.array([-5.0, 0.0, 0.0])))
+    assert 0.0 <= p_ref <= 0.8 and tau == 2.0
+    assert ctl.stats.saturations == 1
+
+
+def test_stale_or_missing_measurements_fall_back_to_feedforward():
+    ctl = controller(mode="feedback", max_measurement_age=0.004)
+    assert ctl.command(3, (1, X_PLAN[1] + 1.0)) == (0.5, 0.8)  # two periods old
+    assert ctl.command(3, None) == (0.5, 0.8)
+    assert ctl.command(3, (2, np.array([np.nan, 0.0, 0.0]))) == (0.5, 0.8)
+    assert ctl.stats.stale_measurements == 3 and ctl.stats.feedback == 0
+
+
+def test_stream_releases_each_command_a_lead_ahead_then_the_safe_command():
+    ctl = controller(mode="feedforward")
+    stream = CommandStream(N, start=10.0, period=0.004, lead=0.004,
+                           source=lambda k: ctl.command(k, None))
+    assert stream.due(9.990) == []
+    first = stream.due(9.996)  # one lead before the start: command 0
+    assert [(c.index, c.stamp) for c in first] == [(0, 10.0)]
+    late = stream.due(10.0061)  # a late tick releases everything now due, in order
+    assert [c.index for c in late] == [1, 2]
+    rest = stream.due(11.0)
+    assert [c.index for c in rest] == [3, 4] and (rest[-1].p_ref, rest[-1].tau_m) == SAFE_COMMAND
+    assert rest[-1].stamp == pytest.approx(10.0 + N * 0.004) and stream.done
+
+
+def test_stream_never_releases_a_non_finite_command():
+    stream = CommandStream(2, 0.0, 0.004, 0.0, source=lambda k: (float("nan"), 1.0))
+    assert all((c.p_ref, c.tau_m) == SAFE_COMMAND for c in stream.due(1.0))
+
+
+def test_a_restart_reset_clock_jump_or_timeout_of_the_plant_ends_a_throw():
+    before = {"instance": "12-100", "resets": "3", "clock_jumps": "0", "saturations": "0",
+              "command_timeouts": "2"}
+    assert plant_change(before, dict(before, saturations="5")) == ""  # not a change of plant
+    assert "restarted" in plant_change(before, dict(before, instance="13-200"))
+    assert "reset" in plant_change(before, dict(before, resets="4"))
+    assert "skipped time" in plant_change(before, dict(before, clock_jumps="1"))
+    assert "safe state" in plant_change(before, dict(before, command_timeouts="3"))
+    assert plant_change({}, before) == ""  # an older plant without these keys: no judgement
+
+
+def test_the_arm_leaving_the_plan_ends_a_throw():
+    theta_plan = X_PLAN[:, 0]
+    assert deviation_problem(theta_plan, 2, 0.03 + 0.099, 0.1) == ""
+    assert "off the plan at step 2" in deviation_problem(theta_plan, 2, 0.03 + 0.101, 0.1)
+    assert deviation_problem(theta_plan, 2, 5.0, 0.0) == ""  # 0: no limit
+    assert deviation_problem(theta_plan, -1, 5.0, 0.1) == ""  # before the start
+    assert deviation_problem(theta_plan, N + 1, 5.0, 0.1) == ""  # after the end
+    assert "nan" in deviation_problem(theta_plan, 2, float("nan"), 0.1)
+
+
+def test_a_planner_that_falls_behind_its_stream_stops_instead_of_sending_late_commands():
+    stream = CommandStream(10, 1.0, 0.004, 0.004, source=lambda k: (0.1, 0.0))
+    assert lag_problem(stream, 0.9, 0.1) == ""  # before the start: nothing due yet
+    assert stream.lag(1.0) == 0.0
+    assert lag_problem(stream, 1.09, 0.1) == ""  # under 0.1 s late: tolerated
+    assert "0.150 s behind" in lag_problem(stream, 1.15, 0.1)
+    stream.due(1.15)  # once released, lateness counts from the next command
+    assert lag_problem(stream, 1.16, 0.1) == ""
+    assert "step 0" in lag_problem(CommandStream(10, 1.0, 0.004, 0.0, lambda k: (0, 0)), 2.0, 0.1)

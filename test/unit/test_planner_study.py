@@ -1,0 +1,67 @@
+"""The paper's study from a cold start (MODEL.md sections 4 and 6).
+
+Best known costs on the default problem (an independent direct solver with
+continuation and hand-picked warm starts): J = 8.230 (pressure), J = 9.469
+(torque); motor-only costs ~400 and misses the targets.
+"""
+
+import numpy as np
+import pytest
+
+from pam_hybrid_control.config.params import apply_overrides, load_params
+from pam_hybrid_control.model.arm import P_REF, TAU_MOTOR
+from pam_hybrid_control.throw.cold_start import plan_throw
+
+BEST_KNOWN = {"pressure": 8.230, "torque": 9.469}
+ALLOWED = {"pressure": 0.01, "torque": 0.03}
+
+
+@pytest.fixture(scope="module")
+def study():
+    params = load_params()
+    return {mode: plan_throw(params, mode) for mode in ("pressure", "torque")}
+
+
+@pytest.mark.parametrize("mode", ["pressure", "torque"])
+def test_cold_start_finds_the_hybrid_plan(study, mode):
+    plan = study[mode]
+    s = plan.summary()
+    assert plan.converged, s["reason"]
+    assert s["cost"] <= BEST_KNOWN[mode] * (1 + ALLOWED[mode])
+    for when in ("via_error", "final_error"):
+        assert abs(s[when]["theta"]) < 0.01 and abs(s[when]["theta_dot"]) < 0.1
+    assert s["max_tau_p_Nm"] >= 2.0  # the muscle is engaged
+    motor_only = next(c for c in s["strategy"]["candidates"] if c["name"] == "motor_only")
+    assert motor_only["cost"] > 300.0  # the trap the strategy escapes
+    assert s["strategy"]["chosen"] != "motor_only"
+
+
+def test_pressure_mode_uses_far_less_air(study):
+    pressure, torque = (study[m].summary() for m in ("pressure", "torque"))
+    assert pressure["sum_P_MPa"] < 0.5 * torque["sum_P_MPa"]
+    # ... with similar motor effort (paper: 606 vs 655 N m).
+    assert pressure["sum_abs_tau_m_Nm"] == pytest.approx(torque["sum_abs_tau_m_Nm"], rel=0.2)
+
+
+@pytest.mark.parametrize("mode", ["pressure", "torque"])
+def test_plans_respect_the_box(study, mode):
+    plan = study[mode]
+    assert np.all(plan.u[:, P_REF] >= 0.0) and np.all(plan.u[:, P_REF] <= 0.8)
+    assert np.all(np.abs(plan.u[:, TAU_MOTOR]) <= 2.0 + 1e-12)
+
+
+def test_strong_motor_makes_pressure_mode_motor_only():
+    params = apply_overrides(load_params(), {"model.tau_motor_max": 10.0})
+    plan = plan_throw(params, "pressure")
+    s = plan.summary()
+    assert plan.converged
+    assert s["cost"] == pytest.approx(4.17, abs=0.02)
+    assert s["sum_P_MPa"] < 1e-3 and s["max_tau_p_Nm"] < 1e-3  # no air to speak of
+
+
+def test_warm_replan_with_moved_targets_starts_from_the_plan(study):
+    params = apply_overrides(load_params(), {"task.via_theta": 0.36})
+    replan = plan_throw(params, "pressure", warm_start=study["pressure"].u)
+    assert replan.converged
+    assert replan.chosen == "warm_start"
+    assert abs(replan.summary()["via_error"]["theta"]) < 0.01

@@ -1,0 +1,402 @@
+"""The simulated plant as a pure library (no ROS): timing, limits, timeout, mismatch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pam_hybrid_control.config import params as P
+from pam_hybrid_control.model.arm import (
+    arm_model_from_params,
+    pam_torque,
+    plant_force_law,
+    plant_step,
+)
+from pam_hybrid_sim.plant import NS_PER_S, Plant, check_start_state
+
+T0 = 1_700_000_000 * NS_PER_S  # an epoch-like anchor: stamps as large as on the wire
+
+
+@pytest.fixture(scope="module")
+def base() -> P.Params:
+    return P.load_params()
+
+
+def make_plant(base: P.Params, **overrides) -> Plant:
+    if any(k.startswith("mismatch.") for k in overrides):
+        overrides.setdefault("mismatch.preset", "custom")  # the individual values count
+    params = P.apply_overrides(base, overrides) if overrides else base
+    return Plant.from_params(params, now_ns=T0)
+
+
+def dt_ns(plant: Plant) -> int:
+    return plant.config.period_ns
+
+
+def command_sequence(n: int, seed: int = 3) -> np.ndarray:
+    """Piecewise-constant inputs (n, 2) that engage the muscle but stay inside the range."""
+    rng = np.random.default_rng(seed)
+    u = np.zeros((n, 2))
+    for start in range(0, n, 25):
+        u[start:start + 25, 0] = rng.uniform(0.0, 0.5)
+        u[start:start + 25, 1] = rng.uniform(-1.0, 1.0)
+    u[: min(n, 200), 0] = 0.69  # just above the threshold (~0.68 MPa): some N m of PAM torque
+    return u
+
+
+def test_replay_matches_plant_step(base: P.Params) -> None:
+    plant = make_plant(base)
+    dt = plant.config.period
+    u = command_sequence(300)
+    for k, (p_ref, tau) in enumerate(u):
+        stamp = T0 + k * dt_ns(plant)
+        assert plant.command_pressure(None, p_ref, stamp_ns=stamp)
+        assert plant.command_torque(None, tau, stamp_ns=stamp)
+    arm = arm_model_from_params(base.model_dict())
+    x = np.zeros(3)
+    law = plant_force_law(arm)
+    saw_muscle = False
+    for k in range(len(u)):
+        sample = plant.tick()
+        x = plant_step(x, u[k], dt, base.plant["substeps"], arm)
+        assert sample.stamp_ns == T0 + (k + 1) * dt_ns(plant)
+        np.testing.assert_array_equal([sample.theta, sample.theta_dot, sample.pressure], x)
+        # The sample at t_{k+1} reports the state there and the inputs held from then on.
+        if k + 1 < len(u):
+            assert (sample.p_ref, sample.tau_m) == tuple(u[k + 1])
+        tau_p = pam_torque(x[2], x[0], arm, law)[0]
+        assert sample.tau_p == tau_p
+        assert sample.effort == pytest.approx(sample.tau_m + tau_p, abs=1e-12)
+        saw_muscle |= tau_p > 1.0
+        assert -0.5 < x[0] < 1.5  # never near the stops: nothing but plant_step acts
+    assert saw_muscle, "the sequence should engage the muscle"
+    assert plant.counters.saturations == 0 and plant.counters.rejected_commands == 0
+
+
+def test_command_stamped_ahead_applies_at_its_tick(base: P.Params) -> None:
+    plant = make_plant(base)
+    plant.command_pressure(None, 0.5, stamp_ns=T0 + 3 * dt_ns(plant))
+    samples = [plant.tick() for _ in range(5)]
+    # Held from t3 on: no pressure at t1..t3, rising from t4.
+    assert [s.pressure for s in samples[:3]] == [0.0, 0.0, 0.0]
+    assert [s.p_ref for s in samples] == [0.0, 0.0, 0.5, 0.5, 0.5]
+    assert 0.0 < samples[3].pressure < samples[4].pressure
+    assert plant.pending == 0
+
+
+def test_stamp_rounding_within_tolerance_counts_as_the_tick(base: P.Params) -> None:
+    plant = make_plant(base)
+    # A float stamp a few hundred ns off the grid, as float seconds produce.
+    plant.command_torque((T0 + 2 * dt_ns(plant)) / NS_PER_S + 3e-7, 1.0)
+    samples = [plant.tick() for _ in range(2)]
+    assert [s.tau_m for s in samples] == [0.0, 1.0]
+
+
+def test_late_command_applies_next_tick_and_older_never_overrides(base: P.Params) -> None:
+    plant = make_plant(base)
+    for _ in range(5):
+        plant.tick()
+    plant.command_torque(None, 1.0, stamp_ns=T0 + 2 * dt_ns(plant))  # stamped in the past
+    assert plant.tick().tau_m == 1.0
+    plant.command_torque(None, -1.0, stamp_ns=T0 + 1 * dt_ns(plant))  # older than the held one
+    assert plant.tick().tau_m == 1.0
+
+
+@pytest.mark.parametrize("delay", [1, 3])
+def test_extra_delay_shifts_by_whole_ticks(base: P.Params, delay: int) -> None:
+    u = command_sequence(120, seed=5)
+    runs = {}
+    for d in (0, delay):
+        plant = make_plant(base, extra_delay_ticks=d)
+        for k, (p_ref, tau) in enumerate(u):
+            plant.command_pressure(None, p_ref, stamp_ns=T0 + k * dt_ns(plant))
+            plant.command_torque(None, tau, stamp_ns=T0 + k * dt_ns(plant))
+        runs[d] = np.array([[s.theta, s.theta_dot, s.pressure]
+                            for s in (plant.tick() for _ in range(len(u) + delay))])
+    # The start state is an equilibrium at zero input, so a delay is a pure shift.
+    np.testing.assert_array_equal(runs[delay][delay:], runs[0][:len(u)])
+    np.testing.assert_array_equal(runs[delay][:delay], 0.0)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_non_finite_commands_are_rejected_and_never_integrated(base: P.Params,
+                                                               bad: float) -> None:
+    clean, dirty = make_plant(base), make_plant(base)
+    for plant in (clean, dirty):
+        plant.command_torque(None, 0.8, stamp_ns=T0)
+        plant.command_pressure(None, 0.3, stamp_ns=T0)
+    for k in range(1, 40):
+        stamp = T0 + k * dt_ns(clean)
+        assert dirty.command_pressure(None, bad, stamp_ns=stamp) is False
+        assert dirty.command_torque(None, bad, stamp_ns=stamp) is False
+        assert dirty.command_torque(bad, 0.0) is False  # a non-finite stamp
+        a, b = clean.tick(), dirty.tick()
+        assert a == b
+        assert np.all(np.isfinite(dirty.state))
+    assert dirty.counters.rejected_commands == 3 * 39
+    assert clean.counters.rejected_commands == 0
+    dirty.reject("wrong joint name")
+    assert dirty.counters.rejected_commands == 3 * 39 + 1
+
+
+def test_out_of_range_commands_are_saturated_and_counted(base: P.Params) -> None:
+    plant = make_plant(base)
+    p_max, tau_max = base.model["model.p_ref_max_mpa"], base.model["model.tau_motor_max"]
+    cases = [("p", 1.5, p_max), ("p", -0.1, 0.0), ("t", 5.0, tau_max), ("t", -5.0, -tau_max),
+             ("p", 0.4, 0.4), ("t", 1.0, 1.0)]
+    for k, (channel, value, expected) in enumerate(cases):
+        stamp = T0 + k * dt_ns(plant)
+        if channel == "p":
+            plant.command_pressure(None, value, stamp_ns=stamp)
+        else:
+            plant.command_torque(None, value, stamp_ns=stamp)
+        plant.tick()  # applies the command stamped at t_k (held from t_k on)
+        held = plant.held[0] if channel == "p" else plant.held[1]
+        assert held == expected, (channel, value)
+    assert plant.counters.saturations == 4
+
+
+def _stream(plant: Plant, n: int, p_ref: float, tau: float, samples: list | None = None,
+            lead_ticks: int = 1) -> int:
+    """Send one command pair per tick, stamped ``lead_ticks`` ahead, and tick; returns
+    the last stamp [ns], appends the samples to ``samples``."""
+    stamp = plant.time_ns
+    for _ in range(n):
+        stamp = plant.time_ns + lead_ticks * dt_ns(plant)
+        plant.command_pressure(None, p_ref, stamp_ns=stamp)
+        plant.command_torque(None, tau, stamp_ns=stamp)
+        sample = plant.tick()
+        if samples is not None:
+            samples.append(sample)
+    return stamp
+
+
+def test_hard_stops_hold(base: P.Params) -> None:
+    margin = base.plant["stop_margin"]
+    low = base.model["model.theta_lower"] - margin
+    high = base.model["model.theta_upper"] + margin
+    plant = make_plant(base)
+    samples: list = []
+    _stream(plant, 200, 0.8, 2.0, samples)  # tens of N m of PAM torque: into the upper stop
+    assert max(s.theta for s in samples) == high
+    pinned = [s for s in samples if s.theta == high]
+    assert len(pinned) > 50 and all(s.theta_dot == 0.0 for s in pinned)
+
+    # Moving fast towards the lower stop: clamped there, then gravity lifts it back.
+    plant.reset(x0=(-0.5, -5.0, 0.0))
+    samples = [plant.tick() for _ in range(100)]
+    assert min(s.theta for s in samples) == low
+    assert samples[-1].theta > low
+    # Without the stop the same motion would have left the range.
+    x = np.array([-0.5, -5.0, 0.0])
+    free = [x := plant_step(x, np.zeros(2), 0.004, 4, plant.arm) for _ in range(20)]
+    assert min(f[0] for f in free) < low
+
+
+def test_silence_mid_throw_goes_to_the_safe_state_once(base: P.Params) -> None:
+    plant = make_plant(base)
+    plant.pop_events()
+    last = _stream(plant, 50, 0.3, 0.5)
+    assert plant.throw_active and plant.held == (0.3, 0.5)
+    timeout_ns = int(round(base.plant["command_timeout"] * NS_PER_S))
+    safe_at = None
+    for _ in range(100):
+        sample = plant.tick()
+        if safe_at is None and plant.counters.safe_state:
+            safe_at = sample
+    assert safe_at is not None
+    assert safe_at.stamp_ns == last + timeout_ns  # the first tick with 100 ms of silence
+    assert plant.safe_since_ns == safe_at.stamp_ns == plant.commands_cover_until_ns + timeout_ns
+    assert (safe_at.p_ref, safe_at.tau_m) == (0.0, 0.0)
+    assert plant.counters.command_timeouts == 1
+    events = plant.pop_events()
+    assert len(events) == 1 and "safe state" in events[0]
+    for _ in range(100):
+        plant.tick()
+    assert plant.pop_events() == [] and plant.counters.command_timeouts == 1
+    assert plant.sample.p_ref == 0.0 and plant.sample.tau_m == 0.0
+    assert plant.sample.pressure < 0.3  # venting
+
+    # A command delivered after the timeout but stamped before it is stale: ignored.
+    assert not plant.command_torque(None, 1.0, stamp_ns=safe_at.stamp_ns - dt_ns(plant))
+    assert plant.counters.safe_state and plant.counters.rejected_commands == 1
+    # A new stream is a new throw: the safe state is left.
+    _stream(plant, 3, 0.1, 0.1)
+    assert not plant.counters.safe_state and plant.held == (0.1, 0.1)
+
+
+def test_stream_ending_on_the_safe_command_is_orderly(base: P.Params) -> None:
+    plant = make_plant(base)
+    _stream(plant, 50, 0.3, 0.5)
+    _stream(plant, 5, 0.0, 0.0)
+    for _ in range(100):
+        plant.tick()
+    assert plant.counters.command_timeouts == 0
+    assert not plant.counters.safe_state and not plant.throw_active
+    assert plant.pop_events() == []
+
+
+def test_commands_sent_far_ahead_keep_the_throw_alive(base: P.Params) -> None:
+    plant = make_plant(base)
+    # The whole 0.5 s throw sent at once: silence counts from the newest stamp.
+    for k in range(125):
+        plant.command_torque(None, 0.5, stamp_ns=T0 + k * dt_ns(plant))
+        plant.command_pressure(None, 0.2, stamp_ns=T0 + k * dt_ns(plant))
+    # Newest stamp at tick 124: silence reaches the 100 ms timeout at tick 149.
+    for _ in range(148):
+        plant.tick()
+        assert plant.counters.command_timeouts == 0
+    assert plant.held == (0.2, 0.5)
+    plant.tick()
+    assert plant.counters.command_timeouts == 1
+
+
+def test_reset_clears_pending_commands_and_reseeds(base: P.Params) -> None:
+    plant = make_plant(base, **{"mismatch.pressure_noise_pa": 2000.0})
+    first = [plant.tick().pressure for _ in range(10)]
+    plant.command_torque(None, 1.0, stamp_ns=plant.time_ns + 5 * dt_ns(plant))
+    assert plant.counters.resets == 0  # construction is not a reset
+    plant.reset(now_ns=T0)
+    assert plant.pending == 0 and plant.time_ns == T0 and plant.counters.resets == 1
+    again = [plant.tick() for _ in range(10)]
+    assert all(s.tau_m == 0.0 and s.theta == 0.0 for s in again)
+    assert [s.pressure for s in again] == first
+
+
+def test_a_clock_jump_is_counted_and_ends_a_throw_in_the_safe_state(base: P.Params) -> None:
+    plant = make_plant(base)
+    plant.reanchor(T0, jump=False)  # the first anchoring
+    _stream(plant, 10, 0.3, 0.5)
+    assert plant.counters.clock_jumps == 0
+    plant.reanchor(plant.time_ns + 2 * NS_PER_S)  # the process stalled for 2 s
+    plant.tick()
+    assert plant.counters.clock_jumps == 1 and plant.counters.safe_state
+    assert plant.held == (0.0, 0.0)
+
+
+def test_mismatch_scales_change_the_response(base: P.Params) -> None:
+    def run(**overrides) -> Plant:
+        plant = make_plant(base, **overrides)
+        plant.reset(x0=(0.2, 0.0, 0.75))  # above the threshold: the muscle pulls
+        plant.command_torque(None, 1.0, stamp_ns=plant.time_ns)
+        plant.command_pressure(None, 0.75, stamp_ns=plant.time_ns)
+        return plant
+
+    nominal = run()
+    assert nominal.arm == arm_model_from_params(base.model_dict())
+    tau_p = nominal.sample.tau_p
+    assert tau_p > 1.0
+    weak = run(**{"mismatch.force_scale": 0.9})
+    assert weak.arm.force_scale == 0.9
+    assert weak.sample.tau_p == pytest.approx(0.9 * tau_p, rel=1e-12)
+    heavy = run(**{"mismatch.inertia_scale": 1.2})
+    assert heavy.arm.inertia == pytest.approx(1.2 * nominal.arm.inertia)
+    sticky = run(**{"mismatch.friction_scale": 1.5})
+    assert sticky.arm.friction == pytest.approx(1.5 * nominal.arm.friction)
+    first = {name: p.tick() for name, p in
+             (("nominal", nominal), ("weak", weak), ("heavy", heavy), ("sticky", sticky))}
+    # One period from rest: the velocity gain is (torque / inertia) dt to first order.
+    assert first["heavy"].theta_dot == pytest.approx(first["nominal"].theta_dot / 1.2, rel=0.02)
+    assert first["weak"].theta_dot < first["nominal"].theta_dot
+    more = {name: [p.tick() for _ in range(10)][-1] for name, p in
+            (("nominal", nominal), ("sticky", sticky))}
+    assert more["sticky"].theta_dot < more["nominal"].theta_dot
+
+
+def test_pressure_noise_is_seeded_and_only_on_the_measurement(base: P.Params) -> None:
+    noise = {"mismatch.pressure_noise_pa": 1000.0}
+    a = make_plant(base, **noise)
+    b = make_plant(base, **noise)
+    c = make_plant(base, **noise, seed=7)
+    quiet = make_plant(base)
+    for plant in (a, b, c, quiet):
+        _stream(plant, 1, 0.3, 0.2)
+    runs = {id(p): [p.tick() for _ in range(2000)] for p in (a, b, c, quiet)}
+    ra, rb, rc, rq = (runs[id(p)] for p in (a, b, c, quiet))
+    assert [s.pressure for s in ra] == [s.pressure for s in rb]
+    assert [s.pressure for s in ra] != [s.pressure for s in rc]
+    errors = np.array([(s.pressure - s.pressure_true) * 1e6 for s in ra])
+    assert errors.std() == pytest.approx(1000.0, rel=0.1)
+    assert abs(errors.mean()) < 100.0
+    # The physics uses the true pressure: the state is the noise-free plant's.
+    assert [(s.theta, s.theta_dot, s.pressure_true) for s in ra] == \
+        [(s.theta, s.theta_dot, s.pressure_true) for s in rq]
+
+
+def test_advance_to_catches_up_whole_ticks(base: P.Params) -> None:
+    plant = make_plant(base)
+    period = dt_ns(plant)
+    samples = plant.advance_to(T0 + 10 * period + period // 2)
+    assert len(samples) == 10 and plant.time_ns == T0 + 10 * period
+    assert [s.stamp_ns for s in samples] == [T0 + k * period for k in range(1, 11)]
+    assert plant.advance_to(T0 + 10 * period + period - 1) == []
+    assert len(plant.advance_to(T0 + 100 * period, max_ticks=7)) == 7
+
+
+def test_start_state_outside_the_range_is_refused(base: P.Params) -> None:
+    with pytest.raises(P.ParameterError, match="start.theta"):
+        check_start_state({**base.model, "start.theta": 2.0})
+    with pytest.raises(P.ParameterError, match="start.theta"):
+        Plant.from_params(P.apply_overrides(base, {"start.theta": -1.0}))
+
+
+def test_advance_to_takes_commands_before_each_tick(base: P.Params) -> None:
+    period = dt_ns(make_plant(base))
+    commands = [(T0 + k * period, 0.3 * k) for k in range(6)]
+    ahead = make_plant(base)  # every command known in advance
+    for stamp, tau in commands:
+        ahead.command_torque(None, tau, stamp_ns=stamp)
+    late = make_plant(base)  # each command delivered only just before its tick
+    inbox = list(commands)
+
+    def deliver() -> None:  # what the node does: take what arrived, then tick
+        if inbox:
+            stamp, tau = inbox.pop(0)
+            late.command_torque(None, tau, stamp_ns=stamp)
+
+    expected = ahead.advance_to(T0 + 6 * period)
+    got = late.advance_to(T0 + 6 * period, before_tick=deliver)
+    # Same physics: every command was applied from its own tick, none late.
+    assert [(s.theta, s.theta_dot) for s in got] == [(s.theta, s.theta_dot) for s in expected]
+    assert got[-1].theta_dot > 0.0
+
+
+def test_reconfigure_keeps_state_and_time_and_changes_the_model(base: P.Params) -> None:
+    from pam_hybrid_sim.plant import PlantConfig, plant_arm
+
+    plant = make_plant(base)
+    _stream(plant, 20, 0.2, 1.0)
+    state, time_ns = plant.state, plant.time_ns
+    heavy = P.apply_overrides(base, {"mismatch.preset": "custom", "mismatch.inertia_scale": 2.0,
+                                     "extra_delay_ticks": 2})
+    plant.reconfigure(plant_arm(heavy.model, heavy.plant),
+                      PlantConfig.from_sections(heavy.model, heavy.plant))
+    np.testing.assert_array_equal(plant.state, state)
+    assert plant.time_ns == time_ns and plant.held == (0.2, 1.0)
+    assert plant.arm.inertia == 2.0 * base.model["model.inertia"]
+    assert plant.config.extra_delay_ticks == 2
+
+
+def test_presets_select_the_mismatch(base: P.Params) -> None:
+    hardware = make_plant(base, **{"mismatch.preset": "hardware_like"})
+    preset = {k.split(".")[-1]: v for k, v in base.plant.items()
+              if k.startswith("presets.hardware_like.")}
+    assert hardware.arm.inertia == pytest.approx(preset["inertia_scale"] * 0.272)
+    assert hardware.arm.force_scale == preset["force_scale"]
+    assert hardware.arm.coulomb_friction == preset["static_friction"]
+    assert hardware.config.pressure_noise_pa == preset["pressure_noise_pa"]
+    # A preset wins over the individual values; custom uses them.
+    ignored = make_plant(base, **{"mismatch.preset": "nominal", "mismatch.inertia_scale": 3.0})
+    assert ignored.arm.inertia == pytest.approx(0.272)
+    custom = make_plant(base, **{"mismatch.inertia_scale": 3.0})
+    assert custom.arm.inertia == pytest.approx(3 * 0.272)
+
+
+def test_static_friction_holds_a_small_torque(base: P.Params) -> None:
+    def drift(**overrides) -> float:
+        plant = make_plant(base, **overrides)
+        plant.reset(x0=(0.0, 0.0, 0.0))
+        plant.command_torque(None, 0.04, stamp_ns=plant.time_ns)  # below the stiction
+        return max(abs(plant.tick().theta) for _ in range(100))
+
+    assert drift(**{"mismatch.static_friction": 0.05}) < 0.5 * drift()
