@@ -47,6 +47,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", ["config/pam_hybrid.yaml"]),
+        (f"share/{PACKAGE}/launch", ["launch/pam_hybrid.launch.py"]),
         (f"lib/{PACKAGE}", [f"scripts/{exe}" for exe in EXECUTABLES]),
     ],
     # colcon installs with --no-deps / --single-version-externally-managed, so on
