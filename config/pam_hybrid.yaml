@@ -36,6 +36,8 @@
       p_ref_max_mpa: 0.8           # MPa, valve command limit [assumed]: rated maximum
       tau_motor_max: 2.0           # N m, |tau_m| limit [assumed]: a light motor (MODEL.md 6)
       force_model: clamped         # clamped: F = max(0, F_lin) [corrected]; paper_affine: eq. (2) as printed
+      force_scale: 1.0             # [-], PAM force = scale * the fitted force (model identification fits it)
+      coulomb_friction: 0.0        # N m, Coulomb (static) friction torque of the joint (model identification fits it)
     start:                         # the rest state a throw starts from (x_0), and the plant resets to
       theta: 0.0                   # rad
       theta_dot: 0.0               # rad/s
@@ -122,9 +124,9 @@ pam_plant:
       preset: nominal              # nominal | hardware_like: a named preset below; custom: these values
       inertia_scale: 1.0           # [-], plant inertia = scale * model.inertia
       friction_scale: 1.0          # [-], plant viscous friction = scale * model.friction
-      force_scale: 1.0             # [-], plant PAM force = scale * the modelled force
+      force_scale: 1.0             # [-], plant PAM force = scale * the model's (model.force_scale)
       pressure_noise_pa: 0.0       # Pa, std of Gaussian noise on the measured pressure (physics uses the true P)
-      static_friction: 0.0         # N m, Coulomb friction torque of the joint (the model has none)
+      static_friction: 0.0         # N m, Coulomb friction torque added to model.coulomb_friction
     presets:
       nominal:                     # the plant is the model
         inertia_scale: 1.0

@@ -26,7 +26,7 @@ from __future__ import annotations
 import heapq
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -45,7 +45,7 @@ from pam_hybrid_control.model.arm import (
     plant_step,
 )
 
-__all__ = ["PlantConfig", "Sample", "Counters", "Plant", "STAMP_TOLERANCE_NS",
+__all__ = ["PlantConfig", "Mismatch", "Sample", "Counters", "Plant", "STAMP_TOLERANCE_NS",
            "MAX_COMMAND_LEAD_NS", "plant_arm", "check_start_state"]
 
 # A command stamped this little after a tick still counts as due at that tick:
@@ -93,33 +93,44 @@ class PlantConfig:
             tau_max=float(shared["model.tau_motor_max"]),
             theta_lower=float(shared["model.theta_lower"]) - float(plant["stop_margin"]),
             theta_upper=float(shared["model.theta_upper"]) + float(plant["stop_margin"]),
-            pressure_noise_pa=float(effective_mismatch(plant)["pressure_noise_pa"]),
+            pressure_noise_pa=Mismatch.from_section(plant).pressure_noise_pa,
             seed=int(plant["seed"]),
             start=(float(shared["start.theta"]), float(shared["start.theta_dot"]),
                    float(shared["start.pressure_mpa"])),
         )
 
 
-MISMATCH_FIELDS = ("inertia_scale", "friction_scale", "force_scale", "pressure_noise_pa",
-                   "static_friction")
+@dataclass(frozen=True)
+class Mismatch:
+    """The plant's deliberate departure from the model, for experiments (the values of
+    ``mismatch.*``, or of the named preset ``presets.<name>.*``)."""
 
+    inertia_scale: float  # [-], plant inertia = scale * model.inertia
+    friction_scale: float  # [-], plant viscous friction = scale * model.friction
+    force_scale: float  # [-], plant PAM force = scale * the model's (model.force_scale)
+    pressure_noise_pa: float  # Pa, std of the noise on the measured pressure
+    static_friction: float  # N m, Coulomb friction added to model.coulomb_friction
 
-def effective_mismatch(plant: dict[str, Any]) -> dict[str, float]:
-    """The mismatch in force: the named preset's values (``presets.<name>.*``), or the
-    individual ``mismatch.*`` values when ``mismatch.preset`` is ``custom``."""
-    preset = plant["mismatch.preset"]
-    prefix = "mismatch." if preset == "custom" else f"presets.{preset}."
-    return {field: float(plant[prefix + field]) for field in MISMATCH_FIELDS}
+    @classmethod
+    def from_section(cls, plant: dict[str, Any]) -> Mismatch:
+        """The mismatch in force: the named preset's values, or the individual
+        ``mismatch.*`` values when ``mismatch.preset`` is ``custom``."""
+        preset = plant["mismatch.preset"]
+        prefix = "mismatch." if preset == "custom" else f"presets.{preset}."
+        return cls(**{f.name: float(plant[prefix + f.name]) for f in fields(cls)})
+
+    def apply(self, arm: ArmModel) -> ArmModel:
+        """The plant's arm: ``arm`` (the model's) with this mismatch on top of it."""
+        return arm._replace(inertia=arm.inertia * self.inertia_scale,
+                            friction=arm.friction * self.friction_scale,
+                            force_scale=arm.force_scale * self.force_scale,
+                            coulomb_friction=arm.coulomb_friction + self.static_friction)
 
 
 def plant_arm(shared: dict[str, Any], plant: dict[str, Any]) -> ArmModel:
     """The plant's own ArmModel: the shared model with the mismatch applied."""
     model = {k.removeprefix("model."): v for k, v in shared.items() if k.startswith("model.")}
-    arm = arm_model_from_params(model)
-    m = effective_mismatch(plant)
-    return arm._replace(inertia=arm.inertia * m["inertia_scale"],
-                        friction=arm.friction * m["friction_scale"],
-                        force_scale=m["force_scale"], coulomb_friction=m["static_friction"])
+    return Mismatch.from_section(plant).apply(arm_model_from_params(model))
 
 
 def check_start_state(values: dict[str, Any]) -> None:

@@ -12,6 +12,7 @@ with the plant time, the counters on ``diagnostics`` at 2 Hz and on a change
 from __future__ import annotations
 
 import os
+from dataclasses import asdict
 from typing import Any
 
 from builtin_interfaces.msg import Time
@@ -40,11 +41,11 @@ from pam_hybrid_msgs_py import (
 )
 from pam_hybrid_sim.plant import (
     NS_PER_S,
+    Mismatch,
     Plant,
     PlantConfig,
     Sample,
     check_start_state,
-    effective_mismatch,
     plant_arm,
 )
 
@@ -98,11 +99,12 @@ class PlantNode(Node):
         self._max_lag_ns = 0  # worst lateness of a tick since the last reset
         self._publish_diagnostics()
         cfg = self._plant.config
+        mismatch = asdict(Mismatch.from_section(self._store.section))
         self.get_logger().info(
             f"plant up: {1.0 / cfg.period:g} Hz, {cfg.substeps} RK4 substeps, timeout "
             f"{cfg.command_timeout:g} s, extra delay {cfg.extra_delay_ticks} ticks, mismatch "
-            f"{self._store.get('mismatch.preset')}: " + ", ".join(
-                f"{k} {v:g}" for k, v in effective_mismatch(self._store.section).items()))
+            f"{self._store.get('mismatch.preset')}: "
+            + ", ".join(f"{k} {v:g}" for k, v in mismatch.items()))
 
     @property
     def plant(self) -> Plant:

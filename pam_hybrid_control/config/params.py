@@ -95,11 +95,11 @@ def _mismatch() -> dict[str, Spec]:
     return {
         "inertia_scale": _pos("", "plant inertia = scale * model.inertia", high=100.0),
         "friction_scale": _nonneg("", "plant viscous friction = scale * model.friction"),
-        "force_scale": _nonneg("", "plant PAM force = scale * modelled force"),
+        "force_scale": _nonneg("", "plant PAM force = scale * the model's (model.force_scale)"),
         "pressure_noise_pa": _nonneg("Pa", "std of Gaussian noise on the measured pressure "
                                      "(physics uses the true pressure)"),
-        "static_friction": _nonneg("N m", "Coulomb friction torque of the plant's joint "
-                                   "(the model has none)"),
+        "static_friction": _nonneg("N m", "Coulomb friction torque of the plant's joint, "
+                                   "added to model.coulomb_friction"),
     }
 
 
@@ -132,6 +132,8 @@ MODEL_SCHEMA: dict[str, Spec] = {
     "model.p_ref_max_mpa": _pos("MPa", "valve command limit"),
     "model.tau_motor_max": _pos("N m", "motor torque limit |tau_m|"),
     "model.force_model": Spec(str, "", "force law", choices=("clamped", "paper_affine")),
+    "model.force_scale": _pos("", "PAM force = scale * the fitted force"),
+    "model.coulomb_friction": _nonneg("N m", "Coulomb (static) friction torque of the joint"),
     "start.theta": _num("rad", "start (rest) angle of a throw"),
     "start.theta_dot": _num("rad/s", "start velocity of a throw"),
     "start.pressure_mpa": _nonneg("MPa", "start PAM pressure of a throw"),

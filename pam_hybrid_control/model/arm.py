@@ -77,8 +77,8 @@ class ArmModel(NamedTuple):
     theta_lower: float  # rad, movable range; the force fits hold only inside it
     theta_upper: float  # rad
     force_law: int  # FORCE_* used by the plant (clamped or affine)
-    force_scale: float = 1.0  # [-], a plant's deliberate mismatch of the PAM force
-    coulomb_friction: float = 0.0  # N m, a plant's deliberate static friction (the model has none)
+    force_scale: float  # [-], PAM force = scale * the fitted force
+    coulomb_friction: float  # N m, Coulomb (static) friction torque of the joint
 
 
 # Velocity [rad/s] over which the Coulomb friction torque reaches its full value (a smooth
@@ -107,6 +107,8 @@ def arm_model_from_params(model: dict) -> ArmModel:
         theta_lower=float(model["theta_lower"]),
         theta_upper=float(model["theta_upper"]),
         force_law=law,
+        force_scale=float(model["force_scale"]),
+        coulomb_friction=float(model["coulomb_friction"]),
     )
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import numpy as np
 import pytest
 
@@ -12,7 +14,7 @@ from pam_hybrid_control.model.arm import (
     plant_force_law,
     plant_step,
 )
-from pam_hybrid_sim.plant import NS_PER_S, Plant, check_start_state
+from pam_hybrid_sim.plant import NS_PER_S, Mismatch, Plant, check_start_state
 
 T0 = 1_700_000_000 * NS_PER_S  # an epoch-like anchor: stamps as large as on the wire
 
@@ -378,18 +380,45 @@ def test_reconfigure_keeps_state_and_time_and_changes_the_model(base: P.Params) 
 
 
 def test_presets_select_the_mismatch(base: P.Params) -> None:
-    hardware = make_plant(base, **{"mismatch.preset": "hardware_like"})
-    preset = {k.split(".")[-1]: v for k, v in base.plant.items()
-              if k.startswith("presets.hardware_like.")}
-    assert hardware.arm.inertia == pytest.approx(preset["inertia_scale"] * 0.272)
-    assert hardware.arm.force_scale == preset["force_scale"]
-    assert hardware.arm.coulomb_friction == preset["static_friction"]
-    assert hardware.config.pressure_noise_pa == preset["pressure_noise_pa"]
+    # Preset values that differ from every default, so that each one must be routed.
+    preset = {"inertia_scale": 1.3, "friction_scale": 1.7, "force_scale": 0.8,
+              "pressure_noise_pa": 1500.0, "static_friction": 0.04}
+    hardware = make_plant(base, **{"mismatch.preset": "hardware_like",
+                                   **{f"presets.hardware_like.{k}": v for k, v in preset.items()}})
+    assert hardware.arm.inertia == pytest.approx(1.3 * 0.272)
+    assert hardware.arm.friction == pytest.approx(1.7 * 0.169)
+    assert hardware.arm.force_scale == 0.8
+    assert hardware.arm.coulomb_friction == 0.04
+    assert hardware.config.pressure_noise_pa == 1500.0
     # A preset wins over the individual values; custom uses them.
-    ignored = make_plant(base, **{"mismatch.preset": "nominal", "mismatch.inertia_scale": 3.0})
-    assert ignored.arm.inertia == pytest.approx(0.272)
-    custom = make_plant(base, **{"mismatch.inertia_scale": 3.0})
+    ignored = make_plant(base, **{"mismatch.preset": "nominal", "mismatch.inertia_scale": 3.0,
+                                  "mismatch.static_friction": 0.05})
+    assert ignored.arm.inertia == pytest.approx(0.272) and ignored.arm.coulomb_friction == 0.0
+    custom = make_plant(base, **{"mismatch.inertia_scale": 3.0, "mismatch.static_friction": 0.05})
     assert custom.arm.inertia == pytest.approx(3 * 0.272)
+    assert custom.arm.coulomb_friction == 0.05
+
+
+def test_every_mismatch_parameter_is_a_field_of_the_mismatch(base: P.Params) -> None:
+    # A key added to the schema but not to Mismatch would be accepted and never act.
+    for prefix in ("mismatch.", "presets.nominal.", "presets.hardware_like."):
+        keys = {k.removeprefix(prefix) for k in P.PLANT_SCHEMA if k.startswith(prefix)}
+        assert keys - {"preset"} == {f.name for f in fields(Mismatch)}, prefix
+
+
+def test_mismatch_acts_on_top_of_the_identified_model(base: P.Params) -> None:
+    # Model identification sets model.force_scale / model.coulomb_friction: the planner's arm
+    # has them, and the plant's mismatch scales / adds to them.
+    identified = {"model.force_scale": 0.8, "model.coulomb_friction": 0.02}
+    model_arm = arm_model_from_params(P.apply_overrides(base, identified).model_dict())
+    assert (model_arm.force_scale, model_arm.coulomb_friction) == (0.8, 0.02)
+    plant = make_plant(base, **identified, **{"mismatch.force_scale": 0.9,
+                                              "mismatch.static_friction": 0.03})
+    assert plant.arm.force_scale == pytest.approx(0.72)
+    assert plant.arm.coulomb_friction == pytest.approx(0.05)
+    assert plant.arm._replace(force_scale=0.8, coulomb_friction=0.02) == model_arm
+    nominal = make_plant(base, **identified)
+    assert nominal.arm == model_arm  # no mismatch: the plant is the identified model
 
 
 def test_static_friction_holds_a_small_torque(base: P.Params) -> None:
