@@ -1,10 +1,11 @@
 """The simulated plant: executes stamped commands on the shared model (no ROS).
 
-The physics is :func:`pam_hybrid_control.model.arm.plant_step` (RK4 at
+The physics is the model's (:mod:`pam_hybrid_control.model`): its RK4 step at
 ``substeps`` per control period, inputs held, the valve lag's time constant
-re-evaluated at every substep, the exact force clamp), plus what a real plant
-adds around it: hard joint stops, command limits, a command timeout and a
-deliberately mismatched model for experiments.
+taken afresh at every substep, the exact force law. Around it, the plant's own
+physics lives here: hard joint stops (between substeps), command limits, a
+command timeout, the measurement noise, the clock-jump rule and a deliberately
+mismatched model for experiments (:class:`Mismatch`).
 
 Time. The plant keeps its own clock in integer nanoseconds,
 ``time_ns = anchor_ns + ticks * period_ns``: a tick advances it by exactly one
@@ -42,7 +43,7 @@ from pam_hybrid_control.model.arm import (
     arm_model_from_params,
     pam_torque,
     plant_force_law,
-    plant_step,
+    rk4_step,
 )
 
 __all__ = ["PlantConfig", "Mismatch", "Sample", "Counters", "Plant", "STAMP_TOLERANCE_NS",
@@ -401,12 +402,12 @@ class Plant:
         tau_m = min(max(self._held[TAU_CHANNEL], -cfg.tau_max), cfg.tau_max)
         u = np.array([p_ref, tau_m])
         h = cfg.period / cfg.substeps
+        law = plant_force_law(self._arm)
         x = self._x
         for _ in range(cfg.substeps):
-            # One substep at a time so that the hard stops act within the period;
-            # plant_step(x, u, h, 1) is the same arithmetic as one pass of its loop.
-            x = plant_step(x, u, h, 1, self._arm)
-            x = self._stops(x)
+            # The model's RK4 step (the valve lag's t_c taken afresh at each substep, the
+            # exact force law); the hard stops act between substeps, within the period.
+            x = self._stops(rk4_step(x, u, h, self._arm, law))
         self._x = x
         self._ticks_since_anchor += 1
         self.counters.ticks += 1

@@ -336,24 +336,6 @@ def rk4_step_jacobians(x: np.ndarray, u: np.ndarray, h: float, arm: ArmModel,
 
 
 @njit(cache=True)
-def plant_step(x: np.ndarray, u: np.ndarray, period: float, substeps: int,
-               arm: ArmModel) -> np.ndarray:
-    """The plant's step (MODEL.md 3): RK4 substeps of period/substeps, inputs held,
-    t_c re-evaluated at every substep, the exact force law of ``arm``."""
-    h = period / substeps
-    law = ForceLaw(arm.force_law, 1.0, 0.0)
-    theta, theta_dot, pressure = x[THETA], x[THETA_DOT], x[PRESSURE]
-    p_ref, tau_m = u[P_REF], u[TAU_MOTOR]
-    for _ in range(substeps):
-        t_c = lag_time_constant(pressure, p_ref, arm)
-        theta, theta_dot, pressure = _rk4(theta, theta_dot, pressure, p_ref, tau_m, t_c, h,
-                                          arm, law)
-    out = np.empty(N_STATE)
-    out[THETA], out[THETA_DOT], out[PRESSURE] = theta, theta_dot, pressure
-    return out
-
-
-@njit(cache=True)
 def pam_torque_series(pressure: np.ndarray, theta: np.ndarray, arm: ArmModel,
                       law: ForceLaw) -> np.ndarray:
     """tau_p [N m] along a trajectory, shapes (N,) -> (N,)."""

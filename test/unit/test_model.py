@@ -15,7 +15,6 @@ from pam_hybrid_control.model.arm import (
     dynamics_jacobians,
     lag_time_constant,
     muscle_force,
-    plant_step,
     rk4_step,
     rk4_step_jacobians,
     threshold_pressure,
@@ -103,13 +102,3 @@ def test_rk4_step_jacobians_match_finite_differences(law):
         np.testing.assert_allclose(a, a_num, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(b, b_num, rtol=1e-5, atol=1e-7)
 
-
-def test_plant_step_is_the_planner_step_at_one_substep_off_the_kinks():
-    # Above the dead zone and filling: no clamp, no t_c switch inside the step.
-    x, u = np.array([0.2, 1.0, 0.72]), np.array([0.8, 0.5])
-    exact = ForceLaw(FORCE_CLAMPED)
-    np.testing.assert_allclose(plant_step(x, u, 0.004, 1, ARM), rk4_step(x, u, 0.004, ARM, exact),
-                               rtol=1e-13)
-    # Four 1 ms substeps agree with one 4 ms step to RK4 accuracy.
-    np.testing.assert_allclose(plant_step(x, u, 0.004, 4, ARM), rk4_step(x, u, 0.004, ARM, exact),
-                               atol=1e-6)

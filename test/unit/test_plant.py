@@ -12,7 +12,7 @@ from pam_hybrid_control.model.arm import (
     arm_model_from_params,
     pam_torque,
     plant_force_law,
-    plant_step,
+    rk4_step,
 )
 from pam_hybrid_sim.plant import NS_PER_S, Mismatch, Plant, check_start_state
 
@@ -35,6 +35,14 @@ def dt_ns(plant: Plant) -> int:
     return plant.config.period_ns
 
 
+def model_period(x: np.ndarray, u: np.ndarray, period: float, substeps: int,
+                 arm) -> np.ndarray:
+    """The model's RK4 step over one period in ``substeps`` substeps, inputs held (no stops)."""
+    for _ in range(substeps):
+        x = rk4_step(x, u, period / substeps, arm, plant_force_law(arm))
+    return x
+
+
 def command_sequence(n: int, seed: int = 3) -> np.ndarray:
     """Piecewise-constant inputs (n, 2) that engage the muscle but stay inside the range."""
     rng = np.random.default_rng(seed)
@@ -46,7 +54,7 @@ def command_sequence(n: int, seed: int = 3) -> np.ndarray:
     return u
 
 
-def test_replay_matches_plant_step(base: P.Params) -> None:
+def test_replay_is_the_models_step(base: P.Params) -> None:
     plant = make_plant(base)
     dt = plant.config.period
     u = command_sequence(300)
@@ -60,7 +68,7 @@ def test_replay_matches_plant_step(base: P.Params) -> None:
     saw_muscle = False
     for k in range(len(u)):
         sample = plant.tick()
-        x = plant_step(x, u[k], dt, base.plant["substeps"], arm)
+        x = model_period(x, u[k], dt, base.plant["substeps"], arm)
         assert sample.stamp_ns == T0 + (k + 1) * dt_ns(plant)
         np.testing.assert_array_equal([sample.theta, sample.theta_dot, sample.pressure], x)
         # The sample at t_{k+1} reports the state there and the inputs held from then on.
@@ -70,9 +78,26 @@ def test_replay_matches_plant_step(base: P.Params) -> None:
         assert sample.tau_p == tau_p
         assert sample.effort == pytest.approx(sample.tau_m + tau_p, abs=1e-12)
         saw_muscle |= tau_p > 1.0
-        assert -0.5 < x[0] < 1.5  # never near the stops: nothing but plant_step acts
+        assert -0.5 < x[0] < 1.5  # never near the stops: nothing but the model acts
     assert saw_muscle, "the sequence should engage the muscle"
     assert plant.counters.saturations == 0 and plant.counters.rejected_commands == 0
+
+
+def test_plant_period_is_the_planner_step_to_rk4_accuracy(base: P.Params) -> None:
+    # Above the dead zone and filling: no clamp, no t_c switch inside the period.
+    x0, u = (0.2, 1.0, 0.72), (0.8, 0.5)
+    plants = {n: make_plant(base, substeps=n) for n in (1, 4)}
+    for plant in plants.values():
+        plant.reset(x0=x0)
+        plant.command_pressure(None, u[0], stamp_ns=plant.time_ns)
+        plant.command_torque(None, u[1], stamp_ns=plant.time_ns)
+        plant.tick()
+    planner_step = rk4_step(np.array(x0), np.array(u), plants[1].config.period, plants[1].arm,
+                            plant_force_law(plants[1].arm))
+    # One substep: the very step the planner takes; four 1 ms substeps: within RK4 accuracy.
+    np.testing.assert_array_equal(plants[1].state, planner_step)
+    np.testing.assert_allclose(plants[4].state, planner_step, atol=1e-6)
+    assert not np.array_equal(plants[4].state, planner_step)
 
 
 def test_command_stamped_ahead_applies_at_its_tick(base: P.Params) -> None:
@@ -191,7 +216,7 @@ def test_hard_stops_hold(base: P.Params) -> None:
     assert samples[-1].theta > low
     # Without the stop the same motion would have left the range.
     x = np.array([-0.5, -5.0, 0.0])
-    free = [x := plant_step(x, np.zeros(2), 0.004, 4, plant.arm) for _ in range(20)]
+    free = [x := model_period(x, np.zeros(2), 0.004, 4, plant.arm) for _ in range(20)]
     assert min(f[0] for f in free) < low
 
 
