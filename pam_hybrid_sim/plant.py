@@ -13,9 +13,10 @@ control period, never by a measured interval, so stamps are exact and a
 command stamped for a tick applies at that tick however late the caller runs.
 
 Commands carry the time they apply at. Per channel (P_ref, tau_m) the plant
-holds, zero-order, the newest command whose stamp has come
-(``stamp <= time - extra_delay_ticks * period``, within
-:data:`STAMP_TOLERANCE_NS` to absorb the float rounding of stamps). A sample
+holds, zero-order, the newest command whose stamp has come at
+``time - extra_delay_ticks * period`` by the held-command rule
+:func:`pam_hybrid_msgs_py.wire.command_due` (which absorbs the float rounding of
+stamps; whoever reconstructs what the plant applied uses the same rule). A sample
 stamped ``t`` reports the state at ``t`` and the inputs held from ``t`` on, so
 it lines up with the plan's ``(x_k, u_k)``.
 
@@ -45,20 +46,17 @@ from pam_hybrid_control.model.arm import (
     plant_force_law,
     rk4_step,
 )
+from pam_hybrid_msgs_py.wire import command_due, mpa_from_pa
 
-__all__ = ["PlantConfig", "Mismatch", "Sample", "Counters", "Plant", "STAMP_TOLERANCE_NS",
-           "MAX_COMMAND_LEAD_NS", "plant_arm", "check_start_state"]
+__all__ = ["PlantConfig", "Mismatch", "Sample", "Counters", "Plant", "MAX_COMMAND_LEAD_NS",
+           "plant_arm", "check_start_state"]
 
-# A command stamped this little after a tick still counts as due at that tick:
-# stamps pass through float seconds (about 0.25 us resolution at today's epoch).
-STAMP_TOLERANCE_NS = 10_000
 # A command stamped further ahead than this is refused: silence is measured from the
 # newest stamp (a plan may be sent ahead as a whole), so one command stamped years
 # ahead, by a sender with a wrong clock, would otherwise disable the command timeout.
 # No plan is longer (task.horizon <= 60 s).
 MAX_COMMAND_LEAD_NS = 60 * 1_000_000_000
 NS_PER_S = 1_000_000_000
-PA_PER_MPA = 1.0e6
 P_REF_CHANNEL, TAU_CHANNEL = 0, 1
 
 
@@ -383,10 +381,9 @@ class Plant:
 
     def _select(self) -> None:
         """Hold, per channel, the newest command whose (delayed) stamp has come."""
-        due = self.time_ns - self._config.extra_delay_ticks * self._period_ns \
-            + STAMP_TOLERANCE_NS
+        tick_ns = self.time_ns - self._config.extra_delay_ticks * self._period_ns
         for channel, queue in enumerate(self._queues):
-            while queue and queue[0][0] <= due:
+            while queue and command_due(queue[0][0], tick_ns):
                 stamp_ns, _, value = heapq.heappop(queue)
                 if stamp_ns >= self._held_stamp[channel]:
                     self._held[channel] = value
@@ -463,7 +460,7 @@ class Plant:
         x = self._x
         tau_p = pam_torque(x[PRESSURE], x[THETA], self._arm, plant_force_law(self._arm))[0]
         noise = self._config.pressure_noise_pa
-        measured = x[PRESSURE] + (self._rng.normal(0.0, noise) / PA_PER_MPA if noise > 0 else 0.0)
+        measured = x[PRESSURE] + (mpa_from_pa(self._rng.normal(0.0, noise)) if noise > 0 else 0.0)
         p_ref, tau_m = self._held
         return Sample(self.time_ns, float(x[THETA]), float(x[THETA_DOT]), float(measured),
                       float(x[PRESSURE]), float(p_ref), float(tau_m), float(tau_p),

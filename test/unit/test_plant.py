@@ -14,7 +14,15 @@ from pam_hybrid_control.model.arm import (
     plant_force_law,
     rk4_step,
 )
-from pam_hybrid_sim.plant import NS_PER_S, Mismatch, Plant, check_start_state
+from pam_hybrid_msgs_py.wire import STAMP_TOLERANCE_NS, command_due
+from pam_hybrid_sim.plant import (
+    NS_PER_S,
+    Mismatch,
+    Plant,
+    PlantConfig,
+    check_start_state,
+    plant_arm,
+)
 
 T0 = 1_700_000_000 * NS_PER_S  # an epoch-like anchor: stamps as large as on the wire
 
@@ -117,6 +125,22 @@ def test_stamp_rounding_within_tolerance_counts_as_the_tick(base: P.Params) -> N
     plant.command_torque((T0 + 2 * dt_ns(plant)) / NS_PER_S + 3e-7, 1.0)
     samples = [plant.tick() for _ in range(2)]
     assert [s.tau_m for s in samples] == [0.0, 1.0]
+
+
+@pytest.mark.parametrize("extra_delay", [0, 2])
+def test_the_plant_holds_by_the_shared_held_command_rule(base: P.Params,
+                                                         extra_delay: int) -> None:
+    # The tracker reconstructs what the plant applied with command_due: the plant must apply
+    # a command exactly from the first tick at which command_due says it is in force.
+    plant = make_plant(base, extra_delay_ticks=extra_delay)
+    tick2 = T0 + 2 * dt_ns(plant)
+    on_edge, past_edge = tick2 + STAMP_TOLERANCE_NS, tick2 + STAMP_TOLERANCE_NS + 1
+    assert command_due(on_edge, tick2) and not command_due(past_edge, tick2)
+    plant.command_torque(None, 1.0, stamp_ns=on_edge)
+    plant.command_pressure(None, 0.5, stamp_ns=past_edge)
+    samples = [plant.tick() for _ in range(3 + extra_delay)]
+    assert [s.tau_m for s in samples] == [0.0] * (1 + extra_delay) + [1.0] * 2
+    assert [s.p_ref for s in samples] == [0.0] * (2 + extra_delay) + [0.5]
 
 
 def test_late_command_applies_next_tick_and_older_never_overrides(base: P.Params) -> None:
@@ -389,8 +413,6 @@ def test_advance_to_takes_commands_before_each_tick(base: P.Params) -> None:
 
 
 def test_reconfigure_keeps_state_and_time_and_changes_the_model(base: P.Params) -> None:
-    from pam_hybrid_sim.plant import PlantConfig, plant_arm
-
     plant = make_plant(base)
     _stream(plant, 20, 0.2, 1.0)
     state, time_ns = plant.state, plant.time_ns
