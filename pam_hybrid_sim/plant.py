@@ -49,7 +49,7 @@ from pam_hybrid_control.model.arm import (
 from pam_hybrid_msgs_py.wire import command_due, mpa_from_pa
 
 __all__ = ["PlantConfig", "Mismatch", "Sample", "Counters", "Plant", "MAX_COMMAND_LEAD_NS",
-           "plant_arm", "check_start_state"]
+           "CLOCK_JUMP_LAG_NS", "plant_arm", "check_start_state"]
 
 # A command stamped further ahead than this is refused: silence is measured from the
 # newest stamp (a plan may be sent ahead as a whole), so one command stamped years
@@ -57,6 +57,9 @@ __all__ = ["PlantConfig", "Mismatch", "Sample", "Counters", "Plant", "MAX_COMMAN
 # No plan is longer (task.horizon <= 60 s).
 MAX_COMMAND_LEAD_NS = 60 * 1_000_000_000
 NS_PER_S = 1_000_000_000
+# A plant this far behind its clock (the process stalled) skips the lost time instead of
+# catching it up tick by tick: a burst of catch-up ticks would apply the commands late.
+CLOCK_JUMP_LAG_NS = NS_PER_S
 P_REF_CHANNEL, TAU_CHANNEL = 0, 1
 
 
@@ -303,6 +306,15 @@ class Plant:
             self.counters.clock_jumps += 1
         self._anchor_ns = int(now_ns)
         self._ticks_since_anchor = 0  # mid-throw, the jump ends the throw with a timeout
+
+    def skip_if_stalled(self, now_ns: int) -> bool:
+        """If the plant time lags ``now_ns`` by more than :data:`CLOCK_JUMP_LAG_NS`, skip
+        the lost time: re-anchor one period before ``now_ns`` (a clock jump) and return
+        True; otherwise leave the catching up to :meth:`advance_to`."""
+        if now_ns - self.time_ns <= CLOCK_JUMP_LAG_NS:
+            return False
+        self.reanchor(now_ns - self._period_ns)
+        return True
 
     def reconfigure(self, arm: ArmModel, config: PlantConfig, now_ns: int | None = None) -> None:
         """New model/constants, keeping state, held inputs and queue. A new period

@@ -54,10 +54,9 @@ DIAGNOSTICS_PERIOD = 0.5  # s, 2 Hz
 # most this often: a flood of bad commands (1 kHz) would otherwise mean 1 kHz of
 # diagnostics, which starved the plant's own ticks (it fell seconds behind).
 DIAGNOSTICS_MIN_INTERVAL_NS = 50_000_000  # 20 Hz
-# Catch-up bounds: at most this many ticks per timer callback (so command
-# callbacks get their turn), and beyond this lag the clock is re-anchored.
+# Catch-up bound: at most this many ticks per timer callback (so command callbacks get
+# their turn); beyond the plant's CLOCK_JUMP_LAG_NS it skips time instead.
 MAX_TICKS_PER_CALLBACK = 50
-MAX_LAG_NS = NS_PER_S
 STREAM_DEPTH = 1000  # bound on the messages taken per topic before one tick
 
 
@@ -125,10 +124,9 @@ class PlantNode(Node):
             return
         lag = now - self._plant.time_ns
         self._max_lag_ns = max(self._max_lag_ns, lag - self._plant.config.period_ns)
-        if lag > MAX_LAG_NS:
+        if self._plant.skip_if_stalled(now):
             self.get_logger().warning(f"plant fell {lag / NS_PER_S:.2f} s behind the clock; "
                                       "re-anchoring its time")
-            self._plant.reanchor(now - self._plant.config.period_ns)
         for sample in self._plant.advance_to(now, MAX_TICKS_PER_CALLBACK,
                                              before_tick=self._take_delivered_commands):
             self._publish_sample(sample)

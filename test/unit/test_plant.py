@@ -16,6 +16,7 @@ from pam_hybrid_control.model.arm import (
 )
 from pam_hybrid_msgs_py.wire import STAMP_TOLERANCE_NS, command_due
 from pam_hybrid_sim.plant import (
+    CLOCK_JUMP_LAG_NS,
     NS_PER_S,
     Mismatch,
     Plant,
@@ -323,6 +324,18 @@ def test_a_clock_jump_is_counted_and_ends_a_throw_in_the_safe_state(base: P.Para
     plant.tick()
     assert plant.counters.clock_jumps == 1 and plant.counters.safe_state
     assert plant.held == (0.0, 0.0)
+
+
+def test_a_stall_beyond_the_jump_lag_skips_time_a_shorter_one_is_caught_up(
+        base: P.Params) -> None:
+    plant = make_plant(base)
+    period = dt_ns(plant)
+    assert not plant.skip_if_stalled(T0 + CLOCK_JUMP_LAG_NS)  # caught up by ticking
+    assert plant.time_ns == T0 and plant.counters.clock_jumps == 0
+    now = T0 + CLOCK_JUMP_LAG_NS + 1
+    assert plant.skip_if_stalled(now)
+    assert plant.counters.clock_jumps == 1 and plant.time_ns == now - period
+    assert len(plant.advance_to(now)) == 1  # one tick to now, not 250 of catching up
 
 
 def test_mismatch_scales_change_the_response(base: P.Params) -> None:
