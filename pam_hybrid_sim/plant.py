@@ -33,7 +33,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from pam_hybrid_control.config.params import ParameterError, Params
+from pam_hybrid_control.config.params import PLANNER_SCHEMA, ParameterError, Params
 from pam_hybrid_control.model.arm import (
     FORCE_AFFINE,
     FORCE_CLAMPED,
@@ -51,12 +51,12 @@ from pam_hybrid_msgs_py.wire import command_due, mpa_from_pa
 __all__ = ["PlantConfig", "Mismatch", "Sample", "Counters", "Plant", "MAX_COMMAND_LEAD_NS",
            "CLOCK_JUMP_LAG_NS", "plant_arm", "check_start_state"]
 
+NS_PER_S = 1_000_000_000
 # A command stamped further ahead than this is refused: silence is measured from the
 # newest stamp (a plan may be sent ahead as a whole), so one command stamped years
 # ahead, by a sender with a wrong clock, would otherwise disable the command timeout.
-# No plan is longer (task.horizon <= 60 s).
-MAX_COMMAND_LEAD_NS = 60 * 1_000_000_000
-NS_PER_S = 1_000_000_000
+# No plan is longer than the longest horizon the schema allows.
+MAX_COMMAND_LEAD_NS = int(PLANNER_SCHEMA["task.horizon"].high * NS_PER_S)
 # A plant this far behind its clock (the process stalled) skips the lost time instead of
 # catching it up tick by tick: a burst of catch-up ticks would apply the commands late.
 CLOCK_JUMP_LAG_NS = NS_PER_S

@@ -303,6 +303,16 @@ def test_commands_sent_far_ahead_keep_the_throw_alive(base: P.Params) -> None:
     assert plant.counters.command_timeouts == 1
 
 
+def test_the_longest_plan_may_be_sent_ahead_but_no_further(base: P.Params) -> None:
+    longest = P.apply_overrides(base, {"task.horizon": P.PLANNER_SCHEMA["task.horizon"].high,
+                                       "task.via_time": 1.0})  # the longest valid horizon
+    plant = make_plant(base)
+    last_stamp = T0 + int(round(longest.planner["task.horizon"] * NS_PER_S))
+    assert plant.command_torque(None, 0.5, stamp_ns=last_stamp)
+    assert not plant.command_torque(None, 0.5, stamp_ns=last_stamp + 1)
+    assert plant.counters.rejected_commands == 1 and "ahead" in plant.last_rejection
+
+
 def test_reset_clears_pending_commands_and_reseeds(base: P.Params) -> None:
     plant = make_plant(base, **{"mismatch.pressure_noise_pa": 2000.0})
     first = [plant.tick().pressure for _ in range(10)]
