@@ -350,9 +350,10 @@ class Plant:
         return self._command(TAU_CHANNEL, _to_ns(stamp, stamp_ns), tau_m,
                              -self._config.tau_max, self._config.tau_max)
 
-    def reject(self, reason: str = "") -> None:
-        """Count a command that could not even be parsed (malformed message)."""
+    def reject(self, reason: str) -> None:
+        """Count a command that could not even be parsed (a malformed message), and why."""
         self.counters.rejected_commands += 1
+        self.last_rejection = reason
 
     def _command(self, channel: int, stamp_ns: int | None, value: float,
                  low: float, high: float) -> bool:

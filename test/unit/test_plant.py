@@ -189,6 +189,7 @@ def test_non_finite_commands_are_rejected_and_never_integrated(base: P.Params,
     assert clean.counters.rejected_commands == 0
     dirty.reject("wrong joint name")
     assert dirty.counters.rejected_commands == 3 * 39 + 1
+    assert dirty.last_rejection == "wrong joint name"
 
 
 def test_out_of_range_commands_are_saturated_and_counted(base: P.Params) -> None:
