@@ -73,14 +73,19 @@ def plant(ros_client: RosTestClient, node_log_dir: Path) -> Iterator[NodeProcess
             proc.stop()
 
 
+def reset_to_rest(client: RosTestClient, plant: NodeProcess) -> None:
+    """Reset the plant and wait until it reports its start state at rest."""
+    response = client.call(RESET, process=plant)
+    assert response.success, response.message
+    client.wait_for_messages(
+        JOINT_STATES, 3, process=plant,
+        predicate=lambda m: m.position[0] == 0.0 and m.velocity[0] == 0.0 and m.effort[0] == 0.0)
+
+
 @pytest.fixture
 def at_rest(plant: NodeProcess, ros_client: RosTestClient) -> NodeProcess:
     """The plant reset to its start state, inputs zero, no throw running."""
-    response = ros_client.call(RESET, process=plant)
-    assert response.success, response.message
-    ros_client.wait_for_messages(
-        JOINT_STATES, 3, process=plant,
-        predicate=lambda m: m.position[0] == 0.0 and m.velocity[0] == 0.0 and m.effort[0] == 0.0)
+    reset_to_rest(ros_client, plant)
     return plant
 
 
@@ -181,6 +186,32 @@ def test_bad_parameter_is_rejected_with_its_name(at_rest: NodeProcess,
         "mismatch.force_scale": 0.9}
     [result] = ros_client.set_parameters(PLANT_NODE, {"mismatch.force_scale": 1.0})
     assert result.successful, result.reason
+
+
+def test_the_identified_model_parameters_reach_the_plants_physics(
+        at_rest: NodeProcess, ros_client: RosTestClient) -> None:
+    # model.coulomb_friction is a model parameter (shared with the planner): set on the
+    # running plant, it must rebuild the plant's arm. 0.3 N m of motor torque lifts the
+    # free arm by tens of mrad in 0.4 s; 0.5 N m of static friction all but holds it.
+    def highest_angle() -> float:
+        joints = ros_client.subscribe(JOINT_STATES)
+        mark = joints.total
+        last, _ = stream(ros_client, at_rest, 100, 0.0, 0.3, lead=50)
+        send(ros_client, last + DT_NS, p_ref_mpa=0.0, tau_m=0.0)
+        ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest,
+                                     predicate=lambda m: ns(m.header.stamp) > last)
+        return max(m.position[0] for m in joints.since(mark))
+
+    free = highest_angle()
+    reset_to_rest(ros_client, at_rest)
+    [result] = ros_client.set_parameters(PLANT_NODE, {"model.coulomb_friction": 0.5})
+    assert result.successful, result.reason
+    try:
+        held = highest_angle()
+    finally:
+        [result] = ros_client.set_parameters(PLANT_NODE, {"model.coulomb_friction": 0.0})
+        assert result.successful, result.reason
+    assert free > 0.03 and held < 0.2 * free, (free, held)
 
 
 def test_reset_returns_to_the_start_state(at_rest: NodeProcess,
