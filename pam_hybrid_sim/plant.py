@@ -1,10 +1,11 @@
 """The simulated plant: executes stamped commands on the shared model (no ROS).
 
-The physics is :func:`pam_hybrid_control.model.arm.plant_step` (RK4 at
+The physics is the model's (:mod:`pam_hybrid_control.model`): its RK4 step at
 ``substeps`` per control period, inputs held, the valve lag's time constant
-re-evaluated at every substep, the exact force clamp), plus what a real plant
-adds around it: hard joint stops, command limits, a command timeout and a
-deliberately mismatched model for experiments.
+taken afresh at every substep, the exact force law. Around it, the plant's own
+physics lives here: hard joint stops (between substeps), command limits, a
+command timeout, the measurement noise, the clock-jump rule and a deliberately
+mismatched model for experiments (:class:`Mismatch`).
 
 Time. The plant keeps its own clock in integer nanoseconds,
 ``time_ns = anchor_ns + ticks * period_ns``: a tick advances it by exactly one
@@ -12,9 +13,10 @@ control period, never by a measured interval, so stamps are exact and a
 command stamped for a tick applies at that tick however late the caller runs.
 
 Commands carry the time they apply at. Per channel (P_ref, tau_m) the plant
-holds, zero-order, the newest command whose stamp has come
-(``stamp <= time - extra_delay_ticks * period``, within
-:data:`STAMP_TOLERANCE_NS` to absorb the float rounding of stamps). A sample
+holds, zero-order, the newest command whose stamp has come at
+``time - extra_delay_ticks * period`` by the held-command rule
+:func:`pam_hybrid_msgs_py.wire.command_due` (which absorbs the float rounding of
+stamps; whoever reconstructs what the plant applied uses the same rule). A sample
 stamped ``t`` reports the state at ``t`` and the inputs held from ``t`` on, so
 it lines up with the plan's ``(x_k, u_k)``.
 
@@ -26,12 +28,12 @@ from __future__ import annotations
 import heapq
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from pam_hybrid_control.config.params import ParameterError, Params
+from pam_hybrid_control.config.params import PLANNER_SCHEMA, ParameterError, Params
 from pam_hybrid_control.model.arm import (
     FORCE_AFFINE,
     FORCE_CLAMPED,
@@ -42,22 +44,22 @@ from pam_hybrid_control.model.arm import (
     arm_model_from_params,
     pam_torque,
     plant_force_law,
-    plant_step,
+    rk4_step,
 )
+from pam_hybrid_msgs_py.wire import command_due, mpa_from_pa
 
-__all__ = ["PlantConfig", "Sample", "Counters", "Plant", "STAMP_TOLERANCE_NS",
-           "MAX_COMMAND_LEAD_NS", "plant_arm", "check_start_state"]
+__all__ = ["PlantConfig", "Mismatch", "Sample", "Counters", "Plant", "MAX_COMMAND_LEAD_NS",
+           "CLOCK_JUMP_LAG_NS", "plant_arm", "check_start_state"]
 
-# A command stamped this little after a tick still counts as due at that tick:
-# stamps pass through float seconds (about 0.25 us resolution at today's epoch).
-STAMP_TOLERANCE_NS = 10_000
+NS_PER_S = 1_000_000_000
 # A command stamped further ahead than this is refused: silence is measured from the
 # newest stamp (a plan may be sent ahead as a whole), so one command stamped years
 # ahead, by a sender with a wrong clock, would otherwise disable the command timeout.
-# No plan is longer (task.horizon <= 60 s).
-MAX_COMMAND_LEAD_NS = 60 * 1_000_000_000
-NS_PER_S = 1_000_000_000
-PA_PER_MPA = 1.0e6
+# No plan is longer than the longest horizon the schema allows.
+MAX_COMMAND_LEAD_NS = int(PLANNER_SCHEMA["task.horizon"].high * NS_PER_S)
+# A plant this far behind its clock (the process stalled) skips the lost time instead of
+# catching it up tick by tick: a burst of catch-up ticks would apply the commands late.
+CLOCK_JUMP_LAG_NS = NS_PER_S
 P_REF_CHANNEL, TAU_CHANNEL = 0, 1
 
 
@@ -93,33 +95,44 @@ class PlantConfig:
             tau_max=float(shared["model.tau_motor_max"]),
             theta_lower=float(shared["model.theta_lower"]) - float(plant["stop_margin"]),
             theta_upper=float(shared["model.theta_upper"]) + float(plant["stop_margin"]),
-            pressure_noise_pa=float(effective_mismatch(plant)["pressure_noise_pa"]),
+            pressure_noise_pa=Mismatch.from_section(plant).pressure_noise_pa,
             seed=int(plant["seed"]),
             start=(float(shared["start.theta"]), float(shared["start.theta_dot"]),
                    float(shared["start.pressure_mpa"])),
         )
 
 
-MISMATCH_FIELDS = ("inertia_scale", "friction_scale", "force_scale", "pressure_noise_pa",
-                   "static_friction")
+@dataclass(frozen=True)
+class Mismatch:
+    """The plant's deliberate departure from the model, for experiments (the values of
+    ``mismatch.*``, or of the named preset ``presets.<name>.*``)."""
 
+    inertia_scale: float  # [-], plant inertia = scale * model.inertia
+    friction_scale: float  # [-], plant viscous friction = scale * model.friction
+    force_scale: float  # [-], plant PAM force = scale * the model's (model.force_scale)
+    pressure_noise_pa: float  # Pa, std of the noise on the measured pressure
+    static_friction: float  # N m, Coulomb friction added to model.coulomb_friction
 
-def effective_mismatch(plant: dict[str, Any]) -> dict[str, float]:
-    """The mismatch in force: the named preset's values (``presets.<name>.*``), or the
-    individual ``mismatch.*`` values when ``mismatch.preset`` is ``custom``."""
-    preset = plant["mismatch.preset"]
-    prefix = "mismatch." if preset == "custom" else f"presets.{preset}."
-    return {field: float(plant[prefix + field]) for field in MISMATCH_FIELDS}
+    @classmethod
+    def from_section(cls, plant: dict[str, Any]) -> Mismatch:
+        """The mismatch in force: the named preset's values, or the individual
+        ``mismatch.*`` values when ``mismatch.preset`` is ``custom``."""
+        preset = plant["mismatch.preset"]
+        prefix = "mismatch." if preset == "custom" else f"presets.{preset}."
+        return cls(**{f.name: float(plant[prefix + f.name]) for f in fields(cls)})
+
+    def apply(self, arm: ArmModel) -> ArmModel:
+        """The plant's arm: ``arm`` (the model's) with this mismatch on top of it."""
+        return arm._replace(inertia=arm.inertia * self.inertia_scale,
+                            friction=arm.friction * self.friction_scale,
+                            force_scale=arm.force_scale * self.force_scale,
+                            coulomb_friction=arm.coulomb_friction + self.static_friction)
 
 
 def plant_arm(shared: dict[str, Any], plant: dict[str, Any]) -> ArmModel:
     """The plant's own ArmModel: the shared model with the mismatch applied."""
     model = {k.removeprefix("model."): v for k, v in shared.items() if k.startswith("model.")}
-    arm = arm_model_from_params(model)
-    m = effective_mismatch(plant)
-    return arm._replace(inertia=arm.inertia * m["inertia_scale"],
-                        friction=arm.friction * m["friction_scale"],
-                        force_scale=m["force_scale"], coulomb_friction=m["static_friction"])
+    return Mismatch.from_section(plant).apply(arm_model_from_params(model))
 
 
 def check_start_state(values: dict[str, Any]) -> None:
@@ -294,6 +307,15 @@ class Plant:
         self._anchor_ns = int(now_ns)
         self._ticks_since_anchor = 0  # mid-throw, the jump ends the throw with a timeout
 
+    def skip_if_stalled(self, now_ns: int) -> bool:
+        """If the plant time lags ``now_ns`` by more than :data:`CLOCK_JUMP_LAG_NS`, skip
+        the lost time: re-anchor one period before ``now_ns`` (a clock jump) and return
+        True; otherwise leave the catching up to :meth:`advance_to`."""
+        if now_ns - self.time_ns <= CLOCK_JUMP_LAG_NS:
+            return False
+        self.reanchor(now_ns - self._period_ns)
+        return True
+
     def reconfigure(self, arm: ArmModel, config: PlantConfig, now_ns: int | None = None) -> None:
         """New model/constants, keeping state, held inputs and queue. A new period
         re-anchors the clock at ``now_ns`` (ticks of the old period are kept in the
@@ -328,9 +350,10 @@ class Plant:
         return self._command(TAU_CHANNEL, _to_ns(stamp, stamp_ns), tau_m,
                              -self._config.tau_max, self._config.tau_max)
 
-    def reject(self, reason: str = "") -> None:
-        """Count a command that could not even be parsed (malformed message)."""
+    def reject(self, reason: str) -> None:
+        """Count a command that could not even be parsed (a malformed message), and why."""
         self.counters.rejected_commands += 1
+        self.last_rejection = reason
 
     def _command(self, channel: int, stamp_ns: int | None, value: float,
                  low: float, high: float) -> bool:
@@ -371,10 +394,9 @@ class Plant:
 
     def _select(self) -> None:
         """Hold, per channel, the newest command whose (delayed) stamp has come."""
-        due = self.time_ns - self._config.extra_delay_ticks * self._period_ns \
-            + STAMP_TOLERANCE_NS
+        tick_ns = self.time_ns - self._config.extra_delay_ticks * self._period_ns
         for channel, queue in enumerate(self._queues):
-            while queue and queue[0][0] <= due:
+            while queue and command_due(queue[0][0], tick_ns):
                 stamp_ns, _, value = heapq.heappop(queue)
                 if stamp_ns >= self._held_stamp[channel]:
                     self._held[channel] = value
@@ -390,12 +412,12 @@ class Plant:
         tau_m = min(max(self._held[TAU_CHANNEL], -cfg.tau_max), cfg.tau_max)
         u = np.array([p_ref, tau_m])
         h = cfg.period / cfg.substeps
+        law = plant_force_law(self._arm)
         x = self._x
         for _ in range(cfg.substeps):
-            # One substep at a time so that the hard stops act within the period;
-            # plant_step(x, u, h, 1) is the same arithmetic as one pass of its loop.
-            x = plant_step(x, u, h, 1, self._arm)
-            x = self._stops(x)
+            # The model's RK4 step (the valve lag's t_c taken afresh at each substep, the
+            # exact force law); the hard stops act between substeps, within the period.
+            x = self._stops(rk4_step(x, u, h, self._arm, law))
         self._x = x
         self._ticks_since_anchor += 1
         self.counters.ticks += 1
@@ -451,7 +473,7 @@ class Plant:
         x = self._x
         tau_p = pam_torque(x[PRESSURE], x[THETA], self._arm, plant_force_law(self._arm))[0]
         noise = self._config.pressure_noise_pa
-        measured = x[PRESSURE] + (self._rng.normal(0.0, noise) / PA_PER_MPA if noise > 0 else 0.0)
+        measured = x[PRESSURE] + (mpa_from_pa(self._rng.normal(0.0, noise)) if noise > 0 else 0.0)
         p_ref, tau_m = self._held
         return Sample(self.time_ns, float(x[THETA]), float(x[THETA_DOT]), float(measured),
                       float(x[PRESSURE]), float(p_ref), float(tau_m), float(tau_p),

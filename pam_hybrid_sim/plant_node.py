@@ -12,6 +12,7 @@ with the plant time, the counters on ``diagnostics`` at 2 Hz and on a change
 from __future__ import annotations
 
 import os
+from dataclasses import asdict
 from typing import Any
 
 from builtin_interfaces.msg import Time
@@ -40,11 +41,11 @@ from pam_hybrid_msgs_py import (
 )
 from pam_hybrid_sim.plant import (
     NS_PER_S,
+    Mismatch,
     Plant,
     PlantConfig,
     Sample,
     check_start_state,
-    effective_mismatch,
     plant_arm,
 )
 
@@ -53,10 +54,9 @@ DIAGNOSTICS_PERIOD = 0.5  # s, 2 Hz
 # most this often: a flood of bad commands (1 kHz) would otherwise mean 1 kHz of
 # diagnostics, which starved the plant's own ticks (it fell seconds behind).
 DIAGNOSTICS_MIN_INTERVAL_NS = 50_000_000  # 20 Hz
-# Catch-up bounds: at most this many ticks per timer callback (so command
-# callbacks get their turn), and beyond this lag the clock is re-anchored.
+# Catch-up bound: at most this many ticks per timer callback (so command callbacks get
+# their turn); beyond the plant's CLOCK_JUMP_LAG_NS it skips time instead.
 MAX_TICKS_PER_CALLBACK = 50
-MAX_LAG_NS = NS_PER_S
 STREAM_DEPTH = 1000  # bound on the messages taken per topic before one tick
 
 
@@ -98,11 +98,12 @@ class PlantNode(Node):
         self._max_lag_ns = 0  # worst lateness of a tick since the last reset
         self._publish_diagnostics()
         cfg = self._plant.config
+        mismatch = asdict(Mismatch.from_section(self._store.section))
         self.get_logger().info(
             f"plant up: {1.0 / cfg.period:g} Hz, {cfg.substeps} RK4 substeps, timeout "
             f"{cfg.command_timeout:g} s, extra delay {cfg.extra_delay_ticks} ticks, mismatch "
-            f"{self._store.get('mismatch.preset')}: " + ", ".join(
-                f"{k} {v:g}" for k, v in effective_mismatch(self._store.section).items()))
+            f"{self._store.get('mismatch.preset')}: "
+            + ", ".join(f"{k} {v:g}" for k, v in mismatch.items()))
 
     @property
     def plant(self) -> Plant:
@@ -123,10 +124,9 @@ class PlantNode(Node):
             return
         lag = now - self._plant.time_ns
         self._max_lag_ns = max(self._max_lag_ns, lag - self._plant.config.period_ns)
-        if lag > MAX_LAG_NS:
+        if self._plant.skip_if_stalled(now):
             self.get_logger().warning(f"plant fell {lag / NS_PER_S:.2f} s behind the clock; "
                                       "re-anchoring its time")
-            self._plant.reanchor(now - self._plant.config.period_ns)
         for sample in self._plant.advance_to(now, MAX_TICKS_PER_CALLBACK,
                                              before_tick=self._take_delivered_commands):
             self._publish_sample(sample)

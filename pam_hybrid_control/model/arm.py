@@ -77,8 +77,8 @@ class ArmModel(NamedTuple):
     theta_lower: float  # rad, movable range; the force fits hold only inside it
     theta_upper: float  # rad
     force_law: int  # FORCE_* used by the plant (clamped or affine)
-    force_scale: float = 1.0  # [-], a plant's deliberate mismatch of the PAM force
-    coulomb_friction: float = 0.0  # N m, a plant's deliberate static friction (the model has none)
+    force_scale: float  # [-], PAM force = scale * the fitted force
+    coulomb_friction: float  # N m, Coulomb (static) friction torque of the joint
 
 
 # Velocity [rad/s] over which the Coulomb friction torque reaches its full value (a smooth
@@ -107,6 +107,8 @@ def arm_model_from_params(model: dict) -> ArmModel:
         theta_lower=float(model["theta_lower"]),
         theta_upper=float(model["theta_upper"]),
         force_law=law,
+        force_scale=float(model["force_scale"]),
+        coulomb_friction=float(model["coulomb_friction"]),
     )
 
 
@@ -331,24 +333,6 @@ def rk4_step_jacobians(x: np.ndarray, u: np.ndarray, h: float, arm: ArmModel,
     a = eye + (h / 6.0) * (d1x + 2.0 * d2x + 2.0 * d3x + d4x)
     b = (h / 6.0) * (d1u + 2.0 * d2u + 2.0 * d3u + d4u)
     return x_next, a, b
-
-
-@njit(cache=True)
-def plant_step(x: np.ndarray, u: np.ndarray, period: float, substeps: int,
-               arm: ArmModel) -> np.ndarray:
-    """The plant's step (MODEL.md 3): RK4 substeps of period/substeps, inputs held,
-    t_c re-evaluated at every substep, the exact force law of ``arm``."""
-    h = period / substeps
-    law = ForceLaw(arm.force_law, 1.0, 0.0)
-    theta, theta_dot, pressure = x[THETA], x[THETA_DOT], x[PRESSURE]
-    p_ref, tau_m = u[P_REF], u[TAU_MOTOR]
-    for _ in range(substeps):
-        t_c = lag_time_constant(pressure, p_ref, arm)
-        theta, theta_dot, pressure = _rk4(theta, theta_dot, pressure, p_ref, tau_m, t_c, h,
-                                          arm, law)
-    out = np.empty(N_STATE)
-    out[THETA], out[THETA_DOT], out[PRESSURE] = theta, theta_dot, pressure
-    return out
 
 
 @njit(cache=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import numpy as np
 import pytest
 
@@ -10,9 +12,18 @@ from pam_hybrid_control.model.arm import (
     arm_model_from_params,
     pam_torque,
     plant_force_law,
-    plant_step,
+    rk4_step,
 )
-from pam_hybrid_sim.plant import NS_PER_S, Plant, check_start_state
+from pam_hybrid_msgs_py.wire import STAMP_TOLERANCE_NS, command_due
+from pam_hybrid_sim.plant import (
+    CLOCK_JUMP_LAG_NS,
+    NS_PER_S,
+    Mismatch,
+    Plant,
+    PlantConfig,
+    check_start_state,
+    plant_arm,
+)
 
 T0 = 1_700_000_000 * NS_PER_S  # an epoch-like anchor: stamps as large as on the wire
 
@@ -33,6 +44,14 @@ def dt_ns(plant: Plant) -> int:
     return plant.config.period_ns
 
 
+def model_period(x: np.ndarray, u: np.ndarray, period: float, substeps: int,
+                 arm) -> np.ndarray:
+    """The model's RK4 step over one period in ``substeps`` substeps, inputs held (no stops)."""
+    for _ in range(substeps):
+        x = rk4_step(x, u, period / substeps, arm, plant_force_law(arm))
+    return x
+
+
 def command_sequence(n: int, seed: int = 3) -> np.ndarray:
     """Piecewise-constant inputs (n, 2) that engage the muscle but stay inside the range."""
     rng = np.random.default_rng(seed)
@@ -44,7 +63,7 @@ def command_sequence(n: int, seed: int = 3) -> np.ndarray:
     return u
 
 
-def test_replay_matches_plant_step(base: P.Params) -> None:
+def test_replay_is_the_models_step(base: P.Params) -> None:
     plant = make_plant(base)
     dt = plant.config.period
     u = command_sequence(300)
@@ -58,7 +77,7 @@ def test_replay_matches_plant_step(base: P.Params) -> None:
     saw_muscle = False
     for k in range(len(u)):
         sample = plant.tick()
-        x = plant_step(x, u[k], dt, base.plant["substeps"], arm)
+        x = model_period(x, u[k], dt, base.plant["substeps"], arm)
         assert sample.stamp_ns == T0 + (k + 1) * dt_ns(plant)
         np.testing.assert_array_equal([sample.theta, sample.theta_dot, sample.pressure], x)
         # The sample at t_{k+1} reports the state there and the inputs held from then on.
@@ -68,9 +87,26 @@ def test_replay_matches_plant_step(base: P.Params) -> None:
         assert sample.tau_p == tau_p
         assert sample.effort == pytest.approx(sample.tau_m + tau_p, abs=1e-12)
         saw_muscle |= tau_p > 1.0
-        assert -0.5 < x[0] < 1.5  # never near the stops: nothing but plant_step acts
+        assert -0.5 < x[0] < 1.5  # never near the stops: nothing but the model acts
     assert saw_muscle, "the sequence should engage the muscle"
     assert plant.counters.saturations == 0 and plant.counters.rejected_commands == 0
+
+
+def test_plant_period_is_the_planner_step_to_rk4_accuracy(base: P.Params) -> None:
+    # Above the dead zone and filling: no clamp, no t_c switch inside the period.
+    x0, u = (0.2, 1.0, 0.72), (0.8, 0.5)
+    plants = {n: make_plant(base, substeps=n) for n in (1, 4)}
+    for plant in plants.values():
+        plant.reset(x0=x0)
+        plant.command_pressure(None, u[0], stamp_ns=plant.time_ns)
+        plant.command_torque(None, u[1], stamp_ns=plant.time_ns)
+        plant.tick()
+    planner_step = rk4_step(np.array(x0), np.array(u), plants[1].config.period, plants[1].arm,
+                            plant_force_law(plants[1].arm))
+    # One substep: the very step the planner takes; four 1 ms substeps: within RK4 accuracy.
+    np.testing.assert_array_equal(plants[1].state, planner_step)
+    np.testing.assert_allclose(plants[4].state, planner_step, atol=1e-6)
+    assert not np.array_equal(plants[4].state, planner_step)
 
 
 def test_command_stamped_ahead_applies_at_its_tick(base: P.Params) -> None:
@@ -90,6 +126,22 @@ def test_stamp_rounding_within_tolerance_counts_as_the_tick(base: P.Params) -> N
     plant.command_torque((T0 + 2 * dt_ns(plant)) / NS_PER_S + 3e-7, 1.0)
     samples = [plant.tick() for _ in range(2)]
     assert [s.tau_m for s in samples] == [0.0, 1.0]
+
+
+@pytest.mark.parametrize("extra_delay", [0, 2])
+def test_the_plant_holds_by_the_shared_held_command_rule(base: P.Params,
+                                                         extra_delay: int) -> None:
+    # The tracker reconstructs what the plant applied with command_due: the plant must apply
+    # a command exactly from the first tick at which command_due says it is in force.
+    plant = make_plant(base, extra_delay_ticks=extra_delay)
+    tick2 = T0 + 2 * dt_ns(plant)
+    on_edge, past_edge = tick2 + STAMP_TOLERANCE_NS, tick2 + STAMP_TOLERANCE_NS + 1
+    assert command_due(on_edge, tick2) and not command_due(past_edge, tick2)
+    plant.command_torque(None, 1.0, stamp_ns=on_edge)
+    plant.command_pressure(None, 0.5, stamp_ns=past_edge)
+    samples = [plant.tick() for _ in range(3 + extra_delay)]
+    assert [s.tau_m for s in samples] == [0.0] * (1 + extra_delay) + [1.0] * 2
+    assert [s.p_ref for s in samples] == [0.0] * (2 + extra_delay) + [0.5]
 
 
 def test_late_command_applies_next_tick_and_older_never_overrides(base: P.Params) -> None:
@@ -137,6 +189,7 @@ def test_non_finite_commands_are_rejected_and_never_integrated(base: P.Params,
     assert clean.counters.rejected_commands == 0
     dirty.reject("wrong joint name")
     assert dirty.counters.rejected_commands == 3 * 39 + 1
+    assert dirty.last_rejection == "wrong joint name"
 
 
 def test_out_of_range_commands_are_saturated_and_counted(base: P.Params) -> None:
@@ -189,7 +242,7 @@ def test_hard_stops_hold(base: P.Params) -> None:
     assert samples[-1].theta > low
     # Without the stop the same motion would have left the range.
     x = np.array([-0.5, -5.0, 0.0])
-    free = [x := plant_step(x, np.zeros(2), 0.004, 4, plant.arm) for _ in range(20)]
+    free = [x := model_period(x, np.zeros(2), 0.004, 4, plant.arm) for _ in range(20)]
     assert min(f[0] for f in free) < low
 
 
@@ -251,6 +304,16 @@ def test_commands_sent_far_ahead_keep_the_throw_alive(base: P.Params) -> None:
     assert plant.counters.command_timeouts == 1
 
 
+def test_the_longest_plan_may_be_sent_ahead_but_no_further(base: P.Params) -> None:
+    longest = P.apply_overrides(base, {"task.horizon": P.PLANNER_SCHEMA["task.horizon"].high,
+                                       "task.via_time": 1.0})  # the longest valid horizon
+    plant = make_plant(base)
+    last_stamp = T0 + int(round(longest.planner["task.horizon"] * NS_PER_S))
+    assert plant.command_torque(None, 0.5, stamp_ns=last_stamp)
+    assert not plant.command_torque(None, 0.5, stamp_ns=last_stamp + 1)
+    assert plant.counters.rejected_commands == 1 and "ahead" in plant.last_rejection
+
+
 def test_reset_clears_pending_commands_and_reseeds(base: P.Params) -> None:
     plant = make_plant(base, **{"mismatch.pressure_noise_pa": 2000.0})
     first = [plant.tick().pressure for _ in range(10)]
@@ -272,6 +335,18 @@ def test_a_clock_jump_is_counted_and_ends_a_throw_in_the_safe_state(base: P.Para
     plant.tick()
     assert plant.counters.clock_jumps == 1 and plant.counters.safe_state
     assert plant.held == (0.0, 0.0)
+
+
+def test_a_stall_beyond_the_jump_lag_skips_time_a_shorter_one_is_caught_up(
+        base: P.Params) -> None:
+    plant = make_plant(base)
+    period = dt_ns(plant)
+    assert not plant.skip_if_stalled(T0 + CLOCK_JUMP_LAG_NS)  # caught up by ticking
+    assert plant.time_ns == T0 and plant.counters.clock_jumps == 0
+    now = T0 + CLOCK_JUMP_LAG_NS + 1
+    assert plant.skip_if_stalled(now)
+    assert plant.counters.clock_jumps == 1 and plant.time_ns == now - period
+    assert len(plant.advance_to(now)) == 1  # one tick to now, not 250 of catching up
 
 
 def test_mismatch_scales_change_the_response(base: P.Params) -> None:
@@ -362,8 +437,6 @@ def test_advance_to_takes_commands_before_each_tick(base: P.Params) -> None:
 
 
 def test_reconfigure_keeps_state_and_time_and_changes_the_model(base: P.Params) -> None:
-    from pam_hybrid_sim.plant import PlantConfig, plant_arm
-
     plant = make_plant(base)
     _stream(plant, 20, 0.2, 1.0)
     state, time_ns = plant.state, plant.time_ns
@@ -378,18 +451,45 @@ def test_reconfigure_keeps_state_and_time_and_changes_the_model(base: P.Params) 
 
 
 def test_presets_select_the_mismatch(base: P.Params) -> None:
-    hardware = make_plant(base, **{"mismatch.preset": "hardware_like"})
-    preset = {k.split(".")[-1]: v for k, v in base.plant.items()
-              if k.startswith("presets.hardware_like.")}
-    assert hardware.arm.inertia == pytest.approx(preset["inertia_scale"] * 0.272)
-    assert hardware.arm.force_scale == preset["force_scale"]
-    assert hardware.arm.coulomb_friction == preset["static_friction"]
-    assert hardware.config.pressure_noise_pa == preset["pressure_noise_pa"]
+    # Preset values that differ from every default, so that each one must be routed.
+    preset = {"inertia_scale": 1.3, "friction_scale": 1.7, "force_scale": 0.8,
+              "pressure_noise_pa": 1500.0, "static_friction": 0.04}
+    hardware = make_plant(base, **{"mismatch.preset": "hardware_like",
+                                   **{f"presets.hardware_like.{k}": v for k, v in preset.items()}})
+    assert hardware.arm.inertia == pytest.approx(1.3 * 0.272)
+    assert hardware.arm.friction == pytest.approx(1.7 * 0.169)
+    assert hardware.arm.force_scale == 0.8
+    assert hardware.arm.coulomb_friction == 0.04
+    assert hardware.config.pressure_noise_pa == 1500.0
     # A preset wins over the individual values; custom uses them.
-    ignored = make_plant(base, **{"mismatch.preset": "nominal", "mismatch.inertia_scale": 3.0})
-    assert ignored.arm.inertia == pytest.approx(0.272)
-    custom = make_plant(base, **{"mismatch.inertia_scale": 3.0})
+    ignored = make_plant(base, **{"mismatch.preset": "nominal", "mismatch.inertia_scale": 3.0,
+                                  "mismatch.static_friction": 0.05})
+    assert ignored.arm.inertia == pytest.approx(0.272) and ignored.arm.coulomb_friction == 0.0
+    custom = make_plant(base, **{"mismatch.inertia_scale": 3.0, "mismatch.static_friction": 0.05})
     assert custom.arm.inertia == pytest.approx(3 * 0.272)
+    assert custom.arm.coulomb_friction == 0.05
+
+
+def test_every_mismatch_parameter_is_a_field_of_the_mismatch(base: P.Params) -> None:
+    # A key added to the schema but not to Mismatch would be accepted and never act.
+    for prefix in ("mismatch.", "presets.nominal.", "presets.hardware_like."):
+        keys = {k.removeprefix(prefix) for k in P.PLANT_SCHEMA if k.startswith(prefix)}
+        assert keys - {"preset"} == {f.name for f in fields(Mismatch)}, prefix
+
+
+def test_mismatch_acts_on_top_of_the_identified_model(base: P.Params) -> None:
+    # Model identification sets model.force_scale / model.coulomb_friction: the planner's arm
+    # has them, and the plant's mismatch scales / adds to them.
+    identified = {"model.force_scale": 0.8, "model.coulomb_friction": 0.02}
+    model_arm = arm_model_from_params(P.apply_overrides(base, identified).model_dict())
+    assert (model_arm.force_scale, model_arm.coulomb_friction) == (0.8, 0.02)
+    plant = make_plant(base, **identified, **{"mismatch.force_scale": 0.9,
+                                              "mismatch.static_friction": 0.03})
+    assert plant.arm.force_scale == pytest.approx(0.72)
+    assert plant.arm.coulomb_friction == pytest.approx(0.05)
+    assert plant.arm._replace(force_scale=0.8, coulomb_friction=0.02) == model_arm
+    nominal = make_plant(base, **identified)
+    assert nominal.arm == model_arm  # no mismatch: the plant is the identified model
 
 
 def test_static_friction_holds_a_small_torque(base: P.Params) -> None:
