@@ -13,6 +13,7 @@ from typing import Any
 
 from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.srv import SetParameters
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import FluidPressure, JointState
 from std_msgs.msg import String
@@ -23,7 +24,8 @@ __all__ = [
     "PACKAGE", "PLANNER_NODE", "PLANT_NODE", "MONITOR_NODE", "JOINT_NAME",
     "PAM_CHANNELS", "Topic", "Service", "JOINT_STATES", "PAM_PRESSURE",
     "PRESSURE_COMMAND", "MOTOR_COMMAND", "PLAN_REFERENCE", "PLAN_PAM", "PLAN_EVENTS",
-    "TRACKING_ERROR", "DIAGNOSTICS", "PLAN_THROW", "RESET", "LAST_SUMMARY", "STREAM_QOS",
+    "TRACKING_ERROR", "DIAGNOSTICS", "PLAN_THROW", "RESET", "LAST_SUMMARY",
+    "parameter_service", "STREAM_QOS",
     "PLAN_QOS", "EVENT_QOS", "SERVICE_QOS", "RECORDER_DEPTH", "recorder_qos", "TOPICS",
     "MessageError", "pa_from_mpa",
     "mpa_from_pa", "to_time", "from_time", "ns_from_time", "to_duration", "from_duration",
@@ -96,8 +98,14 @@ class Service:
 
     @property
     def full_name(self) -> str:
-        """The absolute name a client calls, e.g. ``/pam_planner/plan_throw``."""
-        return "/" + self.node + self.name[1:] if self.name.startswith("~") else self.name
+        """The absolute name in the root namespace, e.g. ``/pam_planner/plan_throw``."""
+        return "/" + self.relative_name if self.name.startswith("~") else self.name
+
+    @property
+    def relative_name(self) -> str:
+        """The name a client in the serving node's namespace calls, e.g.
+        ``pam_planner/plan_throw``: the client's namespace and remaps apply to it."""
+        return self.node + self.name[1:] if self.name.startswith("~") else self.name
 
 
 JOINT_STATES = Topic("joint_states", JointState, STREAM_QOS,
@@ -128,6 +136,11 @@ TOPICS = (JOINT_STATES, PAM_PRESSURE, PRESSURE_COMMAND, MOTOR_COMMAND, PLAN_REFE
 PLAN_THROW = Service("~/plan_throw", Trigger, PLANNER_NODE)
 RESET = Service("~/reset", Trigger, PLANT_NODE)
 LAST_SUMMARY = Service("~/last_summary", Trigger, MONITOR_NODE)
+
+
+def parameter_service(node: str) -> Service:
+    """The standard ``~/set_parameters`` service of ``node`` (every node has one)."""
+    return Service("~/set_parameters", SetParameters, node)
 
 
 def recorder_qos(topic: Topic) -> QoSProfile:

@@ -8,14 +8,16 @@
     pam-hybrid experiment [--trials N] [--preset ...] [--mode ...] [--execution ...]
                           [--seed S] [--json] [--record-dir runs]
 
+throw, demo and experiment take ``--namespace NS`` and, last, ``--ros-args ...``
+(remaps, ``-r __ns:=/NS``) as a node does: the client resolves every name in
+them; demo and experiment start their nodes with the same arguments.
+
 Bad input exits with status 2 and one line on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 import time
 from collections.abc import Sequence
@@ -31,6 +33,12 @@ from pam_hybrid_control.config.params import (
     coerce_override,
     load_params,
 )
+from pam_hybrid_control.recording.files import atomic_write_with
+from pam_hybrid_control.tools.client import RosArgumentError, namespace_arguments
+from pam_hybrid_msgs_py.wire import to_json
+
+ROS_ARGS = "--ros-args"
+ROS_COMMANDS = ("throw", "demo", "experiment")  # the commands that talk to nodes
 
 # What the paper reports for its simulation (Fig. 4 and section V.A).
 PAPER_FIGURES = {
@@ -78,7 +86,31 @@ def build_parser() -> argparse.ArgumentParser:
     experiment = sub.add_parser("experiment", help="the paper's hardware experiment in "
                                 "simulation: execution modes x plant presets x cost modes")
     _experiment_arguments(experiment)
+    for ros_command in (throw, demo, experiment):
+        ros_command.add_argument("--namespace", metavar="NS", help="the nodes' namespace, "
+                                 "same as --ros-args -r __ns:=/NS (default: the root)")
     return parser
+
+
+def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """(our arguments, the ROS arguments): each ``--ros-args`` block runs to a ``--`` or
+    the end, as rcl reads it."""
+    ours: list[str] = []
+    ros: list[str] = []
+    inside = False
+    for arg in argv:
+        if arg == ROS_ARGS:
+            inside = True
+        elif inside and arg == "--":
+            inside = False
+        else:
+            (ros if inside else ours).append(arg)
+    return ours, ros
+
+
+def ros_arguments(args: argparse.Namespace) -> list[str]:
+    """The ROS arguments of a node command: ``--namespace`` first, then ``--ros-args``."""
+    return namespace_arguments(args.namespace) + args.ros_args
 
 
 def _experiment_arguments(p: argparse.ArgumentParser) -> None:
@@ -112,9 +144,13 @@ def _experiment_arguments(p: argparse.ArgumentParser) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     try:
-        args = build_parser().parse_args(argv)
+        ours, ros_args = split_ros_args(sys.argv[1:] if argv is None else argv)
+        args = build_parser().parse_args(ours)
+        if ros_args and args.command not in ROS_COMMANDS:
+            raise UsageError(f"{ROS_ARGS} is for {', '.join(ROS_COMMANDS)}, not {args.command}")
+        args.ros_args = ros_args
         return _COMMANDS[args.command](args)
-    except (UsageError, ParameterError) as err:
+    except (UsageError, ParameterError, RosArgumentError) as err:
         print(f"pam-hybrid: error: {err}", file=sys.stderr)
         return 2
     except OSError as err:
@@ -172,7 +208,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     if args.save:
         save_plan(plan, Path(args.save))
     if args.json:
-        print(json.dumps(_json_safe(summary)))
+        print(to_json(summary))
     else:
         print(format_summary(summary))
     return 0 if plan.converged else 1
@@ -187,7 +223,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         from pam_hybrid_control.analysis.plotting import plot_plans
         plot_plans(list(plans.values()), args.plot, "Pressure cost (proposed) vs torque cost")
     if args.json:
-        print(json.dumps(_json_safe({**summaries, "paper": PAPER_FIGURES})))
+        print(to_json({**summaries, "paper": PAPER_FIGURES}))
     else:
         print(format_comparison(summaries))
     return 0 if all(p.converged for p in plans.values()) else 1
@@ -195,12 +231,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_throw(args: argparse.Namespace) -> int:
     from pam_hybrid_control.tools.demo import request_throw
-    return request_throw(args.mode, args.timeout)
+    return request_throw(args.mode, args.timeout, ros_arguments(args))
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from pam_hybrid_control.tools.demo import run_demo
-    return run_demo(args.record_dir, args.params)
+    return run_demo(args.record_dir, args.params, ros_arguments(args))
 
 
 def _ff_gains(values: list[str]) -> str | tuple[float, ...]:
@@ -221,7 +257,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         executions=tuple(args.execution), seed=args.seed, record_dir=args.record_dir,
         params_file=args.params, ff_gains=_ff_gains(args.ff_gains),
         extra_delay_ticks=args.extra_delay_ticks, timeout=args.timeout,
-        retries=args.retries)
+        retries=args.retries, ros_args=tuple(ros_arguments(args)))
     try:
         config.validate()
     except ValueError as err:
@@ -249,21 +285,18 @@ def save_plan(plan, path: Path) -> None:
     """The plan's trajectories as .npz (arrays + summary JSON) or .csv (one row per step)."""
     from pam_hybrid_control.model.arm import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT
 
-    path.parent.mkdir(parents=True, exist_ok=True)
     t = np.arange(plan.horizon + 1) * plan.period
     u = np.vstack([plan.u, np.zeros((1, 2))])  # controls end at N-1; the row N holds zero
-    partial = path.with_name(f".{path.name}.partial")
     if path.suffix.lower() == ".npz":
-        with open(partial, "wb") as f:
-            np.savez(f, t=t, x=plan.x, u=plan.u, gains=plan.gains, k_ff=plan.solution.k_ff,
-                     tau_p=plan.pam_torque(), summary=json.dumps(_json_safe(plan.summary())))
-    else:
-        columns = np.column_stack([t, plan.x[:, THETA], plan.x[:, THETA_DOT],
-                                   plan.x[:, PRESSURE], u[:, P_REF], u[:, TAU_MOTOR],
-                                   plan.pam_torque()])
-        np.savetxt(partial, columns, delimiter=",", fmt="%.9g", comments="",
-                   header="t_s,theta_rad,theta_dot_rad_s,P_MPa,P_ref_MPa,tau_m_Nm,tau_p_Nm")
-    partial.replace(path)
+        atomic_write_with(path, lambda handle: np.savez(
+            handle, t=t, x=plan.x, u=plan.u, gains=plan.gains, k_ff=plan.solution.k_ff,
+            tau_p=plan.pam_torque(), summary=to_json(plan.summary())))
+        return
+    columns = np.column_stack([t, plan.x[:, THETA], plan.x[:, THETA_DOT], plan.x[:, PRESSURE],
+                               u[:, P_REF], u[:, TAU_MOTOR], plan.pam_torque()])
+    atomic_write_with(path, lambda handle: np.savetxt(
+        handle, columns, delimiter=",", fmt="%.9g", comments="",
+        header="t_s,theta_rad,theta_dot_rad_s,P_MPa,P_ref_MPa,tau_m_Nm,tau_p_Nm"))
 
 
 def format_summary(s: dict[str, Any]) -> str:
@@ -317,19 +350,6 @@ def format_comparison(summaries: dict[str, dict[str, Any]]) -> str:
     for m in COST_MODES:
         lines.append(f"{m} strategy: chose {summaries[m]['strategy']['chosen']}")
     return "\n".join(lines)
-
-
-def _json_safe(value: Any) -> Any:
-    """Replace non-finite floats by None so the output is strict JSON."""
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, np.generic):
-        return _json_safe(value.item())
-    return value
 
 
 if __name__ == "__main__":

@@ -35,22 +35,21 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import os
-import re
 import shutil
 import signal
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from pam_hybrid_control.analysis.tracking import json_safe
 from pam_hybrid_control.config.params import COST_MODES
+from pam_hybrid_control.recording.files import atomic_write, atomic_write_with, fsync_dir
 from pam_hybrid_control.recording.record import record_name
+from pam_hybrid_msgs_py.wire import PLANNER_NODE, PLANT_NODE, json_safe, to_json
 
 EXECUTIONS = ("feedforward", "feedforward_scaled", "feedback", "feedback_plain")
 DEFAULT_EXECUTIONS = ("feedforward", "feedforward_scaled", "feedback")
@@ -63,7 +62,6 @@ SEED_MAX = 2**31 - 1  # the plant's seed parameter range
 # Below this feed-forward error (a plan followed to within the pipeline's jitter)
 # a ratio to it says nothing: left empty.
 RATIO_FLOOR_RAD = 1e-3
-START_ATTEMPTS = 3  # reset + plan_throw tries when the planner refuses the start state
 FOLDER_SUFFIX = ".tmp"  # not the monitor's ".partial": its salvage must not touch ours
 
 # The planner's execution counters (``execution_stats`` of its finished event, which
@@ -97,6 +95,7 @@ class ExperimentConfig:
     extra_delay_ticks: int | None = None
     timeout: float = 900.0  # s, per throw (planning included)
     retries: int = 1  # repeats of a throw that ends incomplete (e.g. aborted: plant stalled)
+    ros_args: tuple[str, ...] = ()  # for the nodes and the client (a namespace, remaps)
 
     def validate(self) -> None:
         """Raise ValueError (one line) for a configuration that cannot run."""
@@ -426,7 +425,7 @@ def table_text(rows: Sequence[dict[str, Any]]) -> str:
 
 def json_rows(rows: Sequence[dict[str, Any]]) -> str:
     """``--json``: the rows as one strict JSON list."""
-    return json.dumps(json_safe(list(rows)), allow_nan=False)
+    return to_json(list(rows))
 
 
 # --------------------------------------------------------------------------------- figure
@@ -517,12 +516,10 @@ def plot_experiment(series: dict[tuple[str, str], dict[str, dict[str, list[float
                 err_ax.set_xlabel("time [s]")
     if title:
         fig.suptitle(title)
-    path = Path(path)
-    partial = path.with_name(f".{path.name}.partial")
-    fig.savefig(partial, dpi=110, format="png")
-    plt.close(fig)
-    partial.replace(path)
-    return path
+    try:
+        return atomic_write_with(path, lambda handle: fig.savefig(handle, dpi=110, format="png"))
+    finally:
+        plt.close(fig)
 
 
 def figure_series(trials: Sequence[dict[str, Any]], folder: Path
@@ -561,14 +558,8 @@ class ExperimentFolder:
         self.path.mkdir(parents=True)
 
     def write(self, name: str, data: str | bytes) -> Path:
-        """Write one file into the folder (fsynced)."""
-        target = self.path / name
-        payload = data.encode() if isinstance(data, str) else data
-        with open(target, "wb") as f:
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        return target
+        """Write one file into the folder (atomically, fsynced)."""
+        return atomic_write(self.path / name, data)
 
     def relative(self, path: str | os.PathLike[str] | None) -> str | None:
         """``path`` relative to the folder (a record the monitor wrote inside it)."""
@@ -582,14 +573,7 @@ class ExperimentFolder:
     def finalise(self) -> Path:
         """Rename the folder to its final name (one atomic rename) and return it."""
         self.path.rename(self.final)
-        try:
-            fd = os.open(self.root, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-        except OSError:
-            pass  # some file systems cannot fsync a folder; the rename stands
+        fsync_dir(self.root)
         return self.final
 
     def discard(self) -> None:
@@ -607,10 +591,10 @@ def write_results(folder: ExperimentFolder, config: ExperimentConfig,
         md = f"**Incomplete: {error}**\n\n" + md
     folder.write("table.md", md)
     folder.write("trials.csv", table_csv(trials, TRIAL_COLUMNS))
-    folder.write("experiment.json", json.dumps(json_safe({
+    folder.write("experiment.json", to_json({
         "config": asdict(config), "error": error, "rows": list(rows), "trials": list(trials),
         "paper_mean_abs_error_theta_rad": PAPER_MEAN_ERROR_RAD,
-        "paper_ff_gains": PAPER_FF_GAINS}), indent=1, allow_nan=False) + "\n")
+        "paper_ff_gains": PAPER_FF_GAINS}, indent=1) + "\n")
     series = figure_series(trials, folder.path)
     if series:
         targets = {t["mode"]: t["targets"] for t in trials if t.get("targets")}
@@ -621,120 +605,18 @@ def write_results(folder: ExperimentFolder, config: ExperimentConfig,
 
 # ------------------------------------------------------------------------- the live runner
 
-@dataclass
-class _Events:
-    """The planner's events by throw id (from ``plan/events``)."""
-
-    by_id: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
-
-    def add(self, msg: Any) -> None:
-        from pam_hybrid_msgs_py import MessageError, parse_event
-
-        try:
-            event = parse_event(msg)
-        except MessageError:
-            return
-        self.by_id.setdefault(str(event["throw_id"]), {})[str(event["event"])] = event
-
-
 def _progress(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
 
 
-def _check_alive(processes: dict[str, Any]) -> None:
-    for name, process in processes.items():
-        code = process.poll()
-        if code is not None:
-            raise RuntimeError(f"the {name} node exited (status {code}); see "
-                               f"logs/{name}.log")
-
-
 class _Runner:
-    """The matrix through the live nodes (a :class:`~pam_hybrid_control.tools.demo.ThrowClient`)."""
+    """The matrix through the live nodes (a :class:`~.client.ThrowClient`)."""
 
-    def __init__(self, client: Any, processes: dict[str, Any], config: ExperimentConfig,
-                 folder: ExperimentFolder) -> None:
-        from pam_hybrid_msgs_py import JOINT_STATES, PLAN_EVENTS
-
-        self.client, self.processes, self.config, self.folder = client, processes, config, folder
-        self.events = _Events()
-        client.node.create_subscription(PLAN_EVENTS.type, PLAN_EVENTS.name, self.events.add,
-                                        PLAN_EVENTS.qos)
-        self.joint_stamp = -math.inf  # s, of the newest joint state seen
-        client.node.create_subscription(JOINT_STATES.type, JOINT_STATES.name,
-                                        self._on_joint_state, JOINT_STATES.qos)
+    def __init__(self, client: Any, config: ExperimentConfig, folder: ExperimentFolder) -> None:
+        self.client, self.config, self.folder = client, config, folder
         self.trials: list[dict[str, Any]] = []
 
-    def _on_joint_state(self, msg: Any) -> None:
-        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
-        self.joint_stamp = max(self.joint_stamp, stamp)
-
-    def _reset(self) -> None:
-        """Reset the arm and wait until a joint state stamped after the reset is
-        here: the planner, on the same stream, then judges the start state on it
-        (not on a sample from before the reset still in flight)."""
-        import rclpy
-
-        ok, message = self._call(self.client.reset, 30.0)
-        if not ok:
-            raise RuntimeError(f"reset refused: {message}")
-        found = re.search(r"at t=([0-9.]+) s", message)
-        since = float(found.group(1)) if found else \
-            self.client.node.get_clock().now().nanoseconds * 1e-9
-        deadline = time.monotonic() + 30.0
-        while self.joint_stamp < since:
-            _check_alive(self.processes)
-            if time.monotonic() > deadline:
-                raise TimeoutError("no joint state from after the reset within 30 s")
-            rclpy.spin_once(self.client.node, timeout_sec=0.1)
-
-    def _call(self, service: Any, timeout: float) -> tuple[bool, str]:
-        """A Trigger call that gives up early if a node process dies."""
-        import rclpy
-
-        future = service.call_async(service.srv_type.Request())
-        deadline = time.monotonic() + timeout
-        while not future.done():
-            _check_alive(self.processes)
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"no answer from {service.srv_name} within {timeout:g} s")
-            rclpy.spin_until_future_complete(self.client.node, future, timeout_sec=1.0)
-        response = future.result()
-        return response.success, response.message
-
-    def throw(self) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any] | None]:
-        """Reset the arm (re-seeds the plant's noise), throw, and wait for the
-        monitor's summary: (plan_throw answer, summary, finished event or None)."""
-        import rclpy
-
-        timeout = self.config.timeout
-        for attempt in range(START_ATTEMPTS):
-            self._reset()
-            ok, message = self._call(self.client.plan_throw, timeout)
-            # A start-state refusal right after a reset is a race with samples in
-            # flight, not a verdict on the arm: reset and ask again.
-            if ok or "start state" not in message or attempt == START_ATTEMPTS - 1:
-                break
-            _progress(f"  refused ({message}); resetting again")
-        if not ok:
-            raise RuntimeError(f"throw refused: {message}")
-        answer = json.loads(message)
-        throw_id = str(answer["throw_id"])
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            ok, text = self._call(self.client.last_summary, 30.0)
-            if ok:
-                summary = json.loads(text)
-                if str(summary.get("throw_id")) == throw_id and "record_path" in summary:
-                    # The finished event precedes the monitor's close; take a last look.
-                    rclpy.spin_once(self.client.node, timeout_sec=0.05)
-                    return answer, summary, self.events.by_id.get(throw_id, {}).get("finished")
-            rclpy.spin_once(self.client.node, timeout_sec=0.25)  # the throw runs meanwhile
-        raise TimeoutError(f"the monitor did not report throw {throw_id} in {timeout:g} s")
-
     def run(self) -> None:
-        from pam_hybrid_msgs_py import PLANNER_NODE, PLANT_NODE
-
         config, client = self.config, self.client
         cells = config.cells()
         total = len(cells) * config.trials
@@ -761,10 +643,12 @@ class _Runner:
                 _progress(f"{label} ...")
                 for attempt in range(1, config.retries + 2):
                     started = time.monotonic()
-                    answer, summary, finished = self.throw()
-                    result = trial_result(mode, preset, execution, trial, seed, summary,
-                                          answer, finished,
-                                          self.folder.relative(summary.get("record_path")))
+                    # The arm's reset inside re-seeds the plant's noise.
+                    thrown = client.throw(None, config.timeout)
+                    answer = thrown.plan
+                    result = trial_result(mode, preset, execution, trial, seed, thrown.summary,
+                                          answer, thrown.finished,
+                                          self.folder.relative(thrown.summary.get("record_path")))
                     result["attempts"] = attempt
                     gains = ff_gain_settings(config.ff_gains, mode)
                     if execution == "feedforward_scaled" and gains:
@@ -796,47 +680,37 @@ def _raise_terminated(signum: int, frame: Any) -> None:
     raise _Terminated("SIGTERM")
 
 
-def _wait_for_nodes(client: Any, processes: dict[str, Any], timeout: float) -> None:
-    """Until every service the runner calls is discovered; gives up at once if a
-    node process exits (its log says why) and after ``timeout`` s."""
-    deadline = time.monotonic() + timeout
-    for service in (client.plan_throw, client.reset, client.last_summary,
-                    client.set_planner_params):
-        while not service.wait_for_service(timeout_sec=0.5):
-            _check_alive(processes)
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"service {service.srv_name} not found within {timeout:g} s")
-
-
 def run_experiment(config: ExperimentConfig, as_json: bool = False) -> int:
     """``pam-hybrid experiment``: run the matrix, write the folder, print the table
     (or, with ``as_json``, only the JSON rows) on stdout. 0 if every throw was
-    complete, 1 otherwise or on an error (what was measured is still written)."""
-    from pam_hybrid_control.tools.demo import ThrowClient, ros_environment, start_nodes, stop_nodes
+    complete, 1 otherwise or on an error (what was measured is still written).
+    Raises RosArgumentError (nothing started) for ROS arguments rcl cannot parse."""
+    from pam_hybrid_control.tools.client import ThrowClient, init_ros
+    from pam_hybrid_control.tools.demo import (
+        check_alive,
+        share_ros_environment,
+        start_nodes,
+        stop_nodes,
+    )
 
     config.validate()
+    env = share_ros_environment()
+    # Our own SIGTERM handling (not rclpy's, which would only invalidate the context
+    # under a waiting call): the nodes are stopped and the folder written either way.
+    init_ros(config.ros_args, signal_handlers=False)
     folder = ExperimentFolder(config.record_dir)
-    env = ros_environment()
-    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
     _progress(f"experiment: {len(config.cells())} cells x {config.trials} trial(s); starting "
               f"plant, planner and monitor (ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, logs in "
               f"{folder.final / 'logs'}/)")
-    import rclpy
-    from rclpy.signals import SignalHandlerOptions
-
-    # Our own SIGTERM handling (not rclpy's, which would only invalidate the context
-    # under a waiting call): the nodes are stopped and the folder written either way.
-    if not rclpy.ok():
-        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     processes = start_nodes(str(folder.path / "throws"), config.params_file, env,
-                            folder.path / "logs")
+                            folder.path / "logs", config.ros_args)
     client = runner = None
     error = None
     try:
-        client = ThrowClient()
-        _wait_for_nodes(client, processes, 180.0)
-        runner = _Runner(client, processes, config, folder)
+        client = ThrowClient(alive=lambda: check_alive(processes))
+        client.wait_for_nodes(180.0)
+        runner = _Runner(client, config, folder)
         runner.run()
     except (TimeoutError, RuntimeError) as err:
         error = str(err)
