@@ -1,0 +1,88 @@
+"""``pam-hybrid throw`` honours namespaces as the nodes do: plant, planner and monitor
+started under ``-r __ns:=/arm1`` are driven through a whole throw by the tool given
+the same namespace (``--namespace`` or ``--ros-args -r __ns:=``)."""
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from pam_hybrid_msgs_py import LAST_SUMMARY, MONITOR_NODE, PLAN_THROW, PLANNER_NODE, RESET
+from pam_hybrid_testing.ros_harness import NodeProcess, ros_env
+
+NAMESPACE = "/arm1"
+# A cheap plan: the motor-only start alone (about a second), with target tolerances
+# it meets; the throw's names are under test here, not the planner.
+CHEAP_PLANNER = {"solver.starts.pressure": ["motor_only"], "task.tolerance_theta": 0.1,
+                 "task.tolerance_theta_dot": 1.0}
+
+
+def namespaced_overlay(folder: Path, node: str, values: dict) -> list[str]:
+    """A params file for ``node`` in :data:`NAMESPACE` (a plain ``node:`` key would
+    match the root namespace only)."""
+    path = folder / f"{node}.yaml"
+    path.write_text(yaml.safe_dump({f"{NAMESPACE}/{node}": {"ros__parameters": values}}))
+    return ["--params-file", str(path)]
+
+
+@pytest.fixture(scope="module")
+def namespaced_nodes(tmp_path_factory, ros_client):
+    logs = tmp_path_factory.mktemp("logs")
+    records = tmp_path_factory.mktemp("runs")
+    remap = ["-r", f"__ns:={NAMESPACE}"]
+    procs = {
+        "plant": NodeProcess("pam_hybrid_sim.plant_node", logs, ros_args=remap),
+        "planner": NodeProcess("pam_hybrid_control.ros.planner_node", logs, ros_args=[
+            *remap, *namespaced_overlay(logs, PLANNER_NODE, CHEAP_PLANNER)]),
+        "monitor": NodeProcess("pam_hybrid_control.ros.monitor_node", logs, ros_args=[
+            *remap, *namespaced_overlay(logs, MONITOR_NODE, {"record_dir": str(records)})]),
+    }
+    for proc in procs.values():
+        proc.start()
+    try:
+        for service, name in ((PLAN_THROW, "planner"), (RESET, "plant"),
+                              (LAST_SUMMARY, "monitor")):
+            ros_client.wait_for_service((service.type, f"{NAMESPACE}/{service.relative_name}"),
+                                        timeout=180.0, process=procs[name])
+        yield procs, records
+    finally:
+        for proc in procs.values():
+            if proc.running:
+                proc.stop()
+
+
+def pam_hybrid(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pam_hybrid_control.tools.cli", *args],
+                          capture_output=True, text=True, timeout=600, env=ros_env())
+
+
+def thrown_record(result: subprocess.CompletedProcess, records: Path) -> dict:
+    """The summary.json of the record ``pam-hybrid throw`` printed, after checking that
+    its output reports a complete pressure-mode throw."""
+    assert result.returncode == 0, result.stderr[-3000:]
+    first, *_ = result.stdout.splitlines()
+    assert re.fullmatch(r"throw \S+: pressure mode, feedforward, complete", first), first
+    (record_line,) = [line for line in result.stdout.splitlines()
+                      if line.startswith("  record: ")]
+    record = Path(record_line.removeprefix("  record: "))
+    assert record.parent == records.resolve()  # the namespaced monitor's own folder
+    return json.loads((record / "summary.json").read_text())
+
+
+def test_throw_with_namespace_reaches_the_namespaced_nodes(namespaced_nodes):
+    _, records = namespaced_nodes
+    summary = thrown_record(pam_hybrid("throw", "--namespace", NAMESPACE.lstrip("/"),
+                                       "--mode", "pressure", "--timeout", "300"), records)
+    assert summary["complete"] and summary["mode"] == "pressure"
+    assert summary["samples"] > 0
+
+
+def test_throw_with_ros_args_namespace_reaches_the_namespaced_nodes(namespaced_nodes):
+    _, records = namespaced_nodes
+    summary = thrown_record(pam_hybrid("throw", "--timeout", "300", "--ros-args",
+                                       "-r", f"__ns:={NAMESPACE}"), records)
+    assert summary["complete"]
