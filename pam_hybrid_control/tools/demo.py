@@ -54,7 +54,9 @@ def request_throw(mode: str | None, timeout: float, ros_args: Sequence[str] = ()
 
 def _num(value: Any, fmt: str, scale: float = 1.0) -> str:
     """``value * scale`` formatted, or n/a for a figure the throw did not measure."""
-    return "n/a" if value is None else format(value * scale, fmt)
+    if value is None:
+        return "n/a"
+    return format(value if scale == 1.0 else value * scale, fmt)
 
 
 def format_throw(result: ThrowResult) -> str:
@@ -76,8 +78,9 @@ def format_throw(result: ThrowResult) -> str:
         f"  final error: theta {_num(fin.get('theta'), '+.4f')} rad, "
         f"theta_dot {_num(fin.get('theta_dot'), '+.4f')} rad/s",
         f"  applied: sum P = {_num(s.get('sum_P_MPa'), '.2f')} MPa, sum |tau_m| = "
-        f"{_num(s.get('sum_abs_tau_m_Nm'), '.1f')} N m, saturations {s.get('saturations')}, "
-        f"command timeouts {s.get('command_timeouts')}",
+        f"{_num(s.get('sum_abs_tau_m_Nm'), '.1f')} N m, saturations "
+        f"{_num(s.get('saturations'), 'd')}, command timeouts "
+        f"{_num(s.get('command_timeouts'), 'd')}",
         f"  record: {record}",
     ])
 

@@ -1,0 +1,98 @@
+"""The node tools without nodes: their text output for full and empty throws, and how
+the command line's ROS arguments are split and checked."""
+
+import numpy as np
+import pytest
+
+from pam_hybrid_control.analysis.tracking import ThrowPlan, ThrowTracker
+from pam_hybrid_control.tools.cli import main, split_ros_args
+from pam_hybrid_control.tools.client import RosArgumentError, ThrowResult, namespace_arguments
+from pam_hybrid_control.tools.demo import format_demo_table, format_throw
+
+HORIZON = 4
+PLAN_ANSWER = {"throw_id": "t1", "cost": 8.23, "strategy": "terminal_burst_0.18",
+               "solve_time_s": 5.1, "sum_P_MPa": 25.2}
+
+
+def tracker() -> ThrowTracker:
+    """A tracker of a 4-step pressure-mode plan (0.1 rad per step, 1 rad/s)."""
+    n = HORIZON + 1
+    plan = ThrowPlan(throw_id="t1", mode="pressure", execution="feedforward", start_time=10.0,
+                     period=0.004, horizon=HORIZON, via_index=2, via_target=(0.2, 1.0),
+                     final_target=(0.4, 1.0), theta=0.1 * np.arange(n),
+                     theta_dot=np.ones(n), tau_m=np.full(n, 0.5), pressure=np.full(n, 0.3),
+                     pressure_command=np.full(n, 0.3), tau_p=np.zeros(n))
+    return ThrowTracker(plan)
+
+
+def empty_throw() -> ThrowResult:
+    """A throw aborted before its first sample, as the monitor summarises it."""
+    t = tracker()
+    t.close("aborted", "measurements stopped")
+    return ThrowResult(PLAN_ANSWER, dict(t.summary(), record_path=None, record_error="disk full"))
+
+
+def full_throw() -> ThrowResult:
+    t = tracker()
+    for k in range(HORIZON + 1):
+        t.add_joint_state(10.0 + 0.004 * k, 0.1 * k + 0.002, 1.0, 0.0)
+        t.add_pressure(10.0 + 0.004 * k, 0.3)
+    t.close("finished")
+    return ThrowResult(PLAN_ANSWER, dict(t.summary(), record_path="/runs/rec"))
+
+
+def test_an_empty_throw_prints_n_a_for_every_figure_it_has_not():
+    text = format_throw(empty_throw())
+    lines = text.splitlines()
+    assert lines[0] == "throw t1: pressure mode, feedforward, INCOMPLETE"
+    assert "mean |e_theta| = n/a mrad, max n/a mrad over 0 samples" in lines[2]
+    assert "via error (measured - target): theta n/a rad, theta_dot n/a rad/s" in lines[3]
+    assert "sum P = n/a MPa" in lines[5] and "saturations n/a" in lines[5]
+    assert lines[6] == "  record: not written (disk full)"
+    assert "n/a" in format_demo_table({"pressure": empty_throw()})
+
+
+def test_a_full_throw_prints_its_figures():
+    lines = format_throw(full_throw()).splitlines()
+    assert lines[0] == "throw t1: pressure mode, feedforward, complete"
+    assert lines[1] == "  plan: J = 8.2300 (terminal_burst_0.18), solved in 5.1 s"
+    assert "mean |e_theta| = 2.000 mrad, max 2.000 mrad over 5 samples" in lines[2]
+    assert "theta +0.0020 rad" in lines[3]
+    assert "sum P = 1.20 MPa" in lines[5]  # 4 control steps x 0.3 MPa
+    assert lines[6] == "  record: /runs/rec"
+    table = format_demo_table({"pressure": full_throw()}).splitlines()
+    row = {line[:32].strip(): line[32:].strip() for line in table[1:]}
+    assert row["mean |e_theta| [mrad]"] == "2.000" and row["planned sum P [MPa]"] == "25.20"
+    assert row["complete"] == "True"
+
+
+@pytest.mark.parametrize("argv,ours,ros", [
+    (["throw", "--mode", "torque"], ["throw", "--mode", "torque"], []),
+    (["throw", "--ros-args", "-r", "__ns:=/arm1"], ["throw"], ["-r", "__ns:=/arm1"]),
+    (["throw", "--ros-args", "-r", "__ns:=/a", "--", "--mode", "torque"],
+     ["throw", "--mode", "torque"], ["-r", "__ns:=/a"]),
+    (["demo", "--ros-args", "-r", "a:=b", "--", "--ros-args", "--log-level", "warn"],
+     ["demo"], ["-r", "a:=b", "--log-level", "warn"]),
+])
+def test_ros_arguments_are_split_as_rcl_reads_them(argv, ours, ros):
+    assert split_ros_args(argv) == (ours, ros)
+
+
+def test_namespace_becomes_an_absolute_ns_remap():
+    assert namespace_arguments("arm1") == ["-r", "__ns:=/arm1"]
+    assert namespace_arguments("/robots/arm1") == ["-r", "__ns:=/robots/arm1"]
+    assert namespace_arguments(None) == []
+    with pytest.raises(RosArgumentError, match="--namespace 'arm 1'"):
+        namespace_arguments("arm 1")
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["plan", "--ros-args", "-r", "a:=b"], "--ros-args is for throw, demo, experiment"),
+    (["throw", "--namespace", "9arm"], "--namespace"),
+    (["throw", "--ros-args", "-r", "nonsense"], "--ros-args: "),
+])
+def test_bad_ros_arguments_are_one_line_and_exit_2(args, needle, capfd):
+    assert main(args) == 2
+    err = capfd.readouterr().err  # file descriptor 2: rcl's own lines would show here
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], err
