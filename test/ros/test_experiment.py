@@ -101,8 +101,10 @@ def test_aggregate_means_over_trials_and_the_ratio_to_feedforward():
     assert ff["ff_gains"] == [1.3, 1.4] and fb["ff_gains"] is None
     assert torque["mean_abs_error_theta_std_rad"] is None  # one trial: no spread
     assert torque["error_ratio_to_feedforward"] is None  # 1 mrad feed-forward: no ratio
-    assert ff["paper_mean_abs_error_theta_rad"] == 0.05
-    assert torque["paper_mean_abs_error_theta_rad"] == 0.07
+    # Each row beside the paper's figure for its own cost mode (the modes' figures differ).
+    assert [r["paper_mean_abs_error_theta_rad"] for r in rows] == \
+        [X.PAPER_MEAN_ERROR_RAD[r["mode"]] for r in rows]
+    assert ff["paper_mean_abs_error_theta_rad"] != torque["paper_mean_abs_error_theta_rad"]
 
 
 def test_an_incomplete_trial_stays_out_of_the_means_of_a_cell_with_complete_ones():
@@ -165,11 +167,13 @@ def test_cells_put_the_cost_mode_outermost_without_duplicates():
     assert X.planner_settings("feedback_plain") == {"execution.mode": "feedback",
                                                     "execution.feedback_prediction": False}
     assert X.planner_settings("feedforward_scaled") == {"execution.mode": "feedforward_scaled"}
-    assert X.ff_gain_settings("paper", "pressure") == {"execution.ff_gain_pressure": 1.3,
-                                                       "execution.ff_gain_motor": 1.4}
-    assert X.ff_gain_settings("paper", "torque") == {"execution.ff_gain_pressure": 1.0,
-                                                     "execution.ff_gain_motor": 1.0}
-    assert X.ff_gain_settings((1.1, 1.2), "torque")["execution.ff_gain_motor"] == 1.2
+    # (K_p, K_m): K_p scales the valve, K_m the motor; "paper" takes the mode's own pair.
+    assert X.ff_gain_settings((1.1, 1.2), "torque") == {"execution.ff_gain_pressure": 1.1,
+                                                        "execution.ff_gain_motor": 1.2}
+    paper = {mode: X.ff_gain_settings("paper", mode) for mode in P.COST_MODES}
+    assert paper == {mode: X.ff_gain_settings(X.PAPER_FF_GAINS[mode], mode)
+                     for mode in P.COST_MODES}
+    assert paper["pressure"] != paper["torque"]
     assert X.ff_gain_settings("planner", "torque") == {}
 
 
@@ -261,12 +265,6 @@ def test_bad_input_is_one_line_and_exit_2(args, needle, capsys, tmp_path):
 
 # ------------------------------------------------------------------ through the real nodes
 
-_MISSING = [name for name, schema in (("execution.mode", P.PLANNER_SCHEMA),
-                                      ("mismatch.preset", P.PLANT_SCHEMA)) if name not in schema]
-
-
-@pytest.mark.skipif(bool(_MISSING), reason="the planner/plant parameters of issue 4 are not "
-                    f"declared yet: {', '.join(_MISSING)}")
 def test_feedback_halves_the_hardware_like_error_through_the_nodes(tmp_path):
     """One seeded trial, pressure mode, hardware_like plant: the runner's JSON table
     has feedback at most half of feed-forward's mean error, and the folder holds

@@ -79,5 +79,13 @@ def test_compare_json_has_both_modes_and_the_paper():
     data = json.loads(result.stdout)
     assert set(data) == {"pressure", "torque", "paper"}
     assert PLAN_KEYS <= set(data["pressure"]) and PLAN_KEYS <= set(data["torque"])
-    assert data["paper"]["pressure"]["sum_P_MPa"] == 25.15
+    for mode in ("pressure", "torque"):
+        planned, paper = data[mode], data["paper"][mode]
+        # Each paper figure sits under the name of the planned figure it compares with.
+        for key, value in paper.items():
+            assert key in planned
+            if isinstance(value, dict):
+                assert set(value) <= set(planned[key])
+        # The motor effort reproduces the paper's Fig. 4 to within 15 %.
+        assert planned["sum_abs_tau_m_Nm"] == pytest.approx(paper["sum_abs_tau_m_Nm"], rel=0.15)
     assert data["pressure"]["sum_P_MPa"] < data["torque"]["sum_P_MPa"]
