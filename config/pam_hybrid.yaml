@@ -45,7 +45,7 @@
 
 pam_planner:
   ros__parameters:
-    lock_memory: true              # mlockall: keep every page in RAM, so that no page fault pauses the node
+    lock_memory: false             # mlockall: keep every page in RAM, so that no page fault pauses the node (wall-clock timing)
     task:
       mode: pressure               # pressure (proposed, eqs. 24-27) | torque (conventional, eqs. 20-23)
       horizon: 3.0                 # s, T_f (Fig. 4)
@@ -112,7 +112,7 @@ pam_planner:
 
 pam_plant:
   ros__parameters:
-    lock_memory: true              # mlockall: keep every page in RAM, so that no page fault pauses the node
+    lock_memory: false             # mlockall: keep every page in RAM, so that no page fault pauses the node (wall-clock timing)
     substeps: 4                    # RK4 substeps per control period (1 ms)
     command_timeout: 0.1           # s, no command this long during a throw -> safe state
     extra_delay_ticks: 0           # deliberate input delay for experiments, whole periods
@@ -120,6 +120,10 @@ pam_plant:
                                    #   range term is soft (the paper's), and the optimal throw
                                    #   dips 9.5 mrad below -0.6 rad
     seed: 0                        # seed of the pressure-sensor noise RNG, re-seeded at every reset
+    clock:                         # who owns time (docs/interfaces.md, "Simulation time")
+      mode: wall                   # lockstep: the plant publishes /clock and waits for each tick's commands during a throw
+                                   #   (run planner and monitor with use_sim_time); wall: ticks on the wall clock (real-time rehearsal)
+      real_time_factor: 1.0        # lockstep, no throw streaming: plant seconds per wall second (0: as fast as possible)
     mismatch:                      # deliberate plant-vs-model mismatch (docs/experiment.md)
       preset: nominal              # nominal | hardware_like: a named preset below; custom: these values
       inertia_scale: 1.0           # [-], plant inertia = scale * model.inertia
@@ -143,7 +147,7 @@ pam_plant:
 
 pam_monitor:
   ros__parameters:
-    lock_memory: true              # mlockall: keep every page in RAM, so that no page fault pauses the node
+    lock_memory: false             # mlockall: keep every page in RAM, so that no page fault pauses the node (wall-clock timing)
     record_dir: runs               # where each throw's record folder is written (relative: to the monitor's working folder)
     end_margin: 1.0                # s, after the horizon: wait this long for 'finished' and the last samples, then close
     close_delay: 0.1               # s, keep recording this long after a throw finished (trailing messages)

@@ -15,6 +15,7 @@ from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.srv import SetParameters
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import FluidPressure, JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -24,12 +25,12 @@ __all__ = [
     "PACKAGE", "PLANNER_NODE", "PLANT_NODE", "MONITOR_NODE", "JOINT_NAME",
     "PAM_CHANNELS", "Topic", "Service", "JOINT_STATES", "PAM_PRESSURE",
     "PRESSURE_COMMAND", "MOTOR_COMMAND", "PLAN_REFERENCE", "PLAN_PAM", "PLAN_EVENTS",
-    "TRACKING_ERROR", "DIAGNOSTICS", "PLAN_THROW", "RESET", "LAST_SUMMARY",
-    "parameter_service", "STREAM_QOS",
+    "TRACKING_ERROR", "DIAGNOSTICS", "CLOCK", "PLAN_THROW", "RESET", "LAST_SUMMARY",
+    "parameter_service", "STREAM_QOS", "CLOCK_QOS",
     "PLAN_QOS", "EVENT_QOS", "SERVICE_QOS", "RECORDER_DEPTH", "recorder_qos", "TOPICS",
     "MessageError", "pa_from_mpa",
-    "mpa_from_pa", "to_time", "from_time", "ns_from_time", "to_duration", "from_duration",
-    "pressure_msg",
+    "mpa_from_pa", "to_time", "from_time", "ns_from_time", "time_from_ns", "to_duration",
+    "from_duration", "ns_from_duration", "clock_msg", "pressure_msg",
     "parse_pressure",
     "joint_state_msg", "parse_joint_state", "motor_command_msg", "parse_motor_command",
     "trajectory_msg", "parse_trajectory", "event_msg", "parse_event", "parse_plant_status",
@@ -66,6 +67,11 @@ SERVICE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 # in its own threads, so a pause of the recording process loses nothing shorter than this;
 # the depth of a reader does not affect QoS compatibility.
 RECORDER_DEPTH = 2500
+# /clock: what ROS's own time source subscribes with (rclpy TimeSource, rclcpp ClockQoS):
+# the newest time only, best effort. A lockstep plant repeats it while it waits.
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                       reliability=ReliabilityPolicy.BEST_EFFORT,
+                       durability=DurabilityPolicy.VOLATILE)
 # Throw events: a few kept for a monitor that starts late.
 EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                        reliability=ReliabilityPolicy.RELIABLE,
@@ -130,6 +136,12 @@ DIAGNOSTICS = Topic("diagnostics", DiagnosticArray, EVENT_QOS,
                     "held commands, instance as key/value pairs, stamp = plant time; "
                     "at 2 Hz and on changes (at most 20 Hz; safe state, timeouts, resets "
                     "and clock jumps at once)")
+# The simulation time of a lockstep plant (absolute, as ROS's time source expects; remap
+# it per arm, -r /clock:=/arm1/clock, when several lockstep plants share a domain).
+CLOCK = Topic("/clock", Clock, CLOCK_QOS,
+              "clock: the lockstep plant's time, exact ns, once per tick (after that tick's "
+              "samples)")
+# The project's topics, each recorded by the monitor (/clock is not: the stamps carry it).
 TOPICS = (JOINT_STATES, PAM_PRESSURE, PRESSURE_COMMAND, MOTOR_COMMAND, PLAN_REFERENCE,
           PLAN_PAM, PLAN_EVENTS, TRACKING_ERROR, DIAGNOSTICS)
 
@@ -170,6 +182,16 @@ def ns_from_time(stamp: Time) -> int:
     return stamp.sec * 1_000_000_000 + stamp.nanosec
 
 
+def time_from_ns(stamp_ns: int) -> Time:
+    """Integer nanoseconds -> builtin_interfaces/Time (exact, no float rounding)."""
+    return Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
+
+
+def clock_msg(stamp_ns: int) -> Clock:
+    """A rosgraph_msgs/Clock at exactly ``stamp_ns`` [ns]."""
+    return Clock(clock=time_from_ns(stamp_ns))
+
+
 def to_duration(seconds: float) -> Duration:
     nanoseconds = int(round(seconds * 1e9))
     return Duration(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
@@ -177,6 +199,11 @@ def to_duration(seconds: float) -> Duration:
 
 def from_duration(duration: Duration) -> float:
     return duration.sec + duration.nanosec * 1e-9
+
+
+def ns_from_duration(duration: Duration) -> int:
+    """builtin_interfaces/Duration -> integer nanoseconds (exact)."""
+    return duration.sec * 1_000_000_000 + duration.nanosec
 
 
 def pressure_msg(stamp: float, pressure_mpa: float) -> FluidPressure:

@@ -20,6 +20,16 @@ stamps; whoever reconstructs what the plant applied uses the same rule). A sampl
 stamped ``t`` reports the state at ``t`` and the inputs held from ``t`` on, so
 it lines up with the plan's ``(x_k, u_k)``.
 
+Late commands. A command that arrives after the tick it was due at has been
+simulated (the node takes it at a later tick) is counted in ``late_commands``, with
+the worst lateness since the last reset in :attr:`Plant.max_command_lateness_ns`.
+
+Lockstep (:class:`Lockstep`). In ``clock.mode: lockstep`` the plant owns time: it
+advances a tick only when the commands of that tick are in (inside the newest plan's
+window), else at ``clock.real_time_factor`` times the wall pace; a stream that stops
+for ``command_timeout`` of wall time sends it to the safe state. The decision takes
+the wall time and the arrivals as arguments, so it is tested without ROS.
+
 Units: rad, rad/s, N m, MPa (model units; the node converts to Pa on the wire).
 """
 
@@ -33,7 +43,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from pam_hybrid_control.config.params import PLANNER_SCHEMA, ParameterError, Params
+from pam_hybrid_control.config.params import CLOCK_MODES, PLANNER_SCHEMA, ParameterError, Params
 from pam_hybrid_control.model.arm import (
     FORCE_AFFINE,
     FORCE_CLAMPED,
@@ -46,10 +56,11 @@ from pam_hybrid_control.model.arm import (
     plant_force_law,
     rk4_step,
 )
-from pam_hybrid_msgs_py.wire import command_due, mpa_from_pa
+from pam_hybrid_msgs_py.wire import STAMP_TOLERANCE_NS, command_due, mpa_from_pa
 
 __all__ = ["PlantConfig", "Mismatch", "Sample", "Counters", "Plant", "MAX_COMMAND_LEAD_NS",
-           "CLOCK_JUMP_LAG_NS", "plant_arm", "check_start_state"]
+           "CLOCK_JUMP_LAG_NS", "plant_arm", "check_start_state", "CLOCK_MODES", "LOCKSTEP",
+           "WALL", "Step", "Window", "Lockstep", "PACE_CATCH_UP_NS"]
 
 NS_PER_S = 1_000_000_000
 # A command stamped further ahead than this is refused: silence is measured from the
@@ -61,6 +72,10 @@ MAX_COMMAND_LEAD_NS = int(PLANNER_SCHEMA["task.horizon"].high * NS_PER_S)
 # catching it up tick by tick: a burst of catch-up ticks would apply the commands late.
 CLOCK_JUMP_LAG_NS = NS_PER_S
 P_REF_CHANNEL, TAU_CHANNEL = 0, 1
+LOCKSTEP, WALL = CLOCK_MODES  # clock.mode: the plant owns time / follows the wall clock
+# Lockstep, idle: a plant this far (wall time) behind its real-time-factor pace resumes the
+# pace from now instead of catching up in a burst (nothing waits for idle ticks).
+PACE_CATCH_UP_NS = 100_000_000
 
 
 @dataclass(frozen=True)
@@ -78,10 +93,16 @@ class PlantConfig:
     pressure_noise_pa: float  # Pa, std of the measurement noise on P
     seed: int  # noise RNG seed
     start: tuple[float, float, float]  # x0 = (rad, rad/s, MPa)
+    clock_mode: str = WALL  # lockstep | wall (see Lockstep)
+    real_time_factor: float = 1.0  # lockstep, idle: plant s per wall s (0: as fast as possible)
 
     @property
     def period_ns(self) -> int:
         return int(round(self.period * NS_PER_S))
+
+    @property
+    def command_timeout_ns(self) -> int:
+        return int(round(self.command_timeout * NS_PER_S))
 
     @classmethod
     def from_sections(cls, shared: dict[str, Any], plant: dict[str, Any]) -> PlantConfig:
@@ -99,6 +120,8 @@ class PlantConfig:
             seed=int(plant["seed"]),
             start=(float(shared["start.theta"]), float(shared["start.theta_dot"]),
                    float(shared["start.pressure_mpa"])),
+            clock_mode=str(plant["clock.mode"]),
+            real_time_factor=float(plant["clock.real_time_factor"]),
         )
 
 
@@ -176,13 +199,12 @@ class Counters:
     ticks: int = 0  # control periods simulated
     clock_jumps: int = 0  # times the plant fell too far behind and skipped time (lost ticks)
     resets: int = 0  # calls of reset() after construction
+    late_commands: int = 0  # commands taken after the tick they were due at was simulated
+    rejected_plans: int = 0  # plans (windows) refused: malformed or stamped too far ahead
     safe_state: bool = False  # holding P_ref = 0, tau_m = 0 after a timeout
 
     def as_dict(self) -> dict[str, Any]:
-        return dict(saturations=self.saturations, rejected_commands=self.rejected_commands,
-                    command_timeouts=self.command_timeouts, ticks=self.ticks,
-                    clock_jumps=self.clock_jumps, resets=self.resets,
-                    safe_state=self.safe_state)
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 class Plant:
@@ -262,6 +284,18 @@ class Plant:
         return self._last_activity_ns
 
     @property
+    def newest_stamps_ns(self) -> tuple[int | None, int | None]:
+        """(P_ref, tau_m): the newest stamp [ns] of a command accepted on each channel since
+        the last reset, or None (what :class:`Lockstep` judges arrivals by)."""
+        return self._newest_ns[P_REF_CHANNEL], self._newest_ns[TAU_CHANNEL]
+
+    @property
+    def max_command_lateness_ns(self) -> int:
+        """Worst lateness of a late command since the last reset [ns]: the tick it was
+        taken at minus its stamp (0: none late)."""
+        return self._max_lateness_ns
+
+    @property
     def safe_since_ns(self) -> int | None:
         """Plant time [ns] of the tick at which the current safe state began, or None."""
         return self._safe_since_ns if self.counters.safe_state else None
@@ -290,6 +324,8 @@ class Plant:
         self._seq = 0
         self._held = [0.0, 0.0]
         self._held_stamp = [-math.inf, -math.inf]
+        self._newest_ns: list[int | None] = [None, None]
+        self._max_lateness_ns = 0
         self._active = False
         self._last_activity_ns = self.time_ns
         self._safe_since_ns = self.time_ns
@@ -355,6 +391,11 @@ class Plant:
         self.counters.rejected_commands += 1
         self.last_rejection = reason
 
+    def reject_plan(self, reason: str) -> None:
+        """Count a plan (a lockstep window) that was refused, and why."""
+        self.counters.rejected_plans += 1
+        self.last_rejection = reason
+
     def _command(self, channel: int, stamp_ns: int | None, value: float,
                  low: float, high: float) -> bool:
         try:
@@ -382,6 +423,8 @@ class Plant:
             value = min(max(value, low), high)
         heapq.heappush(self._queues[channel], (stamp_ns, self._seq, value))
         self._seq += 1
+        newest = self._newest_ns[channel]
+        self._newest_ns[channel] = stamp_ns if newest is None else max(newest, stamp_ns)
         # Silence is measured from the last moment a command covers: its arrival,
         # or its stamp if it was sent ahead.
         self._last_activity_ns = max(self._last_activity_ns, self.time_ns, stamp_ns)
@@ -393,11 +436,16 @@ class Plant:
         return True
 
     def _select(self) -> None:
-        """Hold, per channel, the newest command whose (delayed) stamp has come."""
+        """Hold, per channel, the newest command whose (delayed) stamp has come; count the
+        commands that were due at an earlier tick (they arrived after it was simulated)."""
         tick_ns = self.time_ns - self._config.extra_delay_ticks * self._period_ns
         for channel, queue in enumerate(self._queues):
             while queue and command_due(queue[0][0], tick_ns):
                 stamp_ns, _, value = heapq.heappop(queue)
+                if command_due(stamp_ns, tick_ns - self._period_ns):
+                    # Late, applied now or superseded: either way not in force at its tick.
+                    self.counters.late_commands += 1
+                    self._max_lateness_ns = max(self._max_lateness_ns, tick_ns - stamp_ns)
                 if stamp_ns >= self._held_stamp[channel]:
                     self._held[channel] = value
                     self._held_stamp[channel] = stamp_ns
@@ -454,8 +502,23 @@ class Plant:
         if not self._active:
             return
         silence = self.time_ns - self._last_activity_ns
-        if silence < int(round(self._config.command_timeout * NS_PER_S)):
+        if silence < self._config.command_timeout_ns:
             return
+        self._end_stream(f"no command for {silence / NS_PER_S:.3f} s during a throw (timeout "
+                         f"{self._config.command_timeout:g} s)")
+
+    def time_out(self, waited_ns: int) -> bool:
+        """Lockstep: the commands for the current tick have not come for ``waited_ns`` of
+        wall time. End the stream as a plant-time timeout does: the safe state from this
+        tick on (counted), unless the inputs held are the safe command already (an orderly
+        end, e.g. a stream that ended with it). Returns True if the safe state began."""
+        before = self.counters.command_timeouts
+        self._end_stream(f"no command for the tick at t = {self.time:.3f} s after waiting "
+                         f"{waited_ns / NS_PER_S:.3f} s of wall time (lockstep, timeout "
+                         f"{self._config.command_timeout:g} s)")
+        return self.counters.command_timeouts > before
+
+    def _end_stream(self, why: str) -> None:
         self._active = False
         self._queues = ([], [])
         if self._held == [0.0, 0.0]:
@@ -465,9 +528,7 @@ class Plant:
         self._safe_since_ns = self.time_ns
         self.counters.command_timeouts += 1
         self.counters.safe_state = True
-        self._events.append(
-            f"no command for {silence / NS_PER_S:.3f} s during a throw (timeout "
-            f"{self._config.command_timeout:g} s): safe state, P_ref = 0 (vent), tau_m = 0")
+        self._events.append(f"{why}: safe state, P_ref = 0 (vent), tau_m = 0")
 
     def _make_sample(self) -> Sample:
         x = self._x
@@ -483,6 +544,155 @@ class Plant:
     def sample(self) -> Sample:
         """The latest sample (after the last tick or reset)."""
         return self._sample
+
+
+# --------------------------------------------------------------------- lockstep
+
+TICK, WAIT, TIME_OUT = "tick", "wait", "time_out"
+
+
+class Step(NamedTuple):
+    """What a lockstep plant does next: ``action`` TICK (simulate the tick now), WAIT
+    (decide again at wall time ``wake_ns``, or at an arrival) or TIME_OUT (the commands
+    of this tick did not come in time: :meth:`Plant.time_out`, then decide again)."""
+
+    action: str
+    wake_ns: int | None = None  # WAIT: wall time [ns] at which the decision may change
+    for_commands: bool = False  # WAIT: the plant waits for the commands of a throw
+    waited_ns: int = 0  # TIME_OUT: how long [ns, wall] the plant waited for them
+
+
+class Window(NamedTuple):
+    """Command times [ns] in which a throw's commands are expected: the newest plan's start
+    (``plan/reference`` header stamp) and its last point (start + time_from_start)."""
+
+    start_ns: int
+    end_ns: int
+
+    def holds(self, command_ns: int) -> bool:
+        """``command_ns`` lies in the window (the stamp rounding tolerance either side)."""
+        return self.start_ns - STAMP_TOLERANCE_NS <= command_ns <= self.end_ns + STAMP_TOLERANCE_NS
+
+    def problem(self, time_ns: int) -> str:
+        """Why a lockstep plant at plant time ``time_ns`` refuses this window, or "": it
+        ends before it starts, or starts further ahead than any command may be stamped
+        (a sender on another clock would otherwise hold the plant's clock for nothing)."""
+        if self.end_ns < self.start_ns:
+            return f"plan ends {(self.start_ns - self.end_ns) / NS_PER_S:.3g} s before it starts"
+        if self.start_ns - time_ns > MAX_COMMAND_LEAD_NS:
+            return (f"plan starts {(self.start_ns - time_ns) / NS_PER_S:.3g} s ahead of the "
+                    f"plant's time (at most {MAX_COMMAND_LEAD_NS / NS_PER_S:g} s)")
+        return ""
+
+
+class Lockstep:
+    """When a lockstep plant simulates its next tick, the one starting at its time t_k.
+
+    Let c_k = t_k - extra_delay_ticks * period, the stamp of the commands the tick applies.
+
+    (a) c_k outside the window (no throw streaming): at ``real_time_factor`` times the wall
+        pace (the tick ending at t_k+1 is due ``period / factor`` of wall time after the
+        previous one); factor 0: at once.
+    (b) c_k inside the window: once both channels hold a command stamped for c_k or later
+        (within the held-command rule's tolerance) -- so a throw's result does not depend
+        on how fast its sender runs.
+    (c) inside, but those commands have not come for ``command_timeout`` of wall time:
+        TIME_OUT (the safe state), then the pace of (a) until the window ends or a newer
+        command arrives. A stream that stops never stops the clock.
+
+    Pure: the wall time [ns, monotonic] and the newest stamps come in as arguments.
+    """
+
+    def __init__(self, config: PlantConfig) -> None:
+        self._window: Window | None = None
+        self._abandoned: tuple[int | None, int | None] | None = None  # stamps at a time-out
+        self._waiting: tuple[int, int] | None = None  # (t_k, wall ns the wait began)
+        self._pace: tuple[int, int] | None = None  # (wall ns, plant ns) the pace runs from
+        self.configure(config)
+
+    def configure(self, config: PlantConfig) -> None:
+        """New period, timeout, delay or factor (the pace restarts from the next decision)."""
+        self._period_ns = config.period_ns
+        self._timeout_ns = config.command_timeout_ns
+        self._delay_ns = config.extra_delay_ticks * config.period_ns
+        self._factor = config.real_time_factor
+        self._pace = None
+
+    @property
+    def window(self) -> Window | None:
+        return self._window
+
+    def expect(self, window: Window) -> None:
+        """A new plan: its commands are expected in ``window`` (replaces the last one)."""
+        self._window, self._abandoned, self._waiting = window, None, None
+
+    def clear(self) -> None:
+        """No throw expected any more (a reset)."""
+        self._window, self._abandoned, self._waiting = None, None, None
+
+    def next_step(self, tick_ns: int, newest: tuple[int | None, int | None],
+                  wall_ns: int) -> Step:
+        """The decision for the tick starting at plant time ``tick_ns``, given the newest
+        command stamps received per channel (None: none) and the wall time ``wall_ns``."""
+        command_ns = tick_ns - self._delay_ns
+        if self._window is not None and self._window.holds(command_ns):
+            if self._abandoned is not None and newest != self._abandoned:
+                self._abandoned = None  # commands resumed: lockstep again
+            if self._abandoned is None:
+                return self._in_window(tick_ns, command_ns, newest, wall_ns)
+        self._waiting = None
+        return self._paced(tick_ns, wall_ns)
+
+    def _in_window(self, tick_ns: int, command_ns: int, newest: tuple[int | None, int | None],
+                   wall_ns: int) -> Step:
+        self._pace = None
+        # Arrived: a stamp this tick takes that the previous tick would not have.
+        if all(s is not None and not command_due(s, command_ns - self._period_ns)
+               for s in newest):
+            self._waiting = None
+            return Step(TICK)
+        if self._waiting is None or self._waiting[0] != tick_ns:
+            self._waiting = (tick_ns, wall_ns)
+        deadline = self._waiting[1] + self._timeout_ns
+        if wall_ns < deadline:
+            return Step(WAIT, deadline, for_commands=True)
+        waited = wall_ns - self._waiting[1]
+        self._waiting, self._abandoned = None, newest
+        return Step(TIME_OUT, waited_ns=waited)
+
+    def _paced(self, tick_ns: int, wall_ns: int) -> Step:
+        if self._factor <= 0.0:
+            return Step(TICK)
+        if self._pace is None:
+            self._pace = (wall_ns, tick_ns)  # from lockstep or a wait: one period from now
+        due_ns = self._pace[0] + int((tick_ns + self._period_ns - self._pace[1]) / self._factor)
+        if wall_ns - due_ns > PACE_CATCH_UP_NS:  # stalled: resume the pace, no burst
+            self._pace = (wall_ns - int(self._period_ns / self._factor), tick_ns)
+            return Step(TICK)
+        return Step(TICK) if wall_ns >= due_ns else Step(WAIT, due_ns)
+
+    def advance(self, plant: Plant, wall_ns: Callable[[], int], max_ticks: int,
+                before_step: Callable[[], None] | None = None,
+                on_sample: Callable[[Sample], None] | None = None) -> tuple[list[Sample], Step]:
+        """Simulate the ticks this rule allows now, at most ``max_ticks``; returns their
+        samples and the step that stopped it (TICK: more is due at once). A TIME_OUT is
+        applied to ``plant`` on the way. ``before_step()`` runs before each decision (the
+        node takes the commands already delivered), ``on_sample(sample)`` after each tick
+        (the node publishes it); ``wall_ns()`` reads the wall clock."""
+        samples: list[Sample] = []
+        while len(samples) < max_ticks:
+            if before_step is not None:
+                before_step()
+            step = self.next_step(plant.time_ns, plant.newest_stamps_ns, wall_ns())
+            if step.action == WAIT:
+                return samples, step
+            if step.action == TIME_OUT:
+                plant.time_out(step.waited_ns)
+                continue
+            samples.append(plant.tick())
+            if on_sample is not None:
+                on_sample(samples[-1])
+        return samples, Step(TICK)
 
 
 def _to_ns(stamp: float | None, stamp_ns: int | None) -> int | None:

@@ -1,50 +1,74 @@
 """The ``pam_plant`` node: the simulated arm on DDS (a thin wrapper of :class:`Plant`).
 
 Subscribes the stamped commands (``pam/pressure_command`` in Pa,
-``motor/torque_command`` in N m), ticks the plant at 1 / control_period with
-its clock locked to the ROS clock (catching up whole ticks when a callback
-runs late), publishes ``joint_states`` and ``pam/pressure`` every tick stamped
-with the plant time, the counters on ``diagnostics`` at 2 Hz and on a change
-(the safe state at once, other counters at most at 20 Hz), and serves
+``motor/torque_command`` in N m), publishes ``joint_states`` and ``pam/pressure``
+every tick stamped with the plant time, the counters on ``diagnostics`` at 2 Hz and
+on a change (the safe state at once, other counters at most at 20 Hz), and serves
 ``~/reset``. Names, types, QoS and units come from :mod:`pam_hybrid_msgs_py`.
+
+``clock.mode`` (fixed at start-up) says who owns time:
+
+* ``wall``: ticks at 1 / control_period with the plant clock locked to the wall clock,
+  catching up whole ticks when a callback runs late (real-time rehearsal).
+* ``lockstep``: the plant is the clock. Its time starts at the wall time at start-up and
+  advances exactly one period per tick; after each tick's samples it publishes ``/clock``.
+  It subscribes ``plan/reference`` and, inside the newest plan's window, ticks only once
+  that tick's commands are in (:class:`pam_hybrid_sim.plant.Lockstep`); otherwise it runs
+  at ``clock.real_time_factor`` (0: as fast as possible, in batches between which the
+  executor serves commands, services and parameters).
+
+Either way the plant's own timing is the wall clock (system/steady), never the ROS
+clock: ``use_sim_time`` on the plant changes nothing.
 """
 
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import asdict
 from typing import Any
 
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from pam_hybrid_control.config import params as P
 from pam_hybrid_control.ros.parameters import declare_node_parameters, run_node
 from pam_hybrid_control.ros.queue import take_delivered
 from pam_hybrid_msgs_py import (
+    CLOCK,
     DIAGNOSTICS,
     JOINT_STATES,
     MOTOR_COMMAND,
     PAM_PRESSURE,
+    PLAN_REFERENCE,
     PLANT_NODE,
     PRESSURE_COMMAND,
     RESET,
     SERVICE_QOS,
     MessageError,
+    clock_msg,
     joint_state_msg,
+    ns_from_duration,
     ns_from_time,
     pa_from_mpa,
     parse_motor_command,
     parse_pressure,
     pressure_msg,
+    time_from_ns,
 )
 from pam_hybrid_sim.plant import (
+    LOCKSTEP,
     NS_PER_S,
+    TICK,
+    WAIT,
+    Lockstep,
     Mismatch,
     Plant,
     PlantConfig,
     Sample,
+    Step,
+    Window,
     check_start_state,
     plant_arm,
 )
@@ -54,15 +78,20 @@ DIAGNOSTICS_PERIOD = 0.5  # s, 2 Hz
 # most this often: a flood of bad commands (1 kHz) would otherwise mean 1 kHz of
 # diagnostics, which starved the plant's own ticks (it fell seconds behind).
 DIAGNOSTICS_MIN_INTERVAL_NS = 50_000_000  # 20 Hz
-# Catch-up bound: at most this many ticks per timer callback (so command callbacks get
-# their turn); beyond the plant's CLOCK_JUMP_LAG_NS it skips time instead.
+# Ticks per callback at most (so command callbacks, services and parameters get their
+# turn): a wall-mode catch-up, a lockstep batch at real_time_factor 0. Beyond the plant's
+# CLOCK_JUMP_LAG_NS a wall-mode plant skips time instead.
 MAX_TICKS_PER_CALLBACK = 50
 STREAM_DEPTH = 1000  # bound on the messages taken per topic before one tick
 
 
-def _time_msg(stamp_ns: int) -> Time:
-    """Exact builtin_interfaces/Time from integer ns (no float rounding)."""
-    return Time(sec=stamp_ns // NS_PER_S, nanosec=stamp_ns % NS_PER_S)
+def plan_window(msg) -> Window:
+    """The command window of a ``plan/reference`` message: its header stamp to its last
+    point's ``time_from_start`` [ns, exact]. MessageError if it has no points."""
+    if not msg.points:
+        raise MessageError("plan without points")
+    start_ns = ns_from_time(msg.header.stamp)
+    return Window(start_ns, start_ns + ns_from_duration(msg.points[-1].time_from_start))
 
 
 class PlantNode(Node):
@@ -72,9 +101,14 @@ class PlantNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(PLANT_NODE, **kwargs)
-        self._store = declare_node_parameters(self, P.PLANT_NODE, extra_check=check_start_state)
+        self._clock_mode: str | None = None  # fixed once declared
+        self._store = declare_node_parameters(self, P.PLANT_NODE,
+                                              extra_check=self._check_parameters)
+        self._clock_mode = self._store.get("clock.mode")
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._wall = Clock(clock_type=ClockType.SYSTEM_TIME)
         self._plant = Plant.from_sections(self._store.shared, self._store.section,
-                                          now_ns=self._now_ns())
+                                          now_ns=self._wall_ns())
         self._store.on_change(self._on_parameters)
         self._pub_joint = self.create_publisher(JOINT_STATES.type, JOINT_STATES.name,
                                                 JOINT_STATES.qos)
@@ -88,34 +122,63 @@ class PlantNode(Node):
             self.create_subscription(MOTOR_COMMAND.type, MOTOR_COMMAND.name,
                                      self._on_motor_command, MOTOR_COMMAND.qos)]
         self.create_service(RESET.type, RESET.name, self._on_reset, qos_profile=SERVICE_QOS)
-        self._timer = self.create_timer(self._plant.config.period, self._on_tick)
-        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics)
+        self._lockstep: Lockstep | None = None
+        self._running = False  # a lockstep run is in progress (callbacks must not nest one)
+        if self._clock_mode == LOCKSTEP:
+            self._lockstep = Lockstep(self._plant.config)
+            self._pub_clock = self.create_publisher(CLOCK.type, CLOCK.name, CLOCK.qos)
+            self._plan_sub = self.create_subscription(PLAN_REFERENCE.type, PLAN_REFERENCE.name,
+                                                      self._on_plan, PLAN_REFERENCE.qos)
+            self._wake = self.create_guard_condition(self._run_lockstep)
+        self._timer = self._create_tick_timer()
+        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self._steady)
         self._last_counters: dict[str, Any] = {}
         self._last_diagnostics_ns = 0
         self._anchored = False
         # Which process this is: a planner tells a restarted plant from a live one by it.
-        self._instance = f"{os.getpid()}-{self._now_ns()}"
-        self._max_lag_ns = 0  # worst lateness of a tick since the last reset
+        self._instance = f"{os.getpid()}-{self._wall_ns()}"
+        self._max_lag_ns = 0  # wall mode: worst lateness of a tick since the last reset
+        if self._lockstep is not None:
+            # Time starts now, once built (loading the physics kernels takes seconds).
+            self._plant.reanchor(self._wall_ns(), jump=False)
+            self._pub_clock.publish(clock_msg(self._plant.time_ns))
         self._publish_diagnostics()
         cfg = self._plant.config
         mismatch = asdict(Mismatch.from_section(self._store.section))
+        pace = (f", real-time factor {cfg.real_time_factor:g}"
+                if self._clock_mode == LOCKSTEP else "")
         self.get_logger().info(
-            f"plant up: {1.0 / cfg.period:g} Hz, {cfg.substeps} RK4 substeps, timeout "
-            f"{cfg.command_timeout:g} s, extra delay {cfg.extra_delay_ticks} ticks, mismatch "
-            f"{self._store.get('mismatch.preset')}: "
+            f"plant up: {1.0 / cfg.period:g} Hz, clock {self._clock_mode}{pace}, "
+            f"{cfg.substeps} RK4 substeps, timeout {cfg.command_timeout:g} s, extra delay "
+            f"{cfg.extra_delay_ticks} ticks, mismatch {self._store.get('mismatch.preset')}: "
             + ", ".join(f"{k} {v:g}" for k, v in mismatch.items()))
 
     @property
     def plant(self) -> Plant:
         return self._plant
 
-    def _now_ns(self) -> int:
-        return self.get_clock().now().nanoseconds
+    def _wall_ns(self) -> int:
+        return self._wall.now().nanoseconds
+
+    def _check_parameters(self, values: dict[str, Any]) -> None:
+        check_start_state(values)
+        if self._clock_mode is not None and values["clock.mode"] != self._clock_mode:
+            # Switching would move the plant's time to another clock (even backwards).
+            raise P.ParameterError(f"parameter 'clock.mode': fixed at start-up "
+                                   f"({self._clock_mode}); restart the plant to change it")
+
+    def _create_tick_timer(self):
+        """Wall mode: the 1 / period tick on the system clock. Lockstep: the same rate on
+        the steady clock drives the idle pace, the wait's timeout and /clock repeats."""
+        if self._lockstep is None:
+            return self.create_timer(self._plant.config.period, self._on_tick, clock=self._wall)
+        return self.create_timer(self._plant.config.period, self._on_lockstep_timer,
+                                 clock=self._steady)
 
     # ------------------------------------------------------------- callbacks
 
     def _on_tick(self) -> None:
-        now = self._now_ns()
+        now = self._wall_ns()
         if not self._anchored:
             # Anchor at the first tick, not at construction: the executor may start
             # spinning a while after the node was built.
@@ -132,12 +195,42 @@ class PlantNode(Node):
             self._publish_sample(sample)
         self._after_change()
 
+    def _on_lockstep_timer(self) -> None:
+        step = self._run_lockstep()
+        if step is not None and step.action == WAIT and step.for_commands:
+            # Waiting on the sender, which acts on /clock: repeat it (best effort, so one
+            # sample may be lost; a repeat of the same time moves no clock).
+            self._pub_clock.publish(clock_msg(self._plant.time_ns))
+
+    def _run_lockstep(self) -> Step | None:
+        """Simulate what the lockstep rule allows now; None if a run is in progress (a
+        command taken inside it calls back here)."""
+        if self._running or self._lockstep is None:
+            return None
+        self._running = True
+        try:
+            _, step = self._lockstep.advance(self._plant, time.monotonic_ns,
+                                             MAX_TICKS_PER_CALLBACK,
+                                             before_step=self._take_delivered,
+                                             on_sample=self._publish_sample)
+        finally:
+            self._running = False
+        if step.action == TICK:
+            self._wake.trigger()  # more is due: continue after the executor's other work
+        self._after_change()
+        return step
+
     def _take_delivered_commands(self) -> None:
         """Take every command already delivered before a tick: catching up after a late
         timer callback would otherwise apply commands stamped for the missed ticks too
         late (see :mod:`pam_hybrid_control.ros.queue`)."""
         for sub in self._command_subs:
             take_delivered(sub, STREAM_DEPTH)
+
+    def _take_delivered(self) -> None:
+        """Lockstep: the commands, and a plan, already delivered (the decision needs both)."""
+        self._take_delivered_commands()
+        take_delivered(self._plan_sub, 1)
 
     def _on_pressure_command(self, msg) -> None:
         try:
@@ -148,7 +241,7 @@ class PlantNode(Node):
         if not self._plant.command_pressure(None, p_ref, stamp_ns=ns_from_time(msg.header.stamp)):
             self.get_logger().warning(f"rejected a pressure command ({p_ref!r} MPa): "
                                       f"{self._plant.last_rejection}", throttle_duration_sec=1.0)
-        self._after_change()
+        self._after_command()
 
     def _on_motor_command(self, msg) -> None:
         try:
@@ -159,7 +252,34 @@ class PlantNode(Node):
         if not self._plant.command_torque(None, tau_m, stamp_ns=ns_from_time(msg.header.stamp)):
             self.get_logger().warning(f"rejected a motor command ({tau_m!r} N m): "
                                       f"{self._plant.last_rejection}", throttle_duration_sec=1.0)
-        self._after_change()
+        self._after_command()
+
+    def _after_command(self) -> None:
+        # Lockstep: the commands a waiting tick needs may just have come.
+        if self._run_lockstep() is None:
+            self._after_change()
+
+    def _on_plan(self, msg) -> None:
+        plant = self._plant
+        try:
+            window = plan_window(msg)
+        except (MessageError, TypeError, ValueError) as err:
+            problem = f"malformed plan: {err}"
+        else:
+            problem = window.problem(plant.time_ns)
+        if problem:
+            plant.reject_plan(problem)
+            self.get_logger().warning(f"rejected a plan: {problem}")
+        else:
+            self._lockstep.expect(window)
+            if window.start_ns < plant.time_ns:
+                # The plant ran past the start before the plan came (the sender chose the
+                # start too close): the commands for the ticks before now will be late.
+                self.get_logger().warning(
+                    f"plan arrived {(plant.time_ns - window.start_ns) / NS_PER_S:.3f} s "
+                    "(plant time) after its start: its first commands will be late")
+        self._after_change(force=True)
+        self._run_lockstep()
 
     def _reject(self, why: str) -> None:
         self._plant.reject(why)
@@ -167,9 +287,11 @@ class PlantNode(Node):
         self._after_change()
 
     def _on_reset(self, request, response):
-        # The plant clock stays on its grid (it is locked to the ROS clock already):
+        # The plant clock stays on its grid (wall mode: locked to the wall clock already):
         # stamps keep advancing by exactly dt across a reset.
         self._plant.reset()  # published from the next tick on (never two samples per stamp)
+        if self._lockstep is not None:
+            self._lockstep.clear()  # a throw running is over
         self._max_lag_ns = 0
         theta, theta_dot, pressure = self._plant.config.start
         response.success = True
@@ -183,24 +305,31 @@ class PlantNode(Node):
     def _on_parameters(self, changed: list[str]) -> None:
         old_period = self._plant.config.period
         config = PlantConfig.from_sections(self._store.shared, self._store.section)
+        # Lockstep: the plant's time goes on from where it is (it is the clock).
+        now_ns = None if self._lockstep is not None else self._wall_ns()
         self._plant.reconfigure(plant_arm(self._store.shared, self._store.section), config,
-                                now_ns=self._now_ns())
+                                now_ns=now_ns)
+        if self._lockstep is not None:
+            self._lockstep.configure(config)
         if config.period != old_period:
             self._timer.cancel()
             self.destroy_timer(self._timer)
-            self._timer = self.create_timer(config.period, self._on_tick)
+            self._timer = self._create_tick_timer()
         self.get_logger().info("plant model rebuilt after: " + ", ".join(changed))
 
     # ------------------------------------------------------------ publishing
 
     def _publish_sample(self, sample: Sample) -> None:
-        stamp = _time_msg(sample.stamp_ns)
+        stamp = time_from_ns(sample.stamp_ns)
         joint = joint_state_msg(0.0, sample.theta, sample.theta_dot, sample.effort)
         joint.header.stamp = stamp
         pressure = pressure_msg(0.0, sample.pressure)
         pressure.header.stamp = stamp
         self._pub_joint.publish(joint)
         self._pub_pressure.publish(pressure)
+        if self._lockstep is not None:
+            # After the samples: a node that sees time t has been sent the samples at t.
+            self._pub_clock.publish(clock_msg(sample.stamp_ns))
 
     def _after_change(self, force: bool = False) -> None:
         """Log the plant's events once and publish diagnostics if a counter changed (the
@@ -214,7 +343,8 @@ class PlantNode(Node):
         urgent = force or any(counters[k] != self._last_counters.get(k)
                               for k in ("safe_state", "command_timeouts", "clock_jumps",
                                         "resets"))
-        if urgent or self._now_ns() - self._last_diagnostics_ns >= DIAGNOSTICS_MIN_INTERVAL_NS:
+        if urgent or time.monotonic_ns() - self._last_diagnostics_ns >= \
+                DIAGNOSTICS_MIN_INTERVAL_NS:
             self._publish_diagnostics()
 
     def _publish_diagnostics(self) -> None:
@@ -223,7 +353,7 @@ class PlantNode(Node):
         without_ticks = dict(counters)
         without_ticks.pop("ticks")
         self._last_counters = without_ticks
-        self._last_diagnostics_ns = self._now_ns()
+        self._last_diagnostics_ns = time.monotonic_ns()
         p_ref, tau_m = plant.held
         status = DiagnosticStatus()
         status.name = PLANT_NODE
@@ -234,15 +364,21 @@ class PlantNode(Node):
         else:
             status.level = DiagnosticStatus.OK
             status.message = "running a throw" if plant.throw_active else "idle"
-        values = {**counters, "instance": self._instance, "throw_active": plant.throw_active,
+        window = self._lockstep.window if self._lockstep is not None else None
+        values = {**counters, "instance": self._instance, "clock_mode": self._clock_mode,
+                  "real_time_factor": plant.config.real_time_factor,
+                  "throw_active": plant.throw_active,
                   "pending_commands": plant.pending, "held_p_ref_pa": pa_from_mpa(p_ref),
                   "held_tau_m_nm": tau_m, "plant_time_s": f"{plant.time:.6f}",
                   "commands_cover_until_ns": plant.commands_cover_until_ns,
                   "safe_since_ns": plant.safe_since_ns or 0,
-                  "max_tick_lag_ms": round(self._max_lag_ns / 1e6, 3)}
+                  "max_command_lateness_ns": plant.max_command_lateness_ns,
+                  "max_tick_lag_ms": round(self._max_lag_ns / 1e6, 3),
+                  "window_start_ns": window.start_ns if window else 0,
+                  "window_end_ns": window.end_ns if window else 0}
         status.values = [KeyValue(key=k, value=_text(v)) for k, v in values.items()]
         array = DiagnosticArray()
-        array.header.stamp = _time_msg(plant.time_ns)
+        array.header.stamp = time_from_ns(plant.time_ns)
         array.status = [status]
         self._pub_diag.publish(array)
 

@@ -25,6 +25,7 @@ NODE_KEYS = (ALL_NODES, PLANNER_NODE, PLANT_NODE, MONITOR_NODE)
 COST_MODES = ("pressure", "torque")
 START_FAMILIES = ("motor_only", "terminal_burst", "precharge")
 EXECUTION_MODES = ("feedforward", "feedforward_scaled", "feedback")
+CLOCK_MODES = ("lockstep", "wall")  # the plant's clock.mode
 
 
 class ParameterError(ValueError):
@@ -215,6 +216,12 @@ PLANT_SCHEMA: dict[str, Spec] = {
                         low=0.0, high=1.0),
     "seed": Spec(int, "", "seed of the pressure-sensor noise (re-seeded at every reset)",
                  low=0, high=2**31 - 1),
+    "clock.mode": Spec(str, "", "lockstep: the plant owns time (/clock) and waits for each "
+                       "tick's commands during a throw; wall: it ticks on the wall clock "
+                       "(fixed at start-up)", choices=CLOCK_MODES),
+    "clock.real_time_factor": Spec(float, "", "lockstep, no throw streaming: plant seconds "
+                                   "per wall second (0: as fast as possible)", low=0.0,
+                                   high=1000.0),
     "mismatch.preset": Spec(str, "", "the mismatch in force: a named preset, or custom "
                             "(the mismatch.* values)", choices=("custom", "nominal",
                                                                 "hardware_like")),
