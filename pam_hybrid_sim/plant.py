@@ -60,7 +60,7 @@ from pam_hybrid_msgs_py.wire import STAMP_TOLERANCE_NS, command_due, mpa_from_pa
 
 __all__ = ["PlantConfig", "Mismatch", "Sample", "Counters", "Plant", "MAX_COMMAND_LEAD_NS",
            "CLOCK_JUMP_LAG_NS", "plant_arm", "check_start_state", "CLOCK_MODES", "LOCKSTEP",
-           "WALL", "Step", "Window", "Lockstep", "PACE_CATCH_UP_NS"]
+           "WALL", "TICK", "WAIT", "TIME_OUT", "Step", "Window", "Lockstep", "PACE_CATCH_UP_NS"]
 
 NS_PER_S = 1_000_000_000
 # A command stamped further ahead than this is refused: silence is measured from the

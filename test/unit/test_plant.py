@@ -17,10 +17,17 @@ from pam_hybrid_control.model.arm import (
 from pam_hybrid_msgs_py.wire import STAMP_TOLERANCE_NS, command_due
 from pam_hybrid_sim.plant import (
     CLOCK_JUMP_LAG_NS,
+    MAX_COMMAND_LEAD_NS,
     NS_PER_S,
+    PACE_CATCH_UP_NS,
+    TICK,
+    WAIT,
+    Lockstep,
     Mismatch,
     Plant,
     PlantConfig,
+    Step,
+    Window,
     check_start_state,
     plant_arm,
 )
@@ -146,12 +153,58 @@ def test_the_plant_holds_by_the_shared_held_command_rule(base: P.Params,
 
 def test_late_command_applies_next_tick_and_older_never_overrides(base: P.Params) -> None:
     plant = make_plant(base)
+    period = dt_ns(plant)
     for _ in range(5):
         plant.tick()
-    plant.command_torque(None, 1.0, stamp_ns=T0 + 2 * dt_ns(plant))  # stamped in the past
+    plant.command_torque(None, 1.0, stamp_ns=T0 + 2 * period)  # stamped in the past
     assert plant.tick().tau_m == 1.0
-    plant.command_torque(None, -1.0, stamp_ns=T0 + 1 * dt_ns(plant))  # older than the held one
+    # Counted, never silent: taken at t5 for t2.
+    assert plant.counters.late_commands == 1
+    assert plant.max_command_lateness_ns == 3 * period
+    plant.command_torque(None, -1.0, stamp_ns=T0 + 1 * period)  # older than the held one
     assert plant.tick().tau_m == 1.0
+    # Superseded, so never in force at all: late too (taken at t6 for t1).
+    assert plant.counters.late_commands == 2
+    assert plant.max_command_lateness_ns == 5 * period
+
+
+@pytest.mark.parametrize("extra_delay", [0, 2])
+def test_a_command_is_late_only_if_its_tick_was_simulated_before_it_came(
+        base: P.Params, extra_delay: int) -> None:
+    plant = make_plant(base, extra_delay_ticks=extra_delay)
+    period = dt_ns(plant)
+    for _ in range(4):
+        plant.tick()  # now at t4: ticks t0..t3 are simulated
+    applies_at = plant.time_ns - extra_delay * period  # the stamp this tick takes
+    # Just in time: the tick at t4 has not been simulated yet. The float rounding of a
+    # stamp (within the tolerance) is not lateness either.
+    plant.command_pressure(None, 0.2, stamp_ns=applies_at)
+    plant.command_torque(None, 0.5, stamp_ns=applies_at + STAMP_TOLERANCE_NS)
+    plant.tick()
+    assert plant.counters.late_commands == 0 and plant.max_command_lateness_ns == 0
+    # One period too late on each channel (stamped for the tick just simulated), and a
+    # stamp just past the previous tick's tolerance (so it was due at this tick: on time).
+    plant.command_pressure(None, 0.3, stamp_ns=applies_at)
+    plant.command_torque(None, 0.6, stamp_ns=applies_at + STAMP_TOLERANCE_NS + 1)
+    sample = plant.tick()
+    assert plant.counters.late_commands == 1
+    assert plant.max_command_lateness_ns == period
+    assert (sample.p_ref, sample.tau_m) == (0.3, 0.6)  # the late P_ref applied a tick late
+
+
+def test_lateness_is_worst_since_the_reset_count_cumulative(base: P.Params) -> None:
+    plant = make_plant(base)
+    period = dt_ns(plant)
+    for _ in range(10):
+        plant.tick()
+    plant.command_torque(None, 0.1, stamp_ns=T0 + 2 * period)
+    plant.tick()
+    assert (plant.counters.late_commands, plant.max_command_lateness_ns) == (1, 8 * period)
+    plant.reset()
+    assert (plant.counters.late_commands, plant.max_command_lateness_ns) == (1, 0)
+    plant.command_torque(None, 0.1, stamp_ns=plant.time_ns - period)
+    plant.tick()
+    assert (plant.counters.late_commands, plant.max_command_lateness_ns) == (2, period)
 
 
 @pytest.mark.parametrize("delay", [1, 3])
@@ -500,3 +553,246 @@ def test_static_friction_holds_a_small_torque(base: P.Params) -> None:
         return max(abs(plant.tick().theta) for _ in range(100))
 
     assert drift(**{"mismatch.static_friction": 0.05}) < 0.5 * drift()
+
+
+# ------------------------------------------------------------------------------- lockstep
+
+MS = 1_000_000  # ns
+
+
+def lockstep_plant(base: P.Params, factor: float = 1.0, **overrides) -> tuple[Plant, Lockstep]:
+    plant = make_plant(base, **{"clock.mode": "lockstep", "clock.real_time_factor": factor,
+                                **overrides})
+    return plant, Lockstep(plant.config)
+
+
+@pytest.mark.parametrize("factor", [1.0, 2.0, 0.5])
+def test_lockstep_idle_ticks_at_the_real_time_factor(base: P.Params, factor: float) -> None:
+    plant, clock = lockstep_plant(base, factor)
+    period = dt_ns(plant)
+    wall = 7 * NS_PER_S
+    # The pace starts at the first decision: the first tick is due one (scaled) period on.
+    first = clock.next_step(plant.time_ns, plant.newest_stamps_ns, wall)
+    assert first == Step(WAIT, wall + int(period / factor))
+    for k in range(1, 6):
+        due = wall + int(k * period / factor)
+        assert clock.next_step(plant.time_ns, plant.newest_stamps_ns, due - 1).action == WAIT
+        assert clock.next_step(plant.time_ns, plant.newest_stamps_ns, due).action == TICK
+        plant.tick()
+    # A late caller catches up whole ticks (one decision per tick)...
+    late = wall + int(8 * period / factor)
+    samples, step = clock.advance(plant, lambda: late, 100)
+    assert len(samples) == 3 and step.action == WAIT
+    # ...but a stall beyond PACE_CATCH_UP_NS resumes the pace instead of a burst.
+    stalled = late + PACE_CATCH_UP_NS + 10 * period
+    samples, step = clock.advance(plant, lambda: stalled, 100)
+    assert len(samples) == 1 and step == Step(WAIT, stalled + int(period / factor))
+
+
+def test_lockstep_at_factor_zero_runs_as_fast_as_allowed_in_batches(base: P.Params) -> None:
+    plant, clock = lockstep_plant(base, 0.0)
+    samples, step = clock.advance(plant, lambda: 0, 50)
+    # No wall time passed, yet 50 ticks: and the batch ends with "more is due".
+    assert len(samples) == 50 and step.action == TICK
+    assert [s.stamp_ns for s in samples] == [T0 + k * dt_ns(plant) for k in range(1, 51)]
+
+
+def test_lockstep_publishes_exact_clock_stamps_one_period_per_tick(base: P.Params) -> None:
+    from pam_hybrid_msgs_py import clock_msg, ns_from_time
+
+    odd_anchor = T0 + 123_456_789  # not a multiple of anything: float seconds would round it
+    plant = Plant.from_params(P.apply_overrides(base, {"clock.mode": "lockstep",
+                                                       "clock.real_time_factor": 0.0}),
+                              now_ns=odd_anchor)
+    clock = Lockstep(plant.config)
+    published: list[int] = []
+    clock.advance(plant, lambda: 0, 300,
+                  on_sample=lambda s: published.append(ns_from_time(clock_msg(s.stamp_ns).clock)))
+    period = dt_ns(plant)
+    assert published == [odd_anchor + k * period for k in range(1, 301)]
+    assert float(published[-1] / NS_PER_S) * NS_PER_S != published[-1]  # ns, not float s
+
+
+def window_ahead(plant: Plant, first: int, last: int) -> Window:
+    """Commands expected for the ticks ``first``..``last`` periods from now."""
+    return Window(plant.time_ns + first * dt_ns(plant), plant.time_ns + last * dt_ns(plant))
+
+
+def test_lockstep_in_the_window_waits_for_both_channels(base: P.Params) -> None:
+    plant, clock = lockstep_plant(base, 0.0)
+    period, timeout = dt_ns(plant), plant.config.command_timeout_ns
+    clock.expect(window_ahead(plant, 2, 10))
+    wall = 5 * NS_PER_S
+    samples, step = clock.advance(plant, lambda: wall, 100)  # idle up to the window's start
+    t_k = plant.time_ns
+    assert len(samples) == 2 and t_k == clock.window.start_ns
+    assert step == Step(WAIT, wall + timeout, True)
+    assert clock.next_step(t_k, (None, None), wall) == Step(WAIT, wall + timeout, True)
+    # Only one channel, or both only up to the previous tick: still waiting (the wait's
+    # deadline counts from when it began).
+    assert clock.next_step(t_k, (t_k, None), wall + MS) == Step(WAIT, wall + timeout, True)
+    assert clock.next_step(t_k, (t_k - period, t_k - period), wall + MS).action == WAIT
+    # Both in (a float stamp's rounding counts), or stamped ahead: tick.
+    assert clock.next_step(t_k, (t_k - 300, t_k), wall + 2 * MS).action == TICK
+    assert clock.next_step(t_k, (t_k + 5 * period, t_k + period), wall).action == TICK
+    # The window's last tick waits too; the one after it is idle again.
+    end = clock.window.end_ns
+    assert clock.next_step(end, (end - period, end - period), wall).action == WAIT
+    assert clock.next_step(end + period, (None, None), wall).action == TICK
+
+
+def test_lockstep_with_extra_delay_waits_for_the_delayed_commands(base: P.Params) -> None:
+    plant, clock = lockstep_plant(base, 0.0, extra_delay_ticks=3)
+    period = dt_ns(plant)
+    clock.expect(window_ahead(plant, 0, 10))
+    t0 = plant.time_ns
+    # The ticks at t0..t2 apply commands stamped before the window: they do not wait.
+    for k in range(3):
+        assert clock.next_step(t0 + k * period, (None, None), 0).action == TICK
+    # The tick at t3 applies the command stamped t0.
+    assert clock.next_step(t0 + 3 * period, (None, None), 0).action == WAIT
+    assert clock.next_step(t0 + 3 * period, (t0, t0), 0).action == TICK
+
+
+def test_a_stream_that_stops_times_out_on_wall_time_and_the_clock_moves_on(
+        base: P.Params) -> None:
+    plant, clock = lockstep_plant(base, 1.0)
+    period, timeout = dt_ns(plant), plant.config.command_timeout_ns
+    clock.expect(window_ahead(plant, 0, 100))
+    wall = 0
+    for _ in range(20):  # the sender keeps up for 20 ticks
+        wall += MS
+        stamp = plant.time_ns
+        plant.command_pressure(None, 0.3, stamp_ns=stamp)
+        plant.command_torque(None, 0.5, stamp_ns=stamp)
+        samples, step = clock.advance(plant, lambda w=wall: w, 10)
+        assert len(samples) == 1 and step.for_commands  # one tick, then waiting again
+    stopped_at = plant.time_ns
+    # Silence: the plant holds its clock for command_timeout of wall time...
+    samples, step = clock.advance(plant, lambda: wall + timeout - 1, 10)
+    assert samples == [] and step == Step(WAIT, wall + timeout, True)
+    assert plant.counters.command_timeouts == 0 and plant.time_ns == stopped_at
+    # ...then goes to the safe state at that tick (counted once) and paces on, in the window.
+    events = plant.pop_events()
+    samples, step = clock.advance(plant, lambda: wall + timeout, 10)
+    assert samples == [] and step.action == WAIT and not step.for_commands
+    assert plant.counters.command_timeouts == 1 and plant.safe_since_ns == stopped_at
+    assert plant.held == (0.0, 0.0)
+    [said] = plant.pop_events()
+    assert events == [] and "wall time" in said and "safe state" in said
+    wall += timeout
+    for _ in range(30):  # the pace of real_time_factor 1, no more waiting
+        wall += period
+        samples, step = clock.advance(plant, lambda w=wall: w, 10)
+        assert len(samples) == 1 and not step.for_commands
+    assert plant.counters.command_timeouts == 1
+    assert all(s.p_ref == 0.0 and s.tau_m == 0.0 for s in samples)
+    # Commands resume (a new stream): the plant waits for them again.
+    resume = plant.time_ns
+    plant.command_pressure(None, 0.1, stamp_ns=resume)
+    plant.command_torque(None, 0.1, stamp_ns=resume)
+    assert not plant.counters.safe_state
+    samples, step = clock.advance(plant, lambda: wall, 10)
+    assert len(samples) == 1 and step.for_commands
+
+
+def test_a_timeout_on_the_safe_command_is_an_orderly_end(base: P.Params) -> None:
+    # A sender that ends its stream early with the safe command (an aborted throw): the
+    # plant waits, then paces on without a timeout or the safe state.
+    plant, clock = lockstep_plant(base, 0.0)
+    timeout = plant.config.command_timeout_ns
+    clock.expect(window_ahead(plant, 0, 100))
+    plant.command_pressure(None, 0.0, stamp_ns=plant.time_ns)
+    plant.command_torque(None, 0.0, stamp_ns=plant.time_ns)
+    clock.advance(plant, lambda: 0, 10)
+    samples, _ = clock.advance(plant, lambda: timeout, 10)
+    assert len(samples) == 10 and plant.counters.command_timeouts == 0
+    assert not plant.counters.safe_state and plant.pop_events() == []
+
+
+def run_lockstep_throw(base: P.Params, delays_ns: list[int], late_plan_ticks: int = 0,
+                       **overrides) -> tuple[list, Plant]:
+    """A throw of ``len(delays_ns) - 1`` commands (then the safe command) through a lockstep
+    plant at factor 0, as the node runs it. The sender answers the sample stamped t
+    with the command stamped t, ``delays_ns[k]`` of wall time later. ``late_plan_ticks``:
+    the plan reaches the plant that many ticks after its start (the sender streams from
+    its start as planned). Returns the samples from the start on, and the plant."""
+    plant, clock = lockstep_plant(base, 0.0, **overrides)
+    period, n = dt_ns(plant), len(delays_ns) - 1
+    u = np.vstack([command_sequence(n), np.zeros((1, 2))])
+    start = plant.time_ns + 10 * period
+    window = Window(start, start + n * period)
+    if not late_plan_ticks:
+        clock.expect(window)
+    wall = 0
+    inbox: list[tuple[int, int]] = []  # (arrival wall ns, k)
+
+    def deliver() -> None:  # the node's take-delivered: what has arrived by now
+        while inbox and inbox[0][0] <= wall:
+            _, k = inbox.pop(0)
+            plant.command_pressure(None, u[k, 0], stamp_ns=start + k * period)
+            plant.command_torque(None, u[k, 1], stamp_ns=start + k * period)
+
+    def sender(sample) -> None:  # the sample at start + k dt prompts command k
+        k = (sample.stamp_ns - start) // period
+        if clock.window is None:
+            if sample.stamp_ns == start + late_plan_ticks * period:
+                # The plan is in at last, and with it the sender (it runs no faster): the
+                # commands due by now come at once.
+                clock.expect(window)
+                inbox.extend((wall, j) for j in range(k))
+            else:
+                return
+        if 0 <= k <= n:
+            inbox.append((wall + delays_ns[k], k))
+            inbox.sort()
+
+    def read_wall() -> int:
+        return wall
+
+    samples: list = []
+    sender(plant.sample)
+    while plant.time_ns <= window.end_ns + 5 * period:
+        got, step = clock.advance(plant, read_wall, 50, before_step=deliver, on_sample=sender)
+        samples += got
+        if step.action == WAIT:  # the node sleeps until an arrival or the wake-up time
+            wall = min([step.wake_ns] + [t for t, _ in inbox[:1]])
+    return [s for s in samples if start < s.stamp_ns <= window.end_ns + 5 * period], plant
+
+
+def test_a_lockstep_throw_does_not_depend_on_how_fast_the_sender_runs(base: P.Params) -> None:
+    n = 150
+    rng = np.random.default_rng(11)
+    timeout = int(base.plant["command_timeout"] * NS_PER_S)
+    prompt, _ = run_lockstep_throw(base, [0] * (n + 1))
+    # A sender taking up to 90 % of the command timeout per command, at random.
+    slow, plant = run_lockstep_throw(base, list(rng.integers(0, int(0.9 * timeout), n + 1)))
+    assert len(prompt) == n + 5 and slow == prompt  # every sample equal, to the last bit
+    assert max(s.theta for s in slow) > 0.05  # the commands moved the arm
+    assert plant.counters.late_commands == 0 and plant.counters.command_timeouts == 0
+
+
+def test_a_plan_that_arrives_after_its_start_makes_late_commands_counted(
+        base: P.Params) -> None:
+    # The factor-0 race: the plant idled past the plan's start before the plan came. The
+    # commands for the ticks already simulated apply late (counted); from the tick the
+    # plan reached the plant on, lockstep again: no timeout.
+    late_by = 4
+    samples, plant = run_lockstep_throw(base, [0] * 101, late_plan_ticks=late_by)
+    period = dt_ns(plant)
+    assert plant.counters.late_commands == 2 * late_by  # both channels
+    assert plant.max_command_lateness_ns == late_by * period
+    assert plant.counters.command_timeouts == 0
+    on_time, _ = run_lockstep_throw(base, [0] * 101)
+    assert samples[late_by:] != on_time[late_by:]  # the throw was degraded, and it says so
+
+
+def test_a_window_too_far_ahead_or_backwards_is_refused(base: P.Params) -> None:
+    plant = make_plant(base)
+    now = plant.time_ns
+    assert Window(now, now + NS_PER_S).problem(now) == ""
+    assert "before it starts" in Window(now, now - 1).problem(now)
+    assert "ahead" in Window(now + MAX_COMMAND_LEAD_NS + 1, now + MAX_COMMAND_LEAD_NS + 2).problem(
+        now)
+    plant.reject_plan("plan without points")
+    assert plant.counters.rejected_plans == 1 and plant.last_rejection == "plan without points"
