@@ -452,6 +452,19 @@ class Plant:
 
     # ------------------------------------------------------------------ physics
 
+    def settle(self) -> Sample:
+        """The current sample with the inputs held from its time on, taking the commands
+        that came since the last tick (state and measurement unchanged). A lockstep plant
+        publishes this just before the tick, once the tick's commands are in, so that the
+        sample is the same however late they came."""
+        self._select()
+        p_ref, tau_m = self._held
+        sample = self._sample
+        if (sample.p_ref, sample.tau_m) != (p_ref, tau_m):
+            self._sample = sample._replace(p_ref=float(p_ref), tau_m=float(tau_m),
+                                           effort=float(tau_m + sample.tau_p))
+        return self._sample
+
     def tick(self) -> Sample:
         """Advance the physics by exactly one control period and return the new sample."""
         cfg = self._config
@@ -513,6 +526,7 @@ class Plant:
         tick on (counted), unless the inputs held are the safe command already (an orderly
         end, e.g. a stream that ended with it). Returns True if the safe state began."""
         before = self.counters.command_timeouts
+        self._select()  # what came for earlier ticks (late) says whether the stream ended safe
         self._end_stream(f"no command for the tick at t = {self.time:.3f} s after waiting "
                          f"{waited_ns / NS_PER_S:.3f} s of wall time (lockstep, timeout "
                          f"{self._config.command_timeout:g} s)")
@@ -586,7 +600,8 @@ class Window(NamedTuple):
 
 
 class Lockstep:
-    """When a lockstep plant simulates its next tick, the one starting at its time t_k.
+    """When a lockstep plant simulates its next tick, the one starting at its time t_k
+    (and publishes the sample at t_k, then /clock = t_k, just before it).
 
     Let c_k = t_k - extra_delay_ticks * period, the stamp of the commands the tick applies.
 
@@ -674,11 +689,13 @@ class Lockstep:
     def advance(self, plant: Plant, wall_ns: Callable[[], int], max_ticks: int,
                 before_step: Callable[[], None] | None = None,
                 on_sample: Callable[[Sample], None] | None = None) -> tuple[list[Sample], Step]:
-        """Simulate the ticks this rule allows now, at most ``max_ticks``; returns their
-        samples and the step that stopped it (TICK: more is due at once). A TIME_OUT is
-        applied to ``plant`` on the way. ``before_step()`` runs before each decision (the
-        node takes the commands already delivered), ``on_sample(sample)`` after each tick
-        (the node publishes it); ``wall_ns()`` reads the wall clock."""
+        """Simulate the ticks this rule allows now, at most ``max_ticks``; returns the
+        samples at their starts and the step that stopped it (TICK: more is due at once).
+        Each tick's sample, with the inputs it holds (:meth:`Plant.settle`), goes to
+        ``on_sample(sample)`` (the node publishes it, then /clock) just before the tick is
+        simulated. A TIME_OUT is applied to ``plant`` on the way. ``before_step()`` runs
+        before each decision (the node takes the commands already delivered);
+        ``wall_ns()`` reads the wall clock."""
         samples: list[Sample] = []
         while len(samples) < max_ticks:
             if before_step is not None:
@@ -689,9 +706,10 @@ class Lockstep:
             if step.action == TIME_OUT:
                 plant.time_out(step.waited_ns)
                 continue
-            samples.append(plant.tick())
+            samples.append(plant.settle())
             if on_sample is not None:
                 on_sample(samples[-1])
+            plant.tick()
         return samples, Step(TICK)
 
 

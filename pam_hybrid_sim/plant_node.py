@@ -61,7 +61,6 @@ from pam_hybrid_sim.plant import (
     LOCKSTEP,
     NS_PER_S,
     TICK,
-    WAIT,
     Lockstep,
     Mismatch,
     Plant,
@@ -138,10 +137,10 @@ class PlantNode(Node):
         # Which process this is: a planner tells a restarted plant from a live one by it.
         self._instance = f"{os.getpid()}-{self._wall_ns()}"
         self._max_lag_ns = 0  # wall mode: worst lateness of a tick since the last reset
+        self._clock_ns: int | None = None  # lockstep: the time last published on /clock
         if self._lockstep is not None:
             # Time starts now, once built (loading the physics kernels takes seconds).
             self._plant.reanchor(self._wall_ns(), jump=False)
-            self._pub_clock.publish(clock_msg(self._plant.time_ns))
         self._publish_diagnostics()
         cfg = self._plant.config
         mismatch = asdict(Mismatch.from_section(self._store.section))
@@ -197,10 +196,10 @@ class PlantNode(Node):
 
     def _on_lockstep_timer(self) -> None:
         step = self._run_lockstep()
-        if step is not None and step.action == WAIT and step.for_commands:
+        if step is not None and step.for_commands and self._clock_ns is not None:
             # Waiting on the sender, which acts on /clock: repeat it (best effort, so one
             # sample may be lost; a repeat of the same time moves no clock).
-            self._pub_clock.publish(clock_msg(self._plant.time_ns))
+            self._pub_clock.publish(clock_msg(self._clock_ns))
 
     def _run_lockstep(self) -> Step | None:
         """Simulate what the lockstep rule allows now; None if a run is in progress (a
@@ -330,6 +329,7 @@ class PlantNode(Node):
         if self._lockstep is not None:
             # After the samples: a node that sees time t has been sent the samples at t.
             self._pub_clock.publish(clock_msg(sample.stamp_ns))
+            self._clock_ns = sample.stamp_ns
 
     def _after_change(self, force: bool = False) -> None:
         """Log the plant's events once and publish diagnostics if a counter changed (the

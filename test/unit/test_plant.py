@@ -594,7 +594,9 @@ def test_lockstep_at_factor_zero_runs_as_fast_as_allowed_in_batches(base: P.Para
     samples, step = clock.advance(plant, lambda: 0, 50)
     # No wall time passed, yet 50 ticks: and the batch ends with "more is due".
     assert len(samples) == 50 and step.action == TICK
-    assert [s.stamp_ns for s in samples] == [T0 + k * dt_ns(plant) for k in range(1, 51)]
+    # Each sample is published at its tick's start, before the tick is simulated.
+    assert [s.stamp_ns for s in samples] == [T0 + k * dt_ns(plant) for k in range(50)]
+    assert plant.time_ns == T0 + 50 * dt_ns(plant)
 
 
 def test_lockstep_publishes_exact_clock_stamps_one_period_per_tick(base: P.Params) -> None:
@@ -609,7 +611,7 @@ def test_lockstep_publishes_exact_clock_stamps_one_period_per_tick(base: P.Param
     clock.advance(plant, lambda: 0, 300,
                   on_sample=lambda s: published.append(ns_from_time(clock_msg(s.stamp_ns).clock)))
     period = dt_ns(plant)
-    assert published == [odd_anchor + k * period for k in range(1, 301)]
+    assert published == [odd_anchor + k * period for k in range(300)]
     assert float(published[-1] / NS_PER_S) * NS_PER_S != published[-1]  # ns, not float s
 
 
@@ -710,54 +712,57 @@ def test_a_timeout_on_the_safe_command_is_an_orderly_end(base: P.Params) -> None
     assert not plant.counters.safe_state and plant.pop_events() == []
 
 
-def run_lockstep_throw(base: P.Params, delays_ns: list[int], late_plan_ticks: int = 0,
-                       **overrides) -> tuple[list, Plant]:
+def run_lockstep_throw(base: P.Params, delays_ns: list[int], late_plan_ticks: int | None = None,
+                       lead_ticks: int = 1, **overrides) -> tuple[list, Plant]:
     """A throw of ``len(delays_ns) - 1`` commands (then the safe command) through a lockstep
-    plant at factor 0, as the node runs it. The sender answers the sample stamped t
-    with the command stamped t, ``delays_ns[k]`` of wall time later. ``late_plan_ticks``:
-    the plan reaches the plant that many ticks after its start (the sender streams from
-    its start as planned). Returns the samples from the start on, and the plant."""
+    plant at factor 0, driven as the node drives it, by a sender like the planner: on each
+    sample (then /clock) at t it releases the commands stamped up to t + ``lead_ticks``
+    periods, command k reaching the plant ``delays_ns[k]`` of wall time later (in order).
+    ``late_plan_ticks``: the plan (and with it the sender) reaches the plant only when its
+    time is that many ticks past the start (None: known from the beginning). Returns the
+    samples from the start to a little after the end, and the plant."""
     plant, clock = lockstep_plant(base, 0.0, **overrides)
     period, n = dt_ns(plant), len(delays_ns) - 1
     u = np.vstack([command_sequence(n), np.zeros((1, 2))])
     start = plant.time_ns + 10 * period
     window = Window(start, start + n * period)
-    if not late_plan_ticks:
+    wall, released, last_clock = 0, 0, plant.time_ns - period
+    inbox: list[tuple[int, int]] = []  # (arrival wall ns, k), in order
+    if late_plan_ticks is None:
         clock.expect(window)
-    wall = 0
-    inbox: list[tuple[int, int]] = []  # (arrival wall ns, k)
+
+    def release(up_to_ns: int) -> None:
+        nonlocal released
+        while released <= n and start + released * period <= up_to_ns:
+            arrival = max([wall + delays_ns[released]] + [t for t, _ in inbox[-1:]])
+            inbox.append((arrival, released))
+            released += 1
 
     def deliver() -> None:  # the node's take-delivered: what has arrived by now
+        if clock.window is None and plant.time_ns >= start + late_plan_ticks * period:
+            clock.expect(window)
+            release(last_clock + lead_ticks * period)
         while inbox and inbox[0][0] <= wall:
             _, k = inbox.pop(0)
             plant.command_pressure(None, u[k, 0], stamp_ns=start + k * period)
             plant.command_torque(None, u[k, 1], stamp_ns=start + k * period)
 
-    def sender(sample) -> None:  # the sample at start + k dt prompts command k
-        k = (sample.stamp_ns - start) // period
-        if clock.window is None:
-            if sample.stamp_ns == start + late_plan_ticks * period:
-                # The plan is in at last, and with it the sender (it runs no faster): the
-                # commands due by now come at once.
-                clock.expect(window)
-                inbox.extend((wall, j) for j in range(k))
-            else:
-                return
-        if 0 <= k <= n:
-            inbox.append((wall + delays_ns[k], k))
-            inbox.sort()
+    def sender(sample) -> None:
+        nonlocal last_clock
+        last_clock = sample.stamp_ns
+        if clock.window is not None:
+            release(sample.stamp_ns + lead_ticks * period)
 
     def read_wall() -> int:
         return wall
 
     samples: list = []
-    sender(plant.sample)
     while plant.time_ns <= window.end_ns + 5 * period:
         got, step = clock.advance(plant, read_wall, 50, before_step=deliver, on_sample=sender)
         samples += got
         if step.action == WAIT:  # the node sleeps until an arrival or the wake-up time
             wall = min([step.wake_ns] + [t for t, _ in inbox[:1]])
-    return [s for s in samples if start < s.stamp_ns <= window.end_ns + 5 * period], plant
+    return [s for s in samples if start <= s.stamp_ns <= window.end_ns + 5 * period], plant
 
 
 def test_a_lockstep_throw_does_not_depend_on_how_fast_the_sender_runs(base: P.Params) -> None:
@@ -767,9 +772,20 @@ def test_a_lockstep_throw_does_not_depend_on_how_fast_the_sender_runs(base: P.Pa
     prompt, _ = run_lockstep_throw(base, [0] * (n + 1))
     # A sender taking up to 90 % of the command timeout per command, at random.
     slow, plant = run_lockstep_throw(base, list(rng.integers(0, int(0.9 * timeout), n + 1)))
-    assert len(prompt) == n + 5 and slow == prompt  # every sample equal, to the last bit
-    assert max(s.theta for s in slow) > 0.05  # the commands moved the arm
+    assert len(prompt) == n + 6 and slow == prompt  # every sample equal, to the last bit
+    # Each sample holds the command stamped at its time (the plan's u_k), and moved the arm.
+    u = command_sequence(n)
+    assert [(s.p_ref, s.tau_m) for s in slow[:n]] == [tuple(row) for row in u]
+    assert max(s.theta for s in slow) > 0.05
     assert plant.counters.late_commands == 0 and plant.counters.command_timeouts == 0
+
+
+def test_a_sender_without_lead_starves_the_lockstep_plant(base: P.Params) -> None:
+    # The protocol needs commands one period ahead: /clock t comes only once the commands
+    # for t are in, so a sender that waits for t to send them waits for ever -- the plant
+    # times out (and the commands that then come are late).
+    _, plant = run_lockstep_throw(base, [0] * 51, lead_ticks=0)
+    assert plant.counters.command_timeouts >= 1 and plant.counters.late_commands >= 1
 
 
 def test_a_plan_that_arrives_after_its_start_makes_late_commands_counted(
@@ -784,7 +800,8 @@ def test_a_plan_that_arrives_after_its_start_makes_late_commands_counted(
     assert plant.max_command_lateness_ns == late_by * period
     assert plant.counters.command_timeouts == 0
     on_time, _ = run_lockstep_throw(base, [0] * 101)
-    assert samples[late_by:] != on_time[late_by:]  # the throw was degraded, and it says so
+    assert samples[:late_by] != on_time[:late_by]  # the first ticks ran without commands
+    assert samples[late_by].tau_m == on_time[late_by].tau_m  # then the plan's commands
 
 
 def test_a_window_too_far_ahead_or_backwards_is_refused(base: P.Params) -> None:
