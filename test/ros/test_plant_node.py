@@ -2,28 +2,33 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import resource
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from builtin_interfaces.msg import Time
 
 from pam_hybrid_control.config import params as P
 from pam_hybrid_msgs_py import (
+    CLOCK,
     DIAGNOSTICS,
     JOINT_NAME,
     JOINT_STATES,
     MOTOR_COMMAND,
     PAM_PRESSURE,
+    PLAN_REFERENCE,
     PLANT_NODE,
     PRESSURE_COMMAND,
     RESET,
     motor_command_msg,
     ns_from_time,
     pressure_msg,
+    time_from_ns,
+    trajectory_msg,
 )
 from pam_hybrid_testing.ros_harness import START_TIMEOUT, NodeProcess, RosTestClient
 
@@ -33,10 +38,7 @@ TIMEOUT_NS = int(round(DEFAULTS.plant["command_timeout"] * 1e9))
 
 
 ns = ns_from_time
-
-
-def time_msg(stamp_ns: int) -> Time:
-    return Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
+time_msg = time_from_ns
 
 
 def diag_values(msg) -> dict[str, str]:
@@ -59,7 +61,12 @@ def send(client: RosTestClient, stamp_ns: int, p_ref_mpa: float | None = None,
 
 @pytest.fixture(scope="module")
 def plant(ros_client: RosTestClient, node_log_dir: Path) -> Iterator[NodeProcess]:
-    proc = NodeProcess("pam_hybrid_sim.plant_node", node_log_dir, name="plant").start()
+    # Wall mode: these tests are about its real-time timing (locked to the wall clock,
+    # silence measured in plant time). No params file, so that -p wins: a params file's
+    # values for the node beat -p's (ROS: node-specific over wildcard); the defaults come
+    # from the packaged YAML all the same.
+    proc = NodeProcess("pam_hybrid_sim.plant_node", node_log_dir, name="plant",
+                       params_file=None, params={"clock.mode": "wall"}).start()
     try:
         for topic in (JOINT_STATES, PAM_PRESSURE, DIAGNOSTICS):
             ros_client.subscribe(topic)
@@ -284,8 +291,12 @@ def _locked_kb(proc: NodeProcess) -> int:
                     if line.startswith("VmLck:")))
 
 
-def test_the_plant_locks_its_memory_and_unlocks_on_request(
+def test_the_plant_locks_its_memory_on_request_only(
         plant: NodeProcess, ros_client: RosTestClient) -> None:
+    assert DEFAULTS.plant["lock_memory"] is False
+    assert _locked_kb(plant) == 0  # the default: nothing locked
+    [result] = ros_client.set_parameters(PLANT_NODE, {"lock_memory": True})
+    assert result.successful and plant.running
     soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
     if os.geteuid() == 0 or soft == resource.RLIM_INFINITY:
         assert _locked_kb(plant) > 50_000  # every mapped page, libraries included
@@ -295,11 +306,190 @@ def test_the_plant_locks_its_memory_and_unlocks_on_request(
     [result] = ros_client.set_parameters(PLANT_NODE, {"lock_memory": False})
     assert result.successful, result.reason
     assert _locked_kb(plant) == 0
-    [result] = ros_client.set_parameters(PLANT_NODE, {"lock_memory": True})
-    assert result.successful and plant.running
 
 
 def test_sigterm_stops_the_node_cleanly(plant: NodeProcess) -> None:
     assert plant.stop() == 0
     log = plant.log_text()
     assert "Traceback" not in log and "never retrieved" not in log
+
+
+# ------------------------------------------------------------------------------- lockstep
+# A second plant, in lockstep, under its own namespace (its topics never meet the wall-mode
+# plant's; /clock is absolute, and only this one publishes it).
+
+LOCKSTEP_NS = "/lockstep"
+# Wall time the lockstep plant waits for a tick's commands: generous, so that this test
+# client, starved on a busy machine, is not taken for a stopped stream.
+LOCKSTEP_TIMEOUT = 1.0
+LS_JOINT_STATES, LS_DIAGNOSTICS, LS_PRESSURE_COMMAND, LS_MOTOR_COMMAND, LS_PLAN = (
+    dataclasses.replace(topic, name=f"{LOCKSTEP_NS}/{topic.name}")
+    for topic in (JOINT_STATES, DIAGNOSTICS, PRESSURE_COMMAND, MOTOR_COMMAND, PLAN_REFERENCE))
+LS_RESET = (RESET.type, f"{LOCKSTEP_NS}{RESET.full_name}")
+LS_NODE = f"{LOCKSTEP_NS.strip('/')}/{PLANT_NODE}"
+
+
+@pytest.fixture(scope="module")
+def lockstep(ros_client: RosTestClient, node_log_dir: Path) -> Iterator[NodeProcess]:
+    started_ns = time.time_ns()
+    proc = NodeProcess("pam_hybrid_sim.plant_node", node_log_dir, name="plant_lockstep",
+                       params_file=None,  # so that -p wins (see the wall-mode fixture)
+                       params={"clock.mode": "lockstep", "clock.real_time_factor": 1.0,
+                               "command_timeout": LOCKSTEP_TIMEOUT},
+                       ros_args=["-r", f"__ns:={LOCKSTEP_NS}"]).start()
+    proc.started_ns = started_ns  # type: ignore[attr-defined]
+    try:
+        for topic in (CLOCK, LS_JOINT_STATES, LS_DIAGNOSTICS):
+            ros_client.subscribe(topic)
+        ros_client.wait_for_service(LS_RESET, START_TIMEOUT, process=proc)
+        ros_client.wait_for_messages(CLOCK, 1, START_TIMEOUT, process=proc)
+        for topic in (LS_PRESSURE_COMMAND, LS_MOTOR_COMMAND, LS_PLAN):
+            ros_client.wait_for_subscribers(topic)
+        yield proc
+    finally:
+        if proc.running:
+            proc.stop()
+
+
+def clock_now(client: RosTestClient, plant: NodeProcess) -> int:
+    """The lockstep plant's newest time [ns] (its newest /clock)."""
+    return ns(client.newest(CLOCK, process=plant).clock)
+
+
+def wait_clock(client: RosTestClient, plant: NodeProcess, at_least_ns: int) -> None:
+    client.wait_for_messages(CLOCK, 1, timeout=30, process=plant,
+                             predicate=lambda m: ns(m.clock) >= at_least_ns)
+
+
+def ls_diagnostics(client: RosTestClient, plant: NodeProcess, since_ns: int,
+                   predicate=lambda values: True) -> dict[str, str]:
+    """The lockstep plant's counters, stamped at or after plant time ``since_ns``."""
+    [msg] = client.wait_for_messages(
+        LS_DIAGNOSTICS, 1, timeout=30, process=plant,
+        predicate=lambda m: ns(m.header.stamp) >= since_ns and predicate(diag_values(m)))
+    return diag_values(msg)
+
+
+def ls_send(client: RosTestClient, stamp_ns: int, p_ref_mpa: float, tau_m: float) -> None:
+    msg = pressure_msg(0.0, p_ref_mpa)
+    msg.header.stamp = time_msg(stamp_ns)
+    client.publish(LS_PRESSURE_COMMAND, msg)
+    msg = motor_command_msg(0.0, tau_m)
+    msg.header.stamp = time_msg(stamp_ns)
+    client.publish(LS_MOTOR_COMMAND, msg)
+
+
+def ls_plan(client: RosTestClient, plant: NodeProcess, ticks_ahead: int,
+            n: int) -> tuple[int, dict[str, str]]:
+    """Reset the lockstep plant and announce a throw of ``n`` commands (then the safe
+    command) starting ``ticks_ahead`` ticks from now; returns its start [ns] and the
+    counters once the plant has the plan."""
+    assert client.call(LS_RESET, process=plant).success
+    start = clock_now(client, plant) + ticks_ahead * DT_NS
+    plan = trajectory_msg(0.0, DT_NS * 1e-9, [JOINT_NAME], [[0.0]] * (n + 1))
+    plan.header.stamp = time_msg(start)
+    client.publish(LS_PLAN, plan)
+    values = ls_diagnostics(client, plant, 0, lambda v: int(v["window_start_ns"]) == start)
+    assert int(values["window_end_ns"]) == start + n * DT_NS
+    return start, values
+
+
+def test_lockstep_plant_publishes_its_time_on_clock(lockstep: NodeProcess,
+                                                    ros_client: RosTestClient) -> None:
+    clocks = [ns(m.clock) for m in ros_client.wait_for_messages(CLOCK, 100, timeout=60,
+                                                                process=lockstep)]
+    steps = [b - a for a, b in zip(clocks, clocks[1:], strict=False)]
+    # Exactly one period per tick (best effort: a sample this client lost is a gap of
+    # whole periods, never a fraction).
+    assert all(s > 0 and s % DT_NS == 0 for s in steps), sorted(set(steps))[:10]
+    assert sum(s == DT_NS for s in steps) >= 0.9 * len(steps)
+    # Its time began at the wall time of its start-up, and idles no faster than the wall.
+    assert lockstep.started_ns <= clocks[0] <= clocks[-1] <= time.time_ns()
+    # /clock t follows the samples stamped t (they are sent first, on a reliable stream).
+    joints = ros_client.wait_for_messages(LS_JOINT_STATES, 1, process=lockstep,
+                                          predicate=lambda m: ns(m.header.stamp) >= clocks[-1])
+    stamps = {ns(m.header.stamp) for m in ros_client.messages(LS_JOINT_STATES)}
+    assert set(clocks) <= stamps and joints
+    values = ls_diagnostics(ros_client, lockstep, clocks[-1])
+    assert values["clock_mode"] == "lockstep" and values["real_time_factor"] == "1.0"
+
+
+def test_lockstep_plant_waits_for_the_command_stream(lockstep: NodeProcess,
+                                                     ros_client: RosTestClient) -> None:
+    n = 60
+    start, before = ls_plan(ros_client, lockstep, 50, n)
+    # It idles up to the start, then holds its clock for the first command: the last
+    # sample it publishes is the one before the window.
+    wait_clock(ros_client, lockstep, start - DT_NS)
+    ros_client.spin_for(0.3 * LOCKSTEP_TIMEOUT)  # a slow sender: observe nothing moves
+    assert clock_now(ros_client, lockstep) == start - DT_NS
+    assert max(ns(m.header.stamp) for m in ros_client.messages(LS_JOINT_STATES)) < start
+    # Stream as the planner does: command k released on /clock start + (k - 1) dt.
+    torque = [0.01 * (k % 30) for k in range(n)] + [0.0]  # the last: the safe command
+    for k in range(n + 1):
+        wait_clock(ros_client, lockstep, start + (k - 1) * DT_NS)
+        ls_send(ros_client, start + k * DT_NS, 0.0, torque[k])
+    end = start + n * DT_NS
+    ros_client.wait_for_messages(LS_JOINT_STATES, 1, process=lockstep,
+                                 predicate=lambda m: ns(m.header.stamp) > end)
+    throw = {ns(m.header.stamp): m for m in ros_client.messages(LS_JOINT_STATES)
+             if start <= ns(m.header.stamp) <= end}
+    # Every tick of the window, each holding the torque stamped for it (no muscle torque
+    # at P = 0, so the effort is tau_m exactly): none applied late, none waited out.
+    assert sorted(throw) == [start + k * DT_NS for k in range(n + 1)]
+    assert [throw[start + k * DT_NS].effort[0] for k in range(n + 1)] == torque
+    after = ls_diagnostics(ros_client, lockstep, end)
+    assert after["late_commands"] == before["late_commands"]
+    assert after["command_timeouts"] == before["command_timeouts"]
+    assert after["safe_state"] == "false" and after["max_command_lateness_ns"] == "0"
+
+
+def test_lockstep_stream_that_stops_goes_safe_after_the_wall_timeout_and_time_goes_on(
+        lockstep: NodeProcess, ros_client: RosTestClient) -> None:
+    start, before = ls_plan(ros_client, lockstep, 25, 200)
+    said = lockstep.log_text().count("wall time (lockstep")
+    sent = 20
+    for k in range(sent):
+        wait_clock(ros_client, lockstep, start + (k - 1) * DT_NS)
+        ls_send(ros_client, start + k * DT_NS, 0.3, 0.5)
+    last_sent = time.monotonic()
+    stopped_at = start + sent * DT_NS  # the tick whose commands never come
+    values = ls_diagnostics(ros_client, lockstep, stopped_at, lambda v: v["safe_state"] == "true")
+    # The plant waited command_timeout of wall time (it cannot have begun before our last
+    # command), then went safe at that very tick, counted once.
+    assert time.monotonic() - last_sent >= LOCKSTEP_TIMEOUT
+    assert int(values["safe_since_ns"]) == stopped_at
+    assert int(values["command_timeouts"]) == int(before["command_timeouts"]) + 1
+    assert float(values["held_p_ref_pa"]) == 0.0 and float(values["held_tau_m_nm"]) == 0.0
+    # And its clock moves on (inside the window still) at the idle pace: vented, no torque.
+    wait_clock(ros_client, lockstep, stopped_at + 25 * DT_NS)
+    after = [m for m in ros_client.messages(LS_JOINT_STATES)
+             if stopped_at <= ns(m.header.stamp) <= stopped_at + 25 * DT_NS]
+    assert len(after) >= 20 and all(m.effort[0] == 0.0 for m in after)
+    assert lockstep.log_text().count("wall time (lockstep") == said + 1
+
+
+def test_lockstep_plant_at_factor_zero_still_serves_and_keeps_its_mode(
+        lockstep: NodeProcess, ros_client: RosTestClient) -> None:
+    [result] = ros_client.set_parameters(LS_NODE, {"clock.real_time_factor": 0.0})
+    assert result.successful, result.reason
+    try:
+        # As fast as it can, in batches: services are still answered, and its clock still
+        # steps one period per tick.
+        response = ros_client.call(LS_RESET, process=lockstep)
+        assert response.success
+        joints = ros_client.wait_for_messages(LS_JOINT_STATES, 250, timeout=60,
+                                              process=lockstep)
+        stamps = [ns(m.header.stamp) for m in joints]
+        steps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+        # (A gap could only be samples this client's reader queue dropped while starved.)
+        assert all(s > 0 and s % DT_NS == 0 for s in steps), sorted(set(steps))[:10]
+        assert sum(s == DT_NS for s in steps) >= 0.9 * len(steps)
+        values = ls_diagnostics(ros_client, lockstep, stamps[-1])
+        assert values["real_time_factor"] == "0.0"
+        # The clock's owner cannot be switched while running (time would jump).
+        [result] = ros_client.set_parameters(LS_NODE, {"clock.mode": "wall"})
+        assert not result.successful and "'clock.mode'" in result.reason
+    finally:
+        [result] = ros_client.set_parameters(LS_NODE, {"clock.real_time_factor": 1.0})
+        assert result.successful, result.reason
