@@ -42,6 +42,7 @@ from dataclasses import dataclass, fields
 from typing import Any, NamedTuple
 
 import numpy as np
+from numba import njit
 
 from pam_hybrid_control.config.params import CLOCK_MODES, PLANNER_SCHEMA, ParameterError, Params
 from pam_hybrid_control.model.arm import (
@@ -51,6 +52,7 @@ from pam_hybrid_control.model.arm import (
     THETA,
     THETA_DOT,
     ArmModel,
+    ForceLaw,
     arm_model_from_params,
     pam_torque,
     plant_force_law,
@@ -220,6 +222,7 @@ class Plant:
         self.last_rejection = ""  # why the last refused command was refused
         self._events: list[str] = []
         self._arm = arm
+        self._law = plant_force_law(arm)
         self._config = config
         self._anchor_ns = int(now_ns)
         self._ticks_since_anchor = 0
@@ -359,6 +362,7 @@ class Plant:
         old = self._config
         time_ns = self.time_ns
         self._arm, self._config = arm, config
+        self._law = plant_force_law(arm)
         if config.period_ns != old.period_ns:
             self._anchor_ns = time_ns if now_ns is None else int(now_ns)
             self._ticks_since_anchor = 0
@@ -471,20 +475,14 @@ class Plant:
         self._select()  # late arrivals stamped for the current time still count
         p_ref = min(max(self._held[P_REF_CHANNEL], 0.0), cfg.p_ref_max)
         tau_m = min(max(self._held[TAU_CHANNEL], -cfg.tau_max), cfg.tau_max)
-        u = np.array([p_ref, tau_m])
-        h = cfg.period / cfg.substeps
-        law = plant_force_law(self._arm)
-        x = self._x
-        for _ in range(cfg.substeps):
-            # The model's RK4 step (the valve lag's t_c taken afresh at each substep, the
-            # exact force law); the hard stops act between substeps, within the period.
-            x = self._stops(rk4_step(x, u, h, self._arm, law))
-        self._x = x
+        self._x, tau_p = plant_period(self._x, np.array([p_ref, tau_m]), cfg.period / cfg.substeps,
+                                      cfg.substeps, cfg.theta_lower, cfg.theta_upper, self._arm,
+                                      self._law)
         self._ticks_since_anchor += 1
         self.counters.ticks += 1
         self._select()
         self._check_timeout()
-        self._sample = self._make_sample()
+        self._sample = self._make_sample(tau_p)
         return self._sample
 
     def advance_to(self, now_ns: int, max_ticks: int | None = None,
@@ -500,16 +498,6 @@ class Plant:
                 before_tick()
             samples.append(self.tick())
         return samples
-
-    def _stops(self, x: np.ndarray) -> np.ndarray:
-        cfg = self._config
-        if x[THETA] <= cfg.theta_lower:
-            x[THETA] = cfg.theta_lower
-            x[THETA_DOT] = max(x[THETA_DOT], 0.0)
-        elif x[THETA] >= cfg.theta_upper:
-            x[THETA] = cfg.theta_upper
-            x[THETA_DOT] = min(x[THETA_DOT], 0.0)
-        return x
 
     def _check_timeout(self) -> None:
         if not self._active:
@@ -544,9 +532,11 @@ class Plant:
         self.counters.safe_state = True
         self._events.append(f"{why}: safe state, P_ref = 0 (vent), tau_m = 0")
 
-    def _make_sample(self) -> Sample:
+    def _make_sample(self, tau_p: float | None = None) -> Sample:
+        """The sample of the current state; ``tau_p`` [N m] there if known already."""
         x = self._x
-        tau_p = pam_torque(x[PRESSURE], x[THETA], self._arm, plant_force_law(self._arm))[0]
+        if tau_p is None:
+            tau_p = pam_torque(x[PRESSURE], x[THETA], self._arm, self._law)[0]
         noise = self._config.pressure_noise_pa
         measured = x[PRESSURE] + (mpa_from_pa(self._rng.normal(0.0, noise)) if noise > 0 else 0.0)
         p_ref, tau_m = self._held
@@ -711,6 +701,24 @@ class Lockstep:
                 on_sample(samples[-1])
             plant.tick()
         return samples, Step(TICK)
+
+
+@njit(cache=True)
+def plant_period(x: np.ndarray, u: np.ndarray, h: float, substeps: int, theta_lower: float,
+                 theta_upper: float, arm: ArmModel, law: ForceLaw) -> tuple[np.ndarray, float]:
+    """One control period with the inputs ``u`` (2,) held: the model's RK4 step of ``h`` [s]
+    per substep (the valve lag's t_c taken afresh at each, the exact force law) and the
+    hard stops [rad] between substeps. Returns the new state (3,) and tau_p [N m] there.
+    One compiled call per tick: calling the model per substep cost most of a tick."""
+    for _ in range(substeps):
+        x = rk4_step(x, u, h, arm, law)
+        if x[THETA] <= theta_lower:
+            x[THETA] = theta_lower
+            x[THETA_DOT] = max(x[THETA_DOT], 0.0)
+        elif x[THETA] >= theta_upper:
+            x[THETA] = theta_upper
+            x[THETA_DOT] = min(x[THETA_DOT], 0.0)
+    return x, pam_torque(x[PRESSURE], x[THETA], arm, law)[0]
 
 
 def _to_ns(stamp: float | None, stamp_ns: int | None) -> int | None:
