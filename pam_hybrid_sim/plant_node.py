@@ -55,6 +55,7 @@ from pam_hybrid_msgs_py import (
     parse_motor_command,
     parse_pressure,
     pressure_msg,
+    recorder_qos,
     time_from_ns,
 )
 from pam_hybrid_sim.plant import (
@@ -109,10 +110,14 @@ class PlantNode(Node):
         self._plant = Plant.from_sections(self._store.shared, self._store.section,
                                           now_ns=self._wall_ns())
         self._store.on_change(self._on_parameters)
+        # Lockstep idle time may run many ticks per wall second: a reader whose DDS thread
+        # stalls is served again from the writer's history, so keep as many samples as a
+        # recorder's reader holds (depth does not affect QoS compatibility).
+        sample_qos = recorder_qos if self._clock_mode == LOCKSTEP else (lambda t: t.qos)
         self._pub_joint = self.create_publisher(JOINT_STATES.type, JOINT_STATES.name,
-                                                JOINT_STATES.qos)
+                                                sample_qos(JOINT_STATES))
         self._pub_pressure = self.create_publisher(PAM_PRESSURE.type, PAM_PRESSURE.name,
-                                                   PAM_PRESSURE.qos)
+                                                   sample_qos(PAM_PRESSURE))
         self._pub_diag = self.create_publisher(DIAGNOSTICS.type, DIAGNOSTICS.name,
                                                DIAGNOSTICS.qos)
         self._command_subs = [
