@@ -13,8 +13,8 @@ timed out waiting for commands nor skipped time during it.
 
 Applied motor torque: the plant holds, at each tick, the newest command whose
 stamp has come, saturated to its limit. The tracker does the same from the
-commands it saw: tau_m applied at step k = the newest motor command stamped
-<= t_k (plus a tolerance of 1e-3 periods for float stamps), clipped to
+commands it saw: tau_m applied at step k = the newest motor command due at t_k
+by the plant's own rule (:func:`pam_hybrid_msgs_py.wire.command_due`), clipped to
 +-tau_motor_max, 0 before any command. It cannot see a deliberate plant delay
 or the plant's safe state; the plant counters (``command_timeouts``) in the
 summary tell when the latter happened. The measured PAM torque is then
@@ -31,9 +31,7 @@ from typing import Any
 
 import numpy as np
 
-# Stamps are floats of ROS time; a command stamped for a tick is "due" at that
-# tick even if rounding put it a hair later.
-_STAMP_TOLERANCE = 1e-3
+from pam_hybrid_msgs_py.wire import command_due, json_safe
 
 # Plant counters whose increase during a throw goes into the summary.
 COUNTERS = ("saturations", "rejected_commands", "command_timeouts", "clock_jumps", "resets")
@@ -49,22 +47,28 @@ class PlanError(ValueError):
     """A plan (event plus trajectories) that cannot be tracked."""
 
 
-def json_safe(value: Any) -> Any:
-    """``value`` with numpy scalars/arrays turned into plain Python and NaN/inf into None."""
-    if isinstance(value, dict):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return json_safe(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        value = float(value)
-        return value if math.isfinite(value) else None
-    return value
+def same_step(t_a: float, t_b: float, period: float) -> bool:
+    """True if times ``t_a`` and ``t_b`` [s] fall on the same step of a ``period`` [s] grid
+    (less than half a period apart): e.g. a plan message and the started event of one throw."""
+    return abs(t_a - t_b) <= 0.5 * period
+
+
+def counters_from_status(status: dict[str, str] | None) -> dict[str, int] | None:
+    """The :data:`COUNTERS` in the plant's diagnostics key/values (those that are integers),
+    or None when the message held no plant status."""
+    if status is None:
+        return None
+    counters = {}
+    for key in COUNTERS:
+        try:
+            counters[key] = int(status[key])
+        except (KeyError, ValueError):
+            continue
+    return counters
+
+
+def _ns(seconds: float) -> int:
+    return round(seconds * 1e9)
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -170,7 +174,7 @@ def plan_from_messages(event: dict[str, Any], reference: dict[str, Any] | None,
     if len(reference["positions"]) < n_points:
         raise PlanError(f"plan reference has {len(reference['positions'])} points, "
                         f"the event says {n_points}")
-    if abs(reference["start"] - start) > 0.5 * period:
+    if not same_step(reference["start"], start, period):
         raise PlanError(f"plan reference starts at {reference['start']:.6f} s, the event at "
                         f"{start:.6f} s: not the same throw")
     theta = _column(reference["positions"], 0, n_points, "plan reference positions")
@@ -180,7 +184,7 @@ def plan_from_messages(event: dict[str, Any], reference: dict[str, Any] | None,
     pressure = np.full(n_points, np.nan)
     pressure_command = np.full(n_points, np.nan)
     tau_p = np.full(n_points, np.nan)
-    if pam is not None and abs(pam["start"] - start) <= 0.5 * period:
+    if pam is not None and same_step(pam["start"], start, period):
         names = list(pam["joint_names"])
         for channel, target, convert in ((pam_channels[0], pressure, pressure_to_mpa),
                                          (pam_channels[1], pressure_command, pressure_to_mpa),
@@ -223,8 +227,8 @@ class ThrowTracker:
         self._effort = np.full(n_points, np.nan)
         self._pressure = np.full(n_points, np.nan)
         self._pressure_stamp = np.full(n_points, np.nan)
-        self._motor: list[tuple[float, float]] = []  # (stamp, tau_m), sorted by stamp
-        self._valve: list[tuple[float, float]] = []  # (stamp, P_ref MPa), sorted by stamp
+        self._motor: list[tuple[int, float]] = []  # (stamp ns, tau_m), sorted by stamp
+        self._valve: list[tuple[int, float]] = []  # (stamp ns, P_ref MPa), sorted by stamp
         self._counters_start: dict[str, int] | None = None
         self._counters_end: dict[str, int] | None = None
         self.end_reason: str | None = None
@@ -277,9 +281,9 @@ class ThrowTracker:
             self._pressure[k] = pressure_mpa
 
     @staticmethod
-    def _insert(commands: list[tuple[float, float]], stamp: float, value: float) -> None:
+    def _insert(commands: list[tuple[int, float]], stamp: float, value: float) -> None:
         if math.isfinite(stamp) and math.isfinite(value):
-            bisect.insort(commands, (stamp, value))
+            bisect.insort(commands, (_ns(stamp), value))
 
     def add_motor_command(self, stamp: float, tau_m: float) -> None:
         """Add a motor command (N m) stamped with the time it applies at. Non-finite
@@ -324,8 +328,12 @@ class ThrowTracker:
         """Every plan step (0..N) has a measured state."""
         return self.samples == self.plan.horizon + 1
 
-    def _held(self, commands: list[tuple[float, float]], t: float) -> float:
-        i = bisect.bisect_right(commands, (t + _STAMP_TOLERANCE * self.plan.period, math.inf))
+    @staticmethod
+    def _held(commands: list[tuple[int, float]], t: float) -> float:
+        """The value of the newest command due at time ``t`` [s], NaN before the first."""
+        tick_ns = _ns(t)
+        # Sorted by stamp, so the commands due at the tick come first.
+        i = bisect.bisect_left(commands, True, key=lambda c: not command_due(c[0], tick_ns))
         return commands[i - 1][1] if i > 0 else math.nan
 
     def applied_motor_torque(self) -> np.ndarray:

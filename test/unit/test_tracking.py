@@ -12,9 +12,11 @@ from pam_hybrid_control.analysis.tracking import (
     CSV_COLUMNS,
     PlanError,
     ThrowTracker,
-    json_safe,
+    counters_from_status,
     plan_from_messages,
+    same_step,
 )
+from pam_hybrid_msgs_py.wire import STAMP_TOLERANCE_NS, json_safe, to_json
 
 START = 100.0
 PERIOD = 0.004
@@ -255,5 +257,40 @@ def test_counters_of_a_restarted_plant_count_from_the_restart():
 
 def test_json_safe_handles_numpy_and_non_finite_values():
     value = json_safe({"a": np.float64(1.5), "b": np.array([1.0, np.inf]), "c": (np.int64(2),),
-                       "d": np.bool_(True), "e": -math.inf})
-    assert value == {"a": 1.5, "b": [1.0, None], "c": [2], "d": True, "e": None}
+                       "d": np.bool_(True), "e": -math.inf, 3: np.float32(0.5)})
+    assert value == {"a": 1.5, "b": [1.0, None], "c": [2], "d": True, "e": None, "3": 0.5}
+    assert type(value["c"][0]) is int and type(value["d"]) is bool
+
+
+def test_to_json_writes_nan_and_inf_as_null_and_refuses_what_json_cannot_hold():
+    text = to_json({"nan": math.nan, "inf": np.float64(np.inf), "row": np.array([np.nan, 2.0]),
+                    "n": np.int32(7), "ok": np.bool_(False)})
+    assert text == '{"nan": null, "inf": null, "row": [null, 2.0], "n": 7, "ok": false}'
+    with pytest.raises(TypeError, match="set"):
+        to_json({"a": {1, 2}})
+
+
+def test_same_step_is_within_half_a_period():
+    assert same_step(START, START + 0.5 * PERIOD, PERIOD)
+    assert same_step(START + 0.49 * PERIOD, START, PERIOD)
+    assert not same_step(START, START + 0.51 * PERIOD, PERIOD)
+    assert not same_step(START, START - 0.51 * PERIOD, PERIOD)
+
+
+def test_counters_from_status_keeps_the_integer_counters():
+    status = {"saturations": "4", "command_timeouts": "x", "ticks": "9", "resets": "1"}
+    assert counters_from_status(status) == {"saturations": 4, "resets": 1}
+    assert counters_from_status(None) is None
+
+
+def test_held_commands_follow_the_plants_stamp_tolerance():
+    # A command stamped a little after a tick is that tick's while within the plant's
+    # tolerance (float stamps), the next tick's beyond it.
+    tolerance = STAMP_TOLERANCE_NS * 1e-9
+    tracker = ThrowTracker(make_plan())
+    tracker.add_motor_command(START + PERIOD + 0.8 * tolerance, 1.5)
+    tracker.add_motor_command(START + 3 * PERIOD + 1.2 * tolerance, -0.5)
+    tracker.add_pressure_command(START + 2 * PERIOD + 0.8 * tolerance, 0.3)
+    np.testing.assert_array_equal(tracker.applied_motor_torque(), [0.0, 1.5, 1.5, 1.5, -0.5])
+    held = tracker.held_pressure_command()
+    assert np.isnan(held[:2]).all() and list(held[2:]) == [0.3, 0.3, 0.3]
