@@ -9,8 +9,10 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from pam_hybrid_control.model.arm import P_REF, PRESSURE, TAU_MOTOR, THETA  # noqa: E402
+from pam_hybrid_control.recording.files import atomic_write_with  # noqa: E402
 from pam_hybrid_control.throw.cold_start import Plan  # noqa: E402
 
 MODE_COLORS = {"pressure": "tab:blue", "torque": "tab:red"}
@@ -19,7 +21,6 @@ MODE_COLORS = {"pressure": "tab:blue", "torque": "tab:red"}
 def plot_plans(plans: list[Plan], path: str | Path, title: str = "") -> Path:
     """The paper's Fig. 4 layout: angle with targets, P and P_ref, tau_p, tau_m,
     every plan overlaid. Writes a PNG at ``path`` (atomically) and returns it."""
-    path = Path(path)
     fig, axes = plt.subplots(4, 1, figsize=(8, 10), sharex=True)
     for plan in plans:
         t_x = np.arange(plan.horizon + 1) * plan.period
@@ -47,11 +48,9 @@ def plot_plans(plans: list[Plan], path: str | Path, title: str = "") -> Path:
     return save_figure(fig, path)
 
 
-def save_figure(fig, path: Path) -> Path:
-    """Write a figure next to its final name, then rename: never a half-written PNG."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f".{path.name}.partial")
-    fig.savefig(partial, dpi=110, format="png")
-    plt.close(fig)
-    partial.replace(path)
-    return path
+def save_figure(fig: Figure, path: str | Path) -> Path:
+    """Write a figure as a PNG at ``path`` atomically (never a half-written PNG) and close it."""
+    try:
+        return atomic_write_with(path, lambda handle: fig.savefig(handle, dpi=110, format="png"))
+    finally:
+        plt.close(fig)

@@ -1,16 +1,18 @@
-"""The record of one throw: an MCAP bag, summary.json, tracking.csv and tracking.png.
+"""The record of one throw: an MCAP bag, summary.json and the caller's files.
 
 Pure Python (no rclpy): the node hands over CDR bytes (from
-``rclpy.serialization.serialize_message``) and plain dicts.
+``rclpy.serialization.serialize_message``), plain dicts and the bytes of the
+other files; the record knows nothing of what they mean (the monitor's are
+made by :mod:`pam_hybrid_control.analysis.tracking_files`).
 
 Layout, under ``record_dir`` (default ``runs/``)::
 
     <UTC time>_<mode>/
         bag/<name>_0.mcap     every project topic, CDR, ros2msg schemas (rosbag2 layout)
         bag/metadata.yaml     rosbag2 bag metadata (version 8, Jazzy), for ``ros2 bag info``
-        summary.json          the throw summary (tracking.ThrowTracker.summary + record_path)
-        tracking.csv          one row per plan step (tracking.CSV_COLUMNS, units in the names)
-        tracking.png          plan vs measured angle, pressure, torques and error
+        summary.json          the caller's summary + record_path, bag_path, bag_messages
+        <name>                each file the caller gives to finalise (the monitor:
+                              tracking.csv, tracking.png)
 
 Files appear complete or not at all: everything is written into the hidden
 folder ``.<name>.partial/``, each file fsynced, and the folder renamed to
@@ -36,7 +38,7 @@ import os
 import re
 import shutil
 import sys
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -47,14 +49,17 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 
-from pam_hybrid_control.analysis.tracking import CSV_COLUMNS, json_safe
+from pam_hybrid_control.recording.files import atomic_write, fsync_dir
+from pam_hybrid_msgs_py.wire import json_safe, to_json
 
 __all__ = ["ThrowRecord", "RecordError", "message_definition", "type_hash", "qos_profile_yaml",
-           "recover_partials", "record_name", "PARTIAL_SUFFIX", "BAG_FOLDER", "ROS_DISTRO"]
+           "recover_partials", "record_name", "csv_bytes", "PARTIAL_SUFFIX", "BAG_FOLDER",
+           "SUMMARY_FILE", "ROS_DISTRO"]
 
 PARTIAL_SUFFIX = ".partial"
 UNRECOVERABLE_SUFFIX = ".unrecoverable"
 BAG_FOLDER = "bag"
+SUMMARY_FILE = "summary.json"
 ROS_DISTRO = "jazzy"
 # rosbag2's metadata version in Jazzy (offered_qos_profiles as a YAML string).
 BAG_METADATA_VERSION = 8
@@ -194,21 +199,6 @@ def qos_profile_yaml(qos: dict[str, Any] | None) -> str:
 
 # -- file helpers ------------------------------------------------------------------------
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_file(path: Path, data: bytes) -> None:
-    with open(path, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-
-
 def record_name(mode: str, when: datetime | None = None) -> str:
     """``<UTC time>_<mode>``, e.g. ``2025-01-31T12-00-00.123Z_pressure`` (no colons: safe on
     every file system; sorts by time)."""
@@ -316,8 +306,7 @@ class _Bag:
             self._handle.close()
         metadata = _bag_metadata(self.file_name, self.topics, self.start_ns, self.end_ns,
                                  self.compression)
-        _write_file(self.folder / "metadata.yaml", metadata.encode())
-        _fsync_dir(self.folder)
+        atomic_write(self.folder / "metadata.yaml", metadata)
 
     def discard(self) -> None:
         """Close the file without finishing it (after a write error)."""
@@ -359,8 +348,7 @@ class ThrowRecord:
             self.partial_path.mkdir()
             self._created = True
             if started is not None:
-                _write_file(self.partial_path / "event.json",
-                            json.dumps(json_safe(started)).encode())
+                atomic_write(self.partial_path / "event.json", to_json(started))
             self._bag = _Bag(self.partial_path / BAG_FOLDER, self.name, compression)
         except (OSError, ValueError) as err:
             self._fail("cannot create the record folder", err)
@@ -427,34 +415,30 @@ class ThrowRecord:
             self._fail("cannot write the bag", err)
 
     def finalise(self, summary: dict[str, Any],
-                 rows: Iterable[dict[str, Any]] | None = None) -> Path | None:
-        """Close the bag, write summary.json (with ``record_path``), tracking.csv and
-        tracking.png, then rename the folder to its final name. Returns the final path,
-        or None after an error (see :attr:`error`); never raises for I/O."""
+                 files: Mapping[str, bytes] | None = None) -> Path | None:
+        """Close the bag, write summary.json (``summary`` with ``record_path``, ``bag_path``
+        and ``bag_messages``) and ``files`` (file name -> bytes), then rename the folder
+        to its final name. Returns the final path, or None after an error (see
+        :attr:`error`); never raises for I/O."""
         if not self.ok or self._bag is None:
             return None
         final = self.record_dir / self.name
-        rows = list(rows or [])
+        files = dict(files or {})
+        reserved = {SUMMARY_FILE, BAG_FOLDER}.intersection(files)
+        if reserved:
+            raise ValueError(f"the record writes {sorted(reserved)} itself")
         try:
             self._bag.close()
             summary = dict(summary)
             summary["record_path"] = str(final.resolve())
             summary["bag_path"] = str((final / BAG_FOLDER).resolve())
             summary["bag_messages"] = self.message_counts
-            png, plot_error = _render_png(rows, summary)
-            if plot_error:
-                summary["plot_error"] = plot_error
-            files = {"summary.json": (json.dumps(json_safe(summary), indent=2,
-                                                 allow_nan=False) + "\n").encode(),
-                     "tracking.csv": _csv_bytes(rows)}
-            if png is not None:
-                files["tracking.png"] = png
+            atomic_write(self.partial_path / SUMMARY_FILE, to_json(summary, indent=2) + "\n")
             for file_name, data in files.items():
-                _write_file(self.partial_path / file_name, data)
+                atomic_write(self.partial_path / file_name, data)
             (self.partial_path / "event.json").unlink(missing_ok=True)
-            _fsync_dir(self.partial_path)
             os.rename(self.partial_path, final)
-            _fsync_dir(self.record_dir)
+            fsync_dir(self.record_dir)
         except (OSError, ValueError) as err:
             self._fail("cannot finalise the record", err)
             return None
@@ -470,62 +454,17 @@ class ThrowRecord:
             shutil.rmtree(self.partial_path, ignore_errors=True)
 
 
-def _csv_bytes(rows: list[dict[str, Any]]) -> bytes:
+def csv_bytes(columns: Sequence[str], rows: Iterable[Mapping[str, Any]]) -> bytes:
+    """A CSV table: a header of ``columns``, then one line per row (keys not in
+    ``columns`` left out); None as an empty cell, floats as ``repr`` (exact)."""
     text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=list(CSV_COLUMNS), extrasaction="ignore",
+    writer = csv.DictWriter(text, fieldnames=list(columns), extrasaction="ignore",
                             lineterminator="\n")
     writer.writeheader()
     for row in rows:
         writer.writerow({k: ("" if v is None else repr(v) if isinstance(v, float) else v)
                          for k, v in row.items()})
     return text.getvalue().encode()
-
-
-def _render_png(rows: list[dict[str, Any]], summary: dict[str, Any]) -> tuple[bytes | None,
-                                                                             str | None]:
-    """tracking.png as bytes (matplotlib Agg, no global pyplot state), or (None, why)."""
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-    except ImportError as err:
-        return None, f"matplotlib unavailable: {err}"
-    try:
-        def col(name: str) -> list[float]:
-            return [float("nan") if r.get(name) is None else r[name] for r in rows]
-
-        t = col("t_s")
-        fig = Figure(figsize=(9.0, 10.0), dpi=100, layout="constrained")
-        FigureCanvasAgg(fig)
-        axes = fig.subplots(4, 1, sharex=True)
-        axes[0].plot(t, col("theta_planned_rad"), "k--", label="planned")
-        axes[0].plot(t, col("theta_measured_rad"), "C0", label="measured")
-        axes[0].set_ylabel("theta [rad]")
-        axes[1].plot(t, col("P_planned_MPa"), "k--", label="P planned")
-        axes[1].plot(t, col("P_measured_MPa"), "C1", label="P measured")
-        axes[1].plot(t, col("P_ref_commanded_MPa"), "C2", lw=0.8, label="P_ref commanded")
-        axes[1].set_ylabel("pressure [MPa]")
-        axes[2].plot(t, col("tau_m_planned_Nm"), "k--", label="tau_m planned")
-        axes[2].plot(t, col("tau_m_applied_Nm"), "C3", label="tau_m applied")
-        axes[2].plot(t, col("tau_p_planned_Nm"), "k:", label="tau_p planned")
-        axes[2].plot(t, col("tau_p_measured_Nm"), "C4", label="tau_p measured")
-        axes[2].set_ylabel("torque [N m]")
-        axes[3].plot(t, [v * 1e3 for v in col("error_theta_rad")], "C5")
-        axes[3].set_ylabel("e_theta [mrad]")
-        axes[3].set_xlabel("time since start [s]")
-        for ax in axes[:3]:
-            ax.legend(loc="best", fontsize="small")
-        for ax in axes:
-            ax.grid(True, alpha=0.3)
-        mean = summary.get("mean_abs_error_theta_rad")
-        fig.suptitle(f"throw {summary.get('throw_id')} ({summary.get('mode')}, "
-                     f"{summary.get('execution')}): mean |e_theta| = "
-                     + (f"{mean * 1e3:.3f} mrad" if mean is not None else "n/a")
-                     + ("" if summary.get("complete") else "  [incomplete]"))
-        buffer = io.BytesIO()
-        fig.savefig(buffer, format="png")
-        return buffer.getvalue(), None
-    except Exception as err:  # a plotting bug must not cost the record
-        return None, f"plot failed: {type(err).__name__}: {err}"
 
 
 # -- recovery of a killed monitor's records ----------------------------------------------
@@ -615,12 +554,10 @@ def recover_partials(record_dir: str | os.PathLike[str], log: Log | None = None)
                 "start_time": event.get("start_time"),
                 "plan": event.get("plan"),
             }
-            _write_file(partial / "summary.json",
-                        (json.dumps(json_safe(summary), indent=2) + "\n").encode())
+            atomic_write(partial / SUMMARY_FILE, to_json(summary, indent=2) + "\n")
             (partial / "event.json").unlink(missing_ok=True)
-            _fsync_dir(partial)
             os.rename(partial, final)
-            _fsync_dir(root)
+            fsync_dir(root)
             log(f"recovered the record of a stopped monitor: {final} ({count} messages, "
                 "complete: false)")
             recovered.append(final)

@@ -53,6 +53,7 @@ from pam_hybrid_control.analysis.tracking import (
     ThrowTracker,
     plan_from_messages,
 )
+from pam_hybrid_control.analysis.tracking_files import tracking_files
 from pam_hybrid_control.config import params as P
 from pam_hybrid_control.recording.record import ThrowRecord, recover_partials
 from pam_hybrid_control.ros.parameters import declare_node_parameters, run_node
@@ -544,7 +545,8 @@ class MonitorNode(Node):
                 self._jobs.task_done()
 
     def _finalise(self, record: ThrowRecord, summary: dict[str, Any], rows: list) -> None:
-        path = record.finalise(summary, rows)
+        summary, files = tracking_files(summary, rows)
+        path = record.finalise(summary, files)
         if path is not None:
             summary = dict(record.written_summary or summary)
             self.get_logger().info(f"record written: {path}")

@@ -20,10 +20,10 @@ from mcap_ros2.reader import read_ros2_messages
 from rclpy.serialization import serialize_message
 from std_msgs.msg import String
 
-from pam_hybrid_control.analysis.tracking import CSV_COLUMNS
 from pam_hybrid_control.recording.record import (
     BAG_FOLDER,
     ThrowRecord,
+    csv_bytes,
     message_definition,
     recover_partials,
     type_hash,
@@ -101,7 +101,7 @@ def test_bag_reads_back_with_schemas_and_rosbag2_metadata(tmp_path):
     record.write("/" + PLAN_EVENTS.name, serialize_message(String(data='{"event": "x"}')),
                  T0_NS - 8)
     record.write("/" + DIAGNOSTICS.name, serialize_message(diagnostics(42)), T0_NS + 5)
-    path = record.finalise({"throw_id": "t1", "mode": "pressure", "complete": True}, [])
+    path = record.finalise({"throw_id": "t1", "mode": "pressure", "complete": True})
     assert path is not None and record.error is None
     assert path.name == "2025-01-31T12-00-00.123Z_pressure"
     bag = path / BAG_FOLDER / f"{path.name}_0.mcap"
@@ -157,30 +157,44 @@ def test_bag_reads_back_with_schemas_and_rosbag2_metadata(tmp_path):
     assert info["duration"]["nanoseconds"] == 19 * 4_000_000 + 1 + 10
 
 
-def test_finalise_is_atomic_and_writes_summary_csv_png(tmp_path):
+def test_finalise_is_atomic_and_writes_the_summary_and_the_callers_files(tmp_path):
     record = open_record(tmp_path)
     record.write("/joint_states", serialize_message(joint_state_msg(1.0, 0.0, 0.0, 0.0)), T0_NS)
     # While open: only the hidden partial folder exists.
     assert [p.name for p in tmp_path.iterdir()] == [".2025-01-31T12-00-00.123Z_pressure.partial"]
-    rows = [{c: float(k) for c in CSV_COLUMNS} | {"k": k} for k in range(5)]
-    path = record.finalise({"throw_id": "t1", "complete": False, "x": float("nan")}, rows)
+    path = record.finalise({"throw_id": "t1", "complete": False, "x": float("nan")},
+                           {"table.csv": b"a,b\n1,2\n", "figure.png": b"\x89PNG"})
     assert path is not None
     assert [p.name for p in tmp_path.iterdir()] == [path.name]
-    assert sorted(p.name for p in path.iterdir()) == ["bag", "summary.json", "tracking.csv",
-                                                      "tracking.png"]
+    # Nothing else: no event.json, no partial files of the atomic writes.
+    assert sorted(p.name for p in path.iterdir()) == ["bag", "figure.png", "summary.json",
+                                                      "table.csv"]
     summary = json.loads((path / "summary.json").read_text())
     assert summary["record_path"] == str(path.resolve()) and summary["x"] is None
     assert summary["complete"] is False and summary["bag_messages"]["/joint_states"] == 1
-    with open(path / "tracking.csv") as handle:
-        table = list(csv.DictReader(handle))
-    assert len(table) == 5 and list(table[0]) == list(CSV_COLUMNS)
-    assert float(table[3]["theta_measured_rad"]) == 3.0
-    assert (path / "tracking.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert summary["bag_path"] == str((path / BAG_FOLDER).resolve())
+    assert record.written_summary == summary
+    assert (path / "table.csv").read_bytes() == b"a,b\n1,2\n"
+    assert (path / "figure.png").read_bytes() == b"\x89PNG"
     # A second record at the same instant gets a name of its own.
     other = open_record(tmp_path)
     assert other.name == path.name + "-2"
     other.abandon()
     assert [p.name for p in tmp_path.iterdir()] == [path.name]
+
+
+def test_finalise_refuses_files_that_would_overwrite_its_own(tmp_path):
+    record = open_record(tmp_path)
+    with pytest.raises(ValueError, match="summary.json"):
+        record.finalise({"throw_id": "t1"}, {"summary.json": b"{}"})
+
+
+def test_csv_bytes_writes_the_given_columns_exactly():
+    rows = [{"k": 0, "x": 0.1, "y": None, "extra": 5}, {"k": 1, "x": 1e-17, "y": 2.5}]
+    text = csv_bytes(("k", "x", "y"), rows).decode()
+    assert text == "k,x,y\n0,0.1,\n1,1e-17,2.5\n"
+    table = list(csv.DictReader(text.splitlines()))
+    assert float(table[1]["x"]) == 1e-17 and table[0]["y"] == ""
 
 
 CRASH = textwrap.dedent("""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
 
@@ -16,6 +18,7 @@ from pam_hybrid_control.analysis.tracking import (
     plan_from_messages,
     same_step,
 )
+from pam_hybrid_control.analysis.tracking_files import tracking_files
 from pam_hybrid_msgs_py.wire import STAMP_TOLERANCE_NS, json_safe, to_json
 
 START = 100.0
@@ -294,3 +297,25 @@ def test_held_commands_follow_the_plants_stamp_tolerance():
     np.testing.assert_array_equal(tracker.applied_motor_torque(), [0.0, 1.5, 1.5, 1.5, -0.5])
     held = tracker.held_pressure_command()
     assert np.isnan(held[:2]).all() and list(held[2:]) == [0.3, 0.3, 0.3]
+
+
+def test_tracking_files_hold_the_rows_as_csv_and_a_figure():
+    tracker = ThrowTracker(make_plan())
+    fill(tracker, skip=(2,))
+    tracker.close("finished")
+    summary, files = tracking_files(tracker.summary(), tracker.rows())
+    assert sorted(files) == ["tracking.csv", "tracking.png"] and "plot_error" not in summary
+    table = list(csv.DictReader(io.StringIO(files["tracking.csv"].decode())))
+    assert list(table[0]) == list(CSV_COLUMNS) and len(table) == N + 1
+    assert float(table[3]["error_theta_rad"]) == pytest.approx(-0.04)
+    assert table[2]["theta_measured_rad"] == ""  # not measured: an empty cell
+    assert files["tracking.png"][:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_figure_that_cannot_be_drawn_is_reported_and_the_csv_is_kept():
+    tracker = ThrowTracker(make_plan())
+    tracker.close("timeout")
+    rows = [dict(row, error_theta_rad="not a number") for row in tracker.rows()]
+    summary, files = tracking_files(tracker.summary(), rows)
+    assert sorted(files) == ["tracking.csv"]
+    assert summary["plot_error"].startswith("plot failed: TypeError")
