@@ -190,6 +190,7 @@ def test_a_throw_is_tracked_summarised_and_recorded(ros_client, node_process, tm
     assert summary["sum_abs_tau_m_Nm"] == pytest.approx(N * TAU_M)
     assert summary["saturations"] == 3 and summary["command_timeouts"] == 0
     assert summary["plan"] == {"status": "test", "iterations": 0}
+    assert summary["malformed_messages"] == 0 and summary["internal_errors"] == 0
 
     # The record folder, finalised (no partial left) and matching the service.
     [record] = records(root)
@@ -229,6 +230,11 @@ def test_sigterm_mid_throw_finalises_an_incomplete_readable_record(ros_client, n
     connect(ros_client, monitor)
     start = ros_client.node.get_clock().now().nanoseconds * 1e-9 + 0.3
     start_throw(ros_client, "throw-b", start, mode="torque")
+    # A joint state of another joint: malformed for us, recorded all the same (it comes
+    # before the plant's on the same topic, so it is in once their errors are).
+    stranger = joint_state_msg(start, 0.0, 0.0, 0.0)
+    stranger.name = ["another_joint"]
+    ros_client.publish(JOINT_STATES, stranger)
     play_plant(ros_client, start, range(25))
     wait_errors(ros_client, start, 25, monitor)
 
@@ -239,8 +245,9 @@ def test_sigterm_mid_throw_finalises_an_incomplete_readable_record(ros_client, n
     summary = json.loads((record / "summary.json").read_text())
     assert summary["complete"] is False and summary["end_reason"] == "stopped"
     assert summary["samples"] == 25 and summary["throw_id"] == "throw-b"
+    assert summary["malformed_messages"] == 1 and summary["internal_errors"] == 0
     counts = Counter(m.channel.topic for m in bag_messages(record))
-    assert counts["/joint_states"] == 25 and counts["/tracking/error"] == 25
+    assert counts["/joint_states"] == 26 and counts["/tracking/error"] == 25
     assert counts["/plan/events"] == 1
 
 
