@@ -207,7 +207,7 @@ CRASH = textwrap.dedent("""
     for t in TOPICS:
         done.add_topic("/" + t.name, t.type_name)
     done.write("/joint_states", serialize_message(joint_state_msg(1.0, 0.5, 0.0, 0.0)), 1)
-    assert done.finalise({"throw_id": "earlier", "complete": True}, []) is not None
+    assert done.finalise({"throw_id": "earlier", "complete": True}) is not None
     record = ThrowRecord(root, "pressure", started={"throw_id": "killed", "mode": "pressure"})
     for t in TOPICS:
         record.add_topic("/" + t.name, t.type_name)
@@ -264,7 +264,7 @@ def test_an_unwritable_record_dir_is_reported_once_and_never_raises(tmp_path):
     logs: list[str] = []
     record = open_record(blocker / "runs", log=logs.append)
     record.write("/joint_states", serialize_message(joint_state_msg(1.0, 0.0, 0.0, 0.0)), 1)
-    assert record.finalise({"complete": True}, []) is None
+    assert record.finalise({"complete": True}) is None
     assert not record.ok and "cannot create the record folder" in record.error
     assert "Not a directory" in record.error
     assert len(logs) == 1 and "summary is kept" in logs[0]
@@ -285,7 +285,7 @@ DISK_FULL = textwrap.dedent("""
     for k in range(5000):
         record.write("/joint_states",
                      serialize_message(joint_state_msg(1.0 + 0.004 * k, 0.0, 0.0, 0.0)), k)
-    print(record.finalise({"complete": True}, []), record.error, len(logs), sep="|")
+    print(record.finalise({"complete": True}), record.error, len(logs), sep="|")
 """)
 
 
