@@ -73,7 +73,8 @@ def main() -> int:
     args = parser.parse_args()
     params = load_params()
     warm = make_problem(throw_spec(params, "pressure"))
-    ilqg.solve(warm, np.zeros((warm.horizon, 2)), ilqg.Options(max_iterations=2))  # compile
+    ilqg.solve(warm, np.zeros((warm.horizon, 2)),  # compile
+               ilqg.Options(max_iterations=2, tolerance=0.0, gradient_tolerance=0.0))
     report = {}
     for mode in COST_MODES:
         print(f"[{mode}] cold start x{args.runs} ...", file=sys.stderr, flush=True)

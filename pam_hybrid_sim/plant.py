@@ -42,8 +42,8 @@ from pam_hybrid_control.model.arm import (
     arm_model_from_params,
     pam_torque,
     plant_force_law,
-    plant_step,
 )
+from pam_hybrid_control.model.integrators import plant_step
 
 __all__ = ["PlantConfig", "Sample", "Counters", "Plant", "STAMP_TOLERANCE_NS",
            "MAX_COMMAND_LEAD_NS", "plant_arm", "check_start_state"]

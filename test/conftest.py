@@ -54,6 +54,18 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo) -> Itera
 
 
 @pytest.fixture(scope="session")
+def default_plans() -> dict:
+    """The default throw (config/pam_hybrid.yaml) planned from a cold start in both
+    cost modes, once per session: ``{"pressure": Plan, "torque": Plan}``. Read-only:
+    a test that needs other parameters plans its own."""
+    from pam_hybrid_control.config.params import COST_MODES, load_params
+    from pam_hybrid_control.throw.cold_start import plan_throw
+
+    params = load_params()
+    return {mode: plan_throw(params, mode) for mode in COST_MODES}
+
+
+@pytest.fixture(scope="session")
 def ros_domain() -> int:
     """This run's ROS_DOMAIN_ID (already in os.environ)."""
     return ROS_DOMAIN_ID

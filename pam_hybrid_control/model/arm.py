@@ -1,11 +1,13 @@
-"""The PE-hybrid one-DoF arm: the one model the planner and the plant share.
+"""The PE-hybrid one-DoF arm: muscle, valve lag and the continuous dynamics
+with their derivatives, the one model the planner and the plant share
+(integrators in :mod:`pam_hybrid_control.model.integrators`).
 
 State ``x = [theta, theta_dot, P]`` (rad, rad/s, MPa) and input
 ``u = [P_ref, tau_m]`` (MPa, N m). Pressure is in MPa inside the model because
 the paper's fitted force curves (Table I) expect it; ROS topics carry Pa and
 :mod:`pam_hybrid_msgs_py` converts at the boundary.
 
-Equations (shared/MODEL.md sections 2 and 3, docs/model.md):
+Equations (docs/model.md):
 
 * contraction ``alpha = r (theta - theta_natural) / l_pam``            (eq. 5)
 * affine force ``F_lin = ((f_u - f_l) P + P_u f_l - P_l f_u) / (P_u - P_l)`` (eqs. 2-4)
@@ -27,8 +29,6 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from pam_hybrid_control.solver.linalg import matmul
-
 N_STATE = 3
 N_INPUT = 2
 THETA, THETA_DOT, PRESSURE = 0, 1, 2
@@ -44,15 +44,12 @@ FORCE_MODEL_NAMES = ("clamped", "paper_affine")
 class ForceLaw(NamedTuple):
     """How the muscle force is computed from F_lin (eq. 2).
 
-    ``kind`` is a FORCE_* code; ``width`` [N] is the softplus width eps_F;
-    ``affine_weight`` in [0, 1] blends the softplus with the unclamped F_lin,
-    ``w F_lin + (1 - w) softplus``: the planner's continuation starts from the
-    paper's affine model (w = 1), where the dead zone has a gradient.
+    ``kind`` is a FORCE_* code; ``width`` [N] is the softplus width eps_F
+    (used by FORCE_SOFTPLUS only).
     """
 
     kind: int
     width: float = 1.0
-    affine_weight: float = 0.0
 
 
 class ArmModel(NamedTuple):
@@ -85,6 +82,7 @@ class ArmModel(NamedTuple):
 # tanh instead of a sign, so that the integrator need not resolve stick-slip events).
 COULOMB_VELOCITY = 0.01
 
+
 def arm_model_from_params(model: dict) -> ArmModel:
     """Build the compiled-kernel constants from validated ``model.*`` parameters."""
     a_l, b_l, c_l = model["force_low_coeffs"]
@@ -112,14 +110,15 @@ def arm_model_from_params(model: dict) -> ArmModel:
 
 def plant_force_law(arm: ArmModel) -> ForceLaw:
     """The exact law of the arm's force model (the plant's)."""
-    return ForceLaw(arm.force_law, 1.0, 0.0)
+    return ForceLaw(arm.force_law, 1.0)
 
 
-def planner_force_law(arm: ArmModel, width: float, affine_weight: float = 0.0) -> ForceLaw:
-    """The law the planner differentiates: softplus of ``width`` [N] in place of the clamp."""
+def planner_force_law(arm: ArmModel, width: float) -> ForceLaw:
+    """The law the planner differentiates: softplus of ``width`` [N] in place of the clamp
+    (the paper's affine model has no clamp to smooth)."""
     if arm.force_law == FORCE_AFFINE:
-        return ForceLaw(FORCE_AFFINE, width, 1.0)
-    return ForceLaw(FORCE_SOFTPLUS, float(width), float(affine_weight))
+        return ForceLaw(FORCE_AFFINE, float(width))
+    return ForceLaw(FORCE_SOFTPLUS, float(width))
 
 
 # --------------------------------------------------------------------------
@@ -183,9 +182,6 @@ def muscle_force(pressure: float, theta: float, arm: ArmModel, law: ForceLaw):
     else:
         force = law.width * math.log1p(math.exp(z))
         slope = 1.0 / (1.0 + math.exp(-z))
-    w = law.affine_weight
-    force = w * f_lin + (1.0 - w) * force
-    slope = w + (1.0 - w) * slope
     return force, slope * d_p, slope * d_th
 
 
@@ -246,23 +242,6 @@ def dynamics(x: np.ndarray, u: np.ndarray, t_c: float, arm: ArmModel,
 
 
 @njit(cache=True)
-def _rk4(theta: float, theta_dot: float, pressure: float, p_ref: float, tau_m: float,
-         t_c: float, h: float, arm: ArmModel, law: ForceLaw):
-    """One classical RK4 step of length h [s] on scalars, inputs and t_c held."""
-    a1, b1, c1 = rates(theta, theta_dot, pressure, p_ref, tau_m, t_c, arm, law)
-    a2, b2, c2 = rates(theta + 0.5 * h * a1, theta_dot + 0.5 * h * b1, pressure + 0.5 * h * c1,
-                       p_ref, tau_m, t_c, arm, law)
-    a3, b3, c3 = rates(theta + 0.5 * h * a2, theta_dot + 0.5 * h * b2, pressure + 0.5 * h * c2,
-                       p_ref, tau_m, t_c, arm, law)
-    a4, b4, c4 = rates(theta + h * a3, theta_dot + h * b3, pressure + h * c3,
-                       p_ref, tau_m, t_c, arm, law)
-    w = h / 6.0
-    return (theta + w * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
-            theta_dot + w * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
-            pressure + w * (c1 + 2.0 * c2 + 2.0 * c3 + c4))
-
-
-@njit(cache=True)
 def dynamics_jacobians(x: np.ndarray, u: np.ndarray, t_c: float, arm: ArmModel,
                        law: ForceLaw):
     """f(x, u) and its analytic Jacobians df/dx (3, 3) and df/du (3, 2)."""
@@ -288,67 +267,6 @@ def dynamics_jacobians(x: np.ndarray, u: np.ndarray, t_c: float, arm: ArmModel,
     fu[THETA_DOT, TAU_MOTOR] = inv_i
     fu[PRESSURE, P_REF] = 1.0 / t_c
     return xdot, fx, fu
-
-
-# --------------------------------------------------------------------------
-# Discrete transitions
-
-
-@njit(cache=True)
-def rk4_step(x: np.ndarray, u: np.ndarray, h: float, arm: ArmModel,
-             law: ForceLaw) -> np.ndarray:
-    """The planner's step (MODEL.md 3): one RK4 step of length h [s], t_c fixed at start."""
-    t_c = lag_time_constant(x[PRESSURE], u[P_REF], arm)
-    out = np.empty(N_STATE)
-    out[THETA], out[THETA_DOT], out[PRESSURE] = _rk4(
-        x[THETA], x[THETA_DOT], x[PRESSURE], u[P_REF], u[TAU_MOTOR], t_c, h, arm, law)
-    return out
-
-
-@njit(cache=True)
-def rk4_step_jacobians(x: np.ndarray, u: np.ndarray, h: float, arm: ArmModel,
-                       law: ForceLaw):
-    """The planner's step and its exact Jacobians A (3, 3), B (3, 2).
-
-    Chain rule through the four stages: with x_i the stage points and F_i the
-    Jacobians of f there, dk_i = F_ix (dx_i) + F_iu, dx_i = I + c_i h dk_{i-1}.
-    """
-    t_c = lag_time_constant(x[PRESSURE], u[P_REF], arm)
-    eye = np.eye(N_STATE)
-    k1, f1x, f1u = dynamics_jacobians(x, u, t_c, arm, law)
-    k2, f2x, f2u = dynamics_jacobians(x + 0.5 * h * k1, u, t_c, arm, law)
-    k3, f3x, f3u = dynamics_jacobians(x + 0.5 * h * k2, u, t_c, arm, law)
-    k4, f4x, f4u = dynamics_jacobians(x + h * k3, u, t_c, arm, law)
-    d1x = f1x
-    d1u = f1u
-    d2x = matmul(f2x, eye + 0.5 * h * d1x)
-    d2u = f2u + 0.5 * h * matmul(f2x, d1u)
-    d3x = matmul(f3x, eye + 0.5 * h * d2x)
-    d3u = f3u + 0.5 * h * matmul(f3x, d2u)
-    d4x = matmul(f4x, eye + h * d3x)
-    d4u = f4u + h * matmul(f4x, d3u)
-    x_next = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    a = eye + (h / 6.0) * (d1x + 2.0 * d2x + 2.0 * d3x + d4x)
-    b = (h / 6.0) * (d1u + 2.0 * d2u + 2.0 * d3u + d4u)
-    return x_next, a, b
-
-
-@njit(cache=True)
-def plant_step(x: np.ndarray, u: np.ndarray, period: float, substeps: int,
-               arm: ArmModel) -> np.ndarray:
-    """The plant's step (MODEL.md 3): RK4 substeps of period/substeps, inputs held,
-    t_c re-evaluated at every substep, the exact force law of ``arm``."""
-    h = period / substeps
-    law = ForceLaw(arm.force_law, 1.0, 0.0)
-    theta, theta_dot, pressure = x[THETA], x[THETA_DOT], x[PRESSURE]
-    p_ref, tau_m = u[P_REF], u[TAU_MOTOR]
-    for _ in range(substeps):
-        t_c = lag_time_constant(pressure, p_ref, arm)
-        theta, theta_dot, pressure = _rk4(theta, theta_dot, pressure, p_ref, tau_m, t_c, h,
-                                          arm, law)
-    out = np.empty(N_STATE)
-    out[THETA], out[THETA_DOT], out[PRESSURE] = theta, theta_dot, pressure
-    return out
 
 
 @njit(cache=True)

@@ -32,7 +32,8 @@ from pam_hybrid_control.execution.controller import (
     lag_problem,
     plant_change,
 )
-from pam_hybrid_control.model.arm import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT, rk4_step
+from pam_hybrid_control.model.arm import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT
+from pam_hybrid_control.model.integrators import rk4_step
 from pam_hybrid_control.ros.parameters import declare_node_parameters, run_node
 from pam_hybrid_control.ros.queue import take_delivered
 from pam_hybrid_control.throw.cold_start import Plan, plan_throw

@@ -10,8 +10,12 @@ programming" (ICRA 2014):
   quadratic increase/decrease schedule;
 * backtracking line search on the closed-loop rollout, accepted when the actual
   cost reduction is a fair fraction of the expected one;
-* stops on relative cost change, on a small feed-forward step (the gradient
-  test) or on the iteration limit, with a status and a reason.
+* stops on relative cost change or on a small feed-forward step (the gradient
+  test): ``converged``; on the iteration limit: ``max_iterations``; when no
+  step reduces the cost even at the largest regularisation: ``stalled`` (a
+  point the solver cannot leave, not proven a minimum); when Q_uu cannot be
+  made positive definite or the start is not finite: ``failed``. Each with a
+  reason.
 
 A problem supplies two trajectory functions (compiled or not; the driver only
 calls them from Python):
@@ -37,8 +41,9 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from pam_hybrid_control.config.params import Params
+from pam_hybrid_control.solver.box_qp import box_qp
 from pam_hybrid_control.solver.linalg import (
-    cholesky,
     cholesky_solve,
     matmul,
     matmul_tn,
@@ -46,95 +51,6 @@ from pam_hybrid_control.solver.linalg import (
     matvec_t,
     quad_form,
 )
-
-# --------------------------------------------------------------------------
-# The box QP of the backward pass
-
-
-@njit(cache=True)
-def _masked(hessian: np.ndarray, free: np.ndarray) -> np.ndarray:
-    """H restricted to the free set, padded with identity rows/columns for the
-    clamped controls, so that one full-size factorisation serves the subset."""
-    n = hessian.shape[0]
-    out = np.zeros((n, n))
-    for i in range(n):
-        for j in range(n):
-            if free[i] and free[j]:
-                out[i, j] = hessian[i, j]
-        if not free[i]:
-            out[i, i] = 1.0
-    return out
-
-
-@njit(cache=True)
-def _clamped_set(x, grad, lower, upper):
-    n = x.shape[0]
-    clamped = np.zeros(n, dtype=np.bool_)
-    for i in range(n):
-        clamped[i] = (x[i] <= lower[i] and grad[i] > 0.0) or (x[i] >= upper[i] and grad[i] < 0.0)
-    return clamped
-
-
-@njit(cache=True)
-def _qp_value(hessian, gradient, x):
-    return x @ gradient + 0.5 * x @ matvec(hessian, x)
-
-
-@njit(cache=True)
-def box_qp(hessian: np.ndarray, gradient: np.ndarray, lower: np.ndarray,
-           upper: np.ndarray, x_init: np.ndarray, max_iter: int = 100):
-    """Minimise 0.5 x'Hx + g'x subject to lower <= x <= upper (projected Newton,
-    Tassa et al. 2014, Alg. 1).
-
-    Returns ``(x, free, chol, ok)``: the minimiser, a boolean mask of the
-    controls not held at a bound, the Cholesky factor of H on the free set
-    (identity on the clamped rows), and ok=False if that block is not positive
-    definite.
-    """
-    n = gradient.shape[0]
-    x = np.minimum(np.maximum(x_init, lower), upper)
-    value = _qp_value(hessian, gradient, x)
-    factored = np.zeros(n, dtype=np.bool_)  # the free set `chol` belongs to
-    chol = np.eye(n)
-    have_factor = False
-    for _ in range(max_iter):
-        grad = gradient + matvec(hessian, x)
-        clamped = _clamped_set(x, grad, lower, upper)
-        free = ~clamped
-        if not free.any():
-            break
-        if not have_factor or (free != factored).any():
-            chol, ok = cholesky(_masked(hessian, free))
-            if not ok:
-                return x, free, chol, False
-            factored, have_factor = free, True
-        if np.sqrt(np.sum((grad * free) ** 2)) < 1e-10:
-            break
-        # Newton step on the free set, clamped controls held where they are.
-        grad_clamped = (gradient + matvec(hessian, x * clamped)) * free
-        newton = cholesky_solve(chol, grad_clamped.reshape(n, 1))[:, 0]
-        search = (-newton - x) * free
-        descent = search @ grad
-        if descent >= -1e-15:
-            break
-        step = 1.0
-        candidate = np.minimum(np.maximum(x + search, lower), upper)
-        cand_value = _qp_value(hessian, gradient, candidate)
-        while (cand_value - value) / (step * descent) < 0.1 and step > 1e-20:
-            step *= 0.6
-            candidate = np.minimum(np.maximum(x + step * search, lower), upper)
-            cand_value = _qp_value(hessian, gradient, candidate)
-        improvement = value - cand_value
-        x, value = candidate, cand_value
-        if improvement < 1e-12 * (abs(value) + 1e-30):
-            break
-    # Free set and factor at the solution: the feedback gains need them.
-    free = ~_clamped_set(x, gradient + matvec(hessian, x), lower, upper)
-    if have_factor and not (free != factored).any():
-        return x, free, chol, True
-    chol, ok = cholesky(_masked(hessian, free))
-    return x, free, chol, ok
-
 
 # --------------------------------------------------------------------------
 # Trajectory kernels, generic over the problem's compiled functions
@@ -215,17 +131,27 @@ class Problem:
 
 @dataclass(frozen=True)
 class Options:
-    """Solver settings; defaults follow Tassa et al. 2014."""
+    """Solver settings. The stopping rules come from the parameters
+    (:meth:`from_params`); the regularisation schedule's defaults follow
+    Tassa et al. 2014 and are the algorithm's own constants."""
 
-    max_iterations: int = 300
-    tolerance: float = 1e-7  # relative cost change
-    gradient_tolerance: float = 1e-5  # mean max |k| / (|u| + 1)
+    max_iterations: int
+    tolerance: float  # relative cost change
+    gradient_tolerance: float  # mean max |k| / (|u| + 1)
     mu_init: float = 1e-6
     mu_min: float = 1e-8
     mu_max: float = 1e10
     mu_factor: float = 1.6
     accept_ratio: float = 1e-4  # actual / expected reduction
+    mu_converged: float = 1e-5  # the gradient test counts only below this regularisation
     line_search: tuple[float, ...] = tuple(10.0 ** np.linspace(0.0, -3.0, 11))
+
+    @classmethod
+    def from_params(cls, params: Params) -> Options:
+        """The stopping rules of ``solver.*`` (max_iterations, tolerance, gradient_tolerance)."""
+        p = params.planner
+        return cls(max_iterations=p["solver.max_iterations"], tolerance=p["solver.tolerance"],
+                   gradient_tolerance=p["solver.gradient_tolerance"])
 
 
 @dataclass
@@ -240,7 +166,7 @@ class Solution:
     cost: float
     cost_history: list[float]
     iterations: int
-    status: str  # converged | max_iterations | failed
+    status: str  # converged | max_iterations | stalled | failed
     reason: str
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -279,7 +205,7 @@ def rollout(problem: Problem, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, fl
                            problem.data)
 
 
-def solve(problem: Problem, u_init: np.ndarray, options: Options = Options(),
+def solve(problem: Problem, u_init: np.ndarray, options: Options,
           progress: Progress | None = None) -> Solution:
     """Run box-constrained iLQG from the controls ``u_init`` (N, m)."""
     timings = {"derivatives": 0.0, "backward": 0.0, "forward": 0.0}
@@ -317,7 +243,7 @@ def solve(problem: Problem, u_init: np.ndarray, options: Options = Options(),
             break
         k_ff, gains = new_k, new_gains
         step_size = float(np.mean(np.max(np.abs(k_ff) / (np.abs(us) + 1.0), axis=1)))
-        if step_size < options.gradient_tolerance and mu < 1e-5:
+        if step_size < options.gradient_tolerance and mu < options.mu_converged:
             status, reason = "converged", f"feed-forward step {step_size:.2e} below tolerance"
             break
         # Line search on the closed-loop rollout.
@@ -348,8 +274,8 @@ def solve(problem: Problem, u_init: np.ndarray, options: Options = Options(),
         else:
             mu, mu_factor = _increase(mu, mu_factor, options)
             if mu > options.mu_max:
-                status, reason = "converged", "no descent left (regularisation at its " \
-                                              "maximum): a local minimum"
+                status, reason = "stalled", "no step reduces the cost, even at the " \
+                                            f"largest regularisation (mu > {options.mu_max:g})"
                 break
     return Solution(xs, us, k_ff, gains, cost, history, iteration, status, reason, timings)
 

@@ -81,7 +81,7 @@ def cholesky(matrix: np.ndarray):
             for p in range(j):
                 s -= lower[i, p] * lower[j, p]
             if i == j:
-                if s <= 0.0:
+                if not s > 0.0:  # also NaN
                     return lower, False
                 lower[i, i] = np.sqrt(s)
             else:

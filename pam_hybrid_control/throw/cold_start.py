@@ -1,6 +1,6 @@
 """Plan the throw from a cold start: deterministic multi-start iLQG.
 
-Why starts are needed (shared/MODEL.md section 6, docs/model.md): below a
+Why starts are needed (docs/model.md): below a
 threshold pressure of about 0.68 MPa the muscle gives no force, so from zero
 controls a local solver sees no gradient towards the muscle and stays
 motor-only (J ~ 400, targets missed with the 2 N m motor). The planner
@@ -44,10 +44,9 @@ from pam_hybrid_control.model.arm import (
     plant_force_law,
 )
 from pam_hybrid_control.solver import ilqg
+from pam_hybrid_control.throw.cost import COST_TERM_NAMES, cost_terms
 from pam_hybrid_control.throw.problem import (
-    COST_TERM_NAMES,
     ThrowSpec,
-    cost_terms,
     make_problem,
     throw_linearize,
     throw_spec,
@@ -73,9 +72,7 @@ class Strategy:
     @classmethod
     def from_params(cls, params: Params, mode: str, dt: float) -> Strategy:
         p = params.planner
-        options = ilqg.Options(max_iterations=p["solver.max_iterations"],
-                               tolerance=p["solver.tolerance"],
-                               gradient_tolerance=p["solver.gradient_tolerance"])
+        options = ilqg.Options.from_params(params)
         stage = dataclasses.replace(options, tolerance=p["solver.stage_tolerance"])
         ranking = dataclasses.replace(options, tolerance=p["solver.ranking_tolerance"])
         lo, hi = p["solver.burst_min_duration"], p["solver.burst_max_duration"]
@@ -221,7 +218,7 @@ def plan_throw(params: Params, mode: str | None = None, progress: Progress | Non
     else:
         candidates = []
         for family in strategy.starts:
-            candidates += _STARTS[family](spec, strategy, progress, tally)
+            candidates += START_FUNCTIONS[family](spec, strategy, progress, tally)
     best = min(candidates, key=lambda c: c.cost if np.isfinite(c.cost) else np.inf)
     return Plan(mode=mode, spec=spec, solution=best.solution, candidates=candidates,
                 chosen=best.name, iterations=tally.iterations,
@@ -247,7 +244,7 @@ class _Tally:
 def _report(progress: Progress | None, stage: str) -> ilqg.Progress | None:
     if progress is None:
         return None
-    return lambda iteration, cost, mu: progress(stage, iteration, cost)
+    return lambda iteration, cost, _mu: progress(stage, iteration, cost)
 
 
 def _solve(name: str, spec: ThrowSpec, u0: np.ndarray, strategy: Strategy,
@@ -305,6 +302,8 @@ def _precharge(spec: ThrowSpec, strategy: Strategy, progress: Progress | None,
     return out
 
 
-_STARTS = {"motor_only": _motor_only, "terminal_burst": _terminal_burst,
-           "precharge": _precharge}
-START_FAMILIES = tuple(_STARTS)
+# The start function of each family named in config.params.START_FAMILIES (the schema's
+# choices of solver.starts.<mode>; a unit test checks that the two agree).
+START_FUNCTIONS = {"motor_only": _motor_only, "terminal_burst": _terminal_burst,
+                   "precharge": _precharge}
+

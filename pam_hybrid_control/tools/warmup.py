@@ -7,160 +7,109 @@ module so that the first test, node or tool start does not pay for it::
 
     python -m pam_hybrid_control.tools.warmup
 
-numba compiles per argument-type signature, so each kernel is called with the
-types the planner and the plant pass: every compiled function of
-:mod:`~pam_hybrid_control.model.arm` and :mod:`~pam_hybrid_control.throw.problem` is
-called once on tiny inputs chosen by its parameter names (``x``, ``u``,
-``arm``, ``law``, ``data``, ...), and a two-iteration iLQG solve of the real
-throw compiles the solver's loops for the throw's kernels. Only what exists is
-called and a failing call is reported, never fatal: the library evolves, and
-a renamed kernel must not break ``make setup`` (the tests will tell). The exit
-status is 1 only if the model cannot be imported.
+numba compiles per argument-type signature, so :func:`kernel_calls` lists,
+by name, every kernel that Python code calls, with arguments of the types the
+planner and the plant pass (kernels called only from other kernels are
+compiled with their callers). A kernel that fails to compile is reported and
+the exit status is 1: a broken kernel must stop ``make setup``, not surface in
+the first throw.
 """
 
 from __future__ import annotations
 
-import inspect
 import sys
 import time
 from collections.abc import Callable
-from types import ModuleType
 from typing import Any
 
 Thunk = Callable[[], Any]
 
 
-def _kernels(module: ModuleType) -> list[tuple[str, Any]]:
-    """The numba dispatchers defined in ``module`` (not imported into it)."""
-    found = []
-    for name, obj in vars(module).items():
-        py_func = getattr(obj, "py_func", None)
-        if py_func is not None and getattr(py_func, "__module__", None) == module.__name__:
-            found.append((name, obj))
-    return found
-
-
-def _arguments() -> dict[str, list[Any]]:
-    """Candidate values per parameter name; each list holds the variants to compile."""
+def kernel_calls() -> list[tuple[str, Thunk]]:
+    """(name, call) for every kernel entry point, on the default parameters."""
     import numpy as np
 
     from pam_hybrid_control.config.params import load_params
+    from pam_hybrid_control.model import arm as model
+    from pam_hybrid_control.model import integrators
+    from pam_hybrid_control.solver import ilqg
+    from pam_hybrid_control.throw import cost, problem
 
-    model = sys.modules["pam_hybrid_control.model.arm"]
     params = load_params()
     arm = model.arm_model_from_params(params.model_dict())
-    period = float(params.model["model.control_period"])
-    width = float(params.planner["solver.smoothing_force"])
-    laws: list[Any] = []
-    for make in (lambda: model.planner_force_law(arm, width),
-                 lambda: model.plant_force_law(arm),
-                 lambda: model.planner_force_law(arm)):
-        try:
-            law = make()
-        except (AttributeError, TypeError):
-            continue
-        if all(law != other for other in laws):
-            laws.append(law)
-    x = np.array([float(params.model["start.theta"]), 0.0, 0.3])
-    u = np.array([0.5, 0.1])
-    values: dict[str, list[Any]] = {
-        "x": [x], "x0": [x], "u": [u], "arm": [arm], "law": laws,
-        "h": [period], "period": [period], "dt": [period], "t_c": [float(arm.tau_fill)],
-        "substeps": [int(params.plant.get("substeps", 4))],
-        "eps": [width], "width": [width],
-        "pressure": [0.3], "theta": [float(x[0])], "p_ref": [0.5],
-        "k": [0], "is_final": [False],
-    }
-    throw = sys.modules.get("pam_hybrid_control.throw.problem")
-    if throw is not None and hasattr(throw, "throw_spec"):
-        spec = throw.throw_spec(params)
-        values["data"] = [spec.data]
-        values["xs"] = [np.tile(spec.x0, (spec.horizon + 1, 1))]
-        values["us"] = [np.zeros((spec.horizon, 2))]
-    return values
+    spec = problem.throw_spec(params)
+    period = spec.data.dt
+    planner_law, plant_law = spec.data.force, model.plant_force_law(arm)
+    x, u = np.array([0.1, 0.5, 0.7]), np.array([0.75, 0.2])
+    states = np.tile(spec.x0, (spec.horizon + 1, 1))
+    controls = np.zeros((spec.horizon, 2))
+    substeps = int(params.plant["substeps"])
 
+    def solve() -> ilqg.Solution:  # the solver's own kernels, for the throw's
+        return ilqg.solve(problem.make_problem(spec), controls,
+                          ilqg.Options(max_iterations=2, tolerance=0.0, gradient_tolerance=0.0))
 
-def _kernel_calls(module: ModuleType, values: dict[str, list[Any]]) -> list[tuple[str, Thunk]]:
-    """One call per kernel and argument variant; kernels with unknown parameters are skipped."""
-    import numpy as np
+    def tracking_gains() -> np.ndarray:
+        a, b, *_ = problem.throw_linearize(states, controls, spec.data)
+        q = np.eye(3)
+        return ilqg.lqr_gains(a, b, q, np.eye(2), q, controls, spec.u_min, spec.u_max)
 
     calls: list[tuple[str, Thunk]] = []
-    short = module.__name__.rsplit(".", 1)[-1]
-    for name, kernel in _kernels(module):
-        parameters = inspect.signature(kernel.py_func).parameters.values()
-        required = [p.name for p in parameters if p.default is inspect.Parameter.empty]
-        if not required or any(p not in values for p in required):
-            continue
-        variants: list[list[Any]] = [[]]
-        for p in required:
-            options = values[p]
-            if "series" in name and p in ("pressure", "theta"):
-                options = [np.full(3, float(options[0]))]  # the *_series take arrays
-            variants = [v + [o] for v in variants for o in options]
-        for args in variants:
-            calls.append((f"{short}.{name}", lambda kernel=kernel, args=args: kernel(*args)))
+    for law_name, law in (("planner", planner_law), ("plant", plant_law)):
+        calls += [
+            (f"arm.muscle_force[{law_name}]", lambda law=law: model.muscle_force(0.7, 0.1, arm,
+                                                                                 law)),
+            (f"arm.pam_torque[{law_name}]", lambda law=law: model.pam_torque(0.7, 0.1, arm, law)),
+            (f"arm.pam_torque_series[{law_name}]", lambda law=law: model.pam_torque_series(
+                states[:, 2].copy(), states[:, 0].copy(), arm, law)),
+            (f"arm.dynamics[{law_name}]", lambda law=law: model.dynamics(x, u, arm.tau_fill, arm,
+                                                                         law)),
+            (f"arm.dynamics_jacobians[{law_name}]", lambda law=law: model.dynamics_jacobians(
+                x, u, arm.tau_fill, arm, law)),
+            (f"integrators.rk4_step[{law_name}]", lambda law=law: integrators.rk4_step(
+                x, u, period, arm, law)),
+            (f"integrators.rk4_step_jacobians[{law_name}]",
+             lambda law=law: integrators.rk4_step_jacobians(x, u, period, arm, law)),
+        ]
+    calls += [
+        ("arm.affine_force", lambda: model.affine_force(0.7, 0.1, arm)),
+        ("arm.threshold_pressure", lambda: model.threshold_pressure(0.1, arm)),
+        ("arm.lag_time_constant", lambda: model.lag_time_constant(0.3, 0.5, arm)),
+        ("integrators.plant_step", lambda: integrators.plant_step(x, u, period, substeps, arm)),
+        ("integrators.plant_step[substep]", lambda: integrators.plant_step(
+            x, u, period / substeps, 1, arm)),
+        ("problem.throw_rollout", lambda: ilqg.rollout(problem.make_problem(spec), controls)),
+        ("problem.throw_linearize", lambda: problem.throw_linearize(states, controls, spec.data)),
+        ("cost.cost_terms", lambda: cost.cost_terms(states, controls, spec.data)),
+        ("ilqg.solve", solve),
+        ("ilqg.lqr_gains", tracking_gains),
+    ]
     return calls
 
 
-def _solver_call() -> list[tuple[str, Thunk]]:
-    """Two iterations of the real problem: the solver's rollout, linearisation and
-    backward pass compiled for the throw's kernels."""
-    import numpy as np
-
-    from pam_hybrid_control.config.params import load_params
-    from pam_hybrid_control.solver import ilqg
-    from pam_hybrid_control.throw import problem as throw
-
-    spec = throw.throw_spec(load_params())
-
-    def solve() -> Any:
-        problem = throw.make_problem(spec)
-        solution = ilqg.solve(problem, np.zeros((spec.horizon, 2)),
-                              ilqg.Options(max_iterations=2))
-        if hasattr(throw, "cost_terms"):
-            throw.cost_terms(solution.x, solution.u, spec.data)
-        return solution
-
-    return [("ilqg.solve", solve)]
-
-
 def main() -> int:
-    """Compile (or load from the cache) every kernel; one stderr line per failure."""
+    """Compile (or load from the cache) every kernel; one stderr line per failure,
+    exit status 1 if any failed."""
     start = time.perf_counter()
     try:
-        from pam_hybrid_control.model import arm as model
-    except Exception as err:  # the library itself is broken: say so, fail setup
-        print(f"warmup: cannot import the model: {type(err).__name__}: {err}", file=sys.stderr)
-        return 1
-    modules = [model]
-    try:
-        from pam_hybrid_control.solver import ilqg  # noqa: F401  (registers it in sys.modules)
-        from pam_hybrid_control.throw import problem as throw
-
-        modules.append(throw)
-    except Exception as err:  # keep the model's kernels even if the planner is broken
-        print(f"warmup: skipping the planner: {type(err).__name__}: {err}", file=sys.stderr)
-    calls: list[tuple[str, Thunk]] = []
-    try:
-        values = _arguments()
-        for module in modules:
-            calls += _kernel_calls(module, values)
-        if len(modules) > 1:
-            calls += _solver_call()
-    except Exception as err:  # report, never block `make setup`
-        print(f"warmup: cannot prepare the inputs: {type(err).__name__}: {err}",
+        calls = kernel_calls()
+    except Exception as err:  # the library cannot even be imported or set up: fail setup
+        print(f"warmup: cannot prepare the kernel calls: {type(err).__name__}: {err}",
               file=sys.stderr)
-    failed = 0
+        return 1
+    failed = []
     for name, thunk in calls:
         try:
             thunk()
         except Exception as err:  # one broken kernel must not hide the rest
-            failed += 1
+            failed.append(name)
             first = str(err).strip().splitlines()[0] if str(err).strip() else ""
             print(f"warmup: {name} failed: {type(err).__name__}: {first}", file=sys.stderr)
-    print(f"warmup: {len(calls) - failed}/{len(calls)} kernel calls done in "
+    print(f"warmup: {len(calls) - len(failed)}/{len(calls)} kernels compiled or loaded in "
           f"{time.perf_counter() - start:.1f} s")
-    return 0
+    if failed:
+        print(f"warmup: FAILED: {', '.join(failed)}", file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ import pytest
 
 from pam_hybrid_control.config.params import apply_overrides, load_params
 from pam_hybrid_control.execution.controller import Controller, ExecutionConfig
-from pam_hybrid_control.model.arm import rk4_step
+from pam_hybrid_control.model.integrators import rk4_step
 from pam_hybrid_control.throw.cold_start import plan_throw
 from pam_hybrid_control.tools.replay import replay
 from pam_hybrid_sim.plant import Plant

@@ -1,5 +1,6 @@
-"""The generic box-constrained iLQG solver: LQR, box limits, monotone cost, and
-agreement with an independent optimiser on a short PAM problem."""
+"""The generic box-constrained iLQG solver: LQR, box limits, monotone cost, its
+failure and no-descent branches, and agreement with an independent optimiser on
+a short PAM problem."""
 
 import dataclasses
 
@@ -10,7 +11,10 @@ import scipy.optimize
 
 from pam_hybrid_control.config.params import apply_overrides, load_params
 from pam_hybrid_control.solver import ilqg
+from pam_hybrid_control.solver.box_qp import box_qp
 from pam_hybrid_control.throw.problem import make_problem, throw_spec
+
+OPTIONS = ilqg.Options.from_params(load_params())  # the planner's stopping rules
 
 # --------------------------------------------------------------------------
 # A linear-quadratic problem (a double integrator), written in plain Python
@@ -80,7 +84,8 @@ def batch_lqr(data: LQ, x0: np.ndarray) -> np.ndarray:
 def test_lqr_solution_in_one_iteration():
     problem, data = double_integrator()
     # Without regularisation the first step is the exact Newton (= LQR) step.
-    solution = ilqg.solve(problem, np.zeros((data.horizon, 1)), ilqg.Options(mu_init=0.0))
+    solution = ilqg.solve(problem, np.zeros((data.horizon, 1)),
+                          dataclasses.replace(OPTIONS, mu_init=0.0))
     np.testing.assert_allclose(solution.u, batch_lqr(data, problem.x0), rtol=1e-7, atol=1e-9)
     assert solution.converged
     assert solution.iterations <= 2
@@ -92,7 +97,7 @@ def test_lqr_solution_in_one_iteration():
 
 def test_box_limits_hold_exactly_and_cost_never_increases():
     problem, data = double_integrator(box=0.8)
-    solution = ilqg.solve(problem, np.zeros((data.horizon, 1)))
+    solution = ilqg.solve(problem, np.zeros((data.horizon, 1)), OPTIONS)
     assert solution.converged
     assert np.all(solution.u >= -0.8) and np.all(solution.u <= 0.8)
     assert np.isclose(solution.u.min(), -0.8)  # the limit is active: a real test of the box
@@ -112,12 +117,60 @@ def test_box_qp_respects_bounds_and_optimality():
     hessian = np.array([[2.0, 0.5], [0.5, 1.0]])
     gradient = np.array([-4.0, 1.0])
     lower, upper = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
-    x, free, _, ok = ilqg.box_qp(hessian, gradient, lower, upper, np.zeros(2))
+    x, free, _, ok = box_qp(hessian, gradient, lower, upper, np.zeros(2))
     assert ok
     reference = scipy.optimize.minimize(lambda z: 0.5 * z @ hessian @ z + gradient @ z,
                                         np.zeros(2), bounds=list(zip(lower, upper, strict=True)))
     np.testing.assert_allclose(x, reference.x, atol=1e-6)
     assert x[0] == 1.0 and not free[0]  # clamped at the upper bound
+
+
+def test_options_come_from_the_parameters():
+    params = apply_overrides(load_params(), {"solver.max_iterations": 17,
+                                             "solver.tolerance": 3e-6,
+                                             "solver.gradient_tolerance": 2e-4})
+    options = ilqg.Options.from_params(params)
+    assert (options.max_iterations, options.tolerance, options.gradient_tolerance) == \
+        (17, 3e-6, 2e-4)
+
+
+def test_concave_problem_fails_with_the_step():
+    # R negative definite beyond any regularisation: Q_uu never becomes positive definite.
+    problem, data = double_integrator()
+    concave = dataclasses.replace(problem, data=dataclasses.replace(data, r=np.array([[-1e12]])))
+    solution = ilqg.solve(concave, np.zeros((data.horizon, 1)), OPTIONS)
+    assert solution.status == "failed"
+    assert "not positive definite" in solution.reason
+    assert solution.iterations == 1 and not solution.converged
+
+
+def test_non_finite_start_fails():
+    problem, data = double_integrator()
+    solution = ilqg.solve(dataclasses.replace(problem, x0=np.array([np.nan, 0.0])),
+                          np.zeros((data.horizon, 1)), OPTIONS)
+    assert solution.status == "failed" and "not finite" in solution.reason
+    assert solution.iterations == 0
+
+
+def test_no_descent_is_stalled_not_converged():
+    # A linearisation whose gradient points uphill: every step the model predicts to
+    # help raises the true cost, the line search rejects them all and the
+    # regularisation climbs to its maximum.
+    problem, data = double_integrator()
+
+    def uphill(xs, us, data):
+        a, b, lx, lu, lxx, luu, lux, lx_final, lxx_final = lq_linearize(xs, us, data)
+        return a, b, -lx, -lu, lxx, luu, lux, -lx_final, lxx_final  # gradients reversed
+
+    stuck = dataclasses.replace(problem, linearize=uphill)
+    u0 = np.zeros((data.horizon, 1))
+    solution = ilqg.solve(stuck, u0, OPTIONS)
+    assert solution.status == "stalled", solution.reason
+    assert not solution.converged
+    assert "regularisation" in solution.reason
+    assert solution.cost == ilqg.rollout(problem, u0)[2]  # no step was taken
+    assert solution.cost_history == [solution.cost]
+    assert solution.iterations < OPTIONS.max_iterations
 
 
 def short_pam_problem():
@@ -135,7 +188,8 @@ def test_short_horizon_matches_scipy_single_shooting():
     problem, spec = short_pam_problem()
     u0 = np.zeros((spec.horizon, 2))
     u0[:, 0] = 0.69
-    solution = ilqg.solve(problem, u0, ilqg.Options(tolerance=1e-10, max_iterations=2000))
+    solution = ilqg.solve(problem, u0,
+                          dataclasses.replace(OPTIONS, tolerance=1e-10, max_iterations=2000))
     assert solution.status == "converged"
 
     def cost(flat):

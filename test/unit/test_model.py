@@ -1,13 +1,16 @@
 """The shared model: force law, dynamics, and the planner's RK4 step with its Jacobians."""
 
+import math
+
 import numpy as np
 import pytest
 
-from pam_hybrid_control.config.params import load_params
+from pam_hybrid_control.config.params import apply_overrides, load_params
 from pam_hybrid_control.model.arm import (
     FORCE_AFFINE,
     FORCE_CLAMPED,
     FORCE_SOFTPLUS,
+    THETA_DOT,
     ForceLaw,
     affine_force,
     arm_model_from_params,
@@ -15,15 +18,18 @@ from pam_hybrid_control.model.arm import (
     dynamics_jacobians,
     lag_time_constant,
     muscle_force,
-    plant_step,
-    rk4_step,
-    rk4_step_jacobians,
     threshold_pressure,
 )
+from pam_hybrid_control.model.integrators import plant_step, rk4_step, rk4_step_jacobians
 
 ARM = arm_model_from_params(load_params().model_dict())
-SOFT = ForceLaw(FORCE_SOFTPLUS, 50.0, 0.0)
-LAWS = [SOFT, ForceLaw(FORCE_AFFINE, 1.0, 1.0), ForceLaw(FORCE_SOFTPLUS, 5.0, 0.3)]
+SOFT = ForceLaw(FORCE_SOFTPLUS, 50.0)
+LAWS = [SOFT, ForceLaw(FORCE_AFFINE, 1.0), ForceLaw(FORCE_SOFTPLUS, 5.0)]
+# The terms identification may fit (docs/model.md): a scaled muscle and Coulomb friction.
+MISMATCHED = ARM._replace(force_scale=0.85, coulomb_friction=0.3)
+STANDING = arm_model_from_params(
+    apply_overrides(load_params(), {"model.gravity_sign": 1.0}).model_dict())
+ARMS = {"nominal": ARM, "scaled_force_coulomb": MISMATCHED, "standing": STANDING}
 
 
 def random_states(count, seed=0):
@@ -47,7 +53,7 @@ def central_difference(fun, x, h=1e-6):
 
 
 def test_dead_zone_matches_model_md():
-    # MODEL.md 6: no force below ~0.674 MPa at theta = -0.6 and ~0.698 MPa at 1.6.
+    # docs/model.md: no force below ~0.674 MPa at theta = -0.6 and ~0.698 MPa at 1.6.
     assert threshold_pressure(-0.6, ARM) == pytest.approx(0.674, abs=1e-3)
     assert threshold_pressure(1.6, ARM) == pytest.approx(0.698, abs=1e-3)
     f_lin, _, _ = affine_force(0.0, -0.6, ARM)
@@ -56,7 +62,7 @@ def test_dead_zone_matches_model_md():
     assert muscle_force(0.5, 0.0, ARM, clamped) == (0.0, 0.0, 0.0)
     force, d_p, _ = muscle_force(0.8, 0.0, ARM, clamped)
     tau, slope = ARM.pulley_radius * force, ARM.pulley_radius * d_p
-    assert 50.0 < tau < 300.0 and 500.0 < slope < 2300.0  # MODEL.md 6
+    assert 50.0 < tau < 300.0 and 500.0 < slope < 2300.0
 
 
 def test_softplus_approaches_the_clamp():
@@ -77,29 +83,58 @@ def test_lag_time_constant_follows_the_command():
     assert lag_time_constant(0.5, 0.2, ARM) == ARM.tau_vent
 
 
+def test_standing_arm_falls_away_by_hand():
+    # gravity_sign = +1: theta = 0 is the upright balance; with no muscle force (P = 0,
+    # below the dead zone) and no motor, I theta_ddot = m g l sin(theta) - mu theta_dot.
+    model = load_params().model_dict()
+    x = np.array([0.1, 0.5, 0.0])
+    xdot = dynamics(x, np.zeros(2), 0.4, STANDING, ForceLaw(FORCE_CLAMPED))
+    by_hand = (model["mass"] * model["gravity"] * model["com_length"] * math.sin(0.1)
+               - model["friction"] * 0.5) / model["inertia"]
+    assert xdot[1] == pytest.approx(by_hand, rel=1e-12)
+    assert xdot[1] > 0.0  # away from the balance, where the hanging arm comes back
+    assert dynamics(x, np.zeros(2), 0.4, ARM, ForceLaw(FORCE_CLAMPED))[1] < 0.0
+
+
+def test_mismatch_terms_act_as_modelled():
+    x, u = np.array([0.3, 0.5, 0.75]), np.array([0.75, 0.0])
+    law = ForceLaw(FORCE_CLAMPED)
+    scaled = ARM._replace(force_scale=0.85)
+    assert muscle_force(0.75, 0.3, scaled, law)[0] == pytest.approx(
+        0.85 * muscle_force(0.75, 0.3, ARM, law)[0], rel=1e-12)
+    # Coulomb friction opposes the motion with (almost) its full value at 0.5 rad/s.
+    coulomb = ARM._replace(coulomb_friction=0.3)
+    drop = dynamics(x, u, 0.4, ARM, law)[1] - dynamics(x, u, 0.4, coulomb, law)[1]
+    assert drop == pytest.approx(0.3 / ARM.inertia, rel=1e-6)
+
+
+@pytest.mark.parametrize("arm", ARMS.values(), ids=ARMS.keys())
 @pytest.mark.parametrize("law", LAWS)
-def test_dynamics_jacobians_match_finite_differences(law):
+def test_dynamics_jacobians_match_finite_differences(law, arm):
     xs, us = random_states(20)
+    xs[:5, THETA_DOT] = np.linspace(-0.008, 0.008, 5)  # inside the Coulomb smoothing
     for x, u in zip(xs, us, strict=True):
-        t_c = lag_time_constant(x[2], u[0], ARM)
-        _, fx, fu = dynamics_jacobians(x, u, t_c, ARM, law)
-        fx_num = central_difference(lambda z, u=u, t_c=t_c: dynamics(z, u, t_c, ARM, law), x)
-        fu_num = central_difference(lambda v, x=x, t_c=t_c: dynamics(x, v, t_c, ARM, law), u)
+        t_c = lag_time_constant(x[2], u[0], arm)
+        _, fx, fu = dynamics_jacobians(x, u, t_c, arm, law)
+        fx_num = central_difference(lambda z, u=u, t_c=t_c: dynamics(z, u, t_c, arm, law), x)
+        fu_num = central_difference(lambda v, x=x, t_c=t_c: dynamics(x, v, t_c, arm, law), u)
         np.testing.assert_allclose(fx, fx_num, rtol=1e-5, atol=1e-4)
         np.testing.assert_allclose(fu, fu_num, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("arm", ARMS.values(), ids=ARMS.keys())
 @pytest.mark.parametrize("law", LAWS)
-def test_rk4_step_jacobians_match_finite_differences(law):
+def test_rk4_step_jacobians_match_finite_differences(law, arm):
     xs, us = random_states(20, seed=1)
+    xs[:5, THETA_DOT] = np.linspace(-0.008, 0.008, 5)  # inside the Coulomb smoothing
     h = 0.004
     for x, u in zip(xs, us, strict=True):
         if abs(u[0] - x[2]) < 1e-3:  # away from the t_c switch
             continue
-        x_next, a, b = rk4_step_jacobians(x, u, h, ARM, law)
-        np.testing.assert_allclose(x_next, rk4_step(x, u, h, ARM, law), rtol=1e-12)
-        a_num = central_difference(lambda z, u=u: rk4_step(z, u, h, ARM, law), x)
-        b_num = central_difference(lambda v, x=x: rk4_step(x, v, h, ARM, law), u)
+        x_next, a, b = rk4_step_jacobians(x, u, h, arm, law)
+        np.testing.assert_allclose(x_next, rk4_step(x, u, h, arm, law), rtol=1e-12)
+        a_num = central_difference(lambda z, u=u: rk4_step(z, u, h, arm, law), x)
+        b_num = central_difference(lambda v, x=x: rk4_step(x, v, h, arm, law), u)
         np.testing.assert_allclose(a, a_num, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(b, b_num, rtol=1e-5, atol=1e-7)
 

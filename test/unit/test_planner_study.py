@@ -1,4 +1,4 @@
-"""The paper's study from a cold start (MODEL.md sections 4 and 6).
+"""The paper's study from a cold start (docs/model.md).
 
 Best known costs on the default problem (an independent direct solver with
 continuation and hand-picked warm starts): J = 8.230 (pressure), J = 9.469
@@ -8,18 +8,17 @@ continuation and hand-picked warm starts): J = 8.230 (pressure), J = 9.469
 import numpy as np
 import pytest
 
-from pam_hybrid_control.config.params import apply_overrides, load_params
+from pam_hybrid_control.config.params import START_FAMILIES, apply_overrides, load_params
 from pam_hybrid_control.model.arm import P_REF, TAU_MOTOR
-from pam_hybrid_control.throw.cold_start import plan_throw
+from pam_hybrid_control.throw.cold_start import START_FUNCTIONS, plan_throw
 
 BEST_KNOWN = {"pressure": 8.230, "torque": 9.469}
 ALLOWED = {"pressure": 0.01, "torque": 0.03}
 
 
 @pytest.fixture(scope="module")
-def study():
-    params = load_params()
-    return {mode: plan_throw(params, mode) for mode in ("pressure", "torque")}
+def study(default_plans):
+    return default_plans
 
 
 @pytest.mark.parametrize("mode", ["pressure", "torque"])
@@ -65,3 +64,17 @@ def test_warm_replan_with_moved_targets_starts_from_the_plan(study):
     assert replan.converged
     assert replan.chosen == "warm_start"
     assert abs(replan.summary()["via_error"]["theta"]) < 0.01
+
+
+def test_every_start_family_has_a_start_function():
+    params = apply_overrides(load_params(), {
+        "task.horizon": 0.16, "task.via_time": 0.08, "task.via_theta": 0.01,
+        "task.via_theta_dot": 0.3, "task.final_theta": 0.03, "task.final_theta_dot": 0.2,
+        "solver.burst_max_duration": 0.12, "solver.burst_min_duration": 0.1,
+        "solver.precharge_levels_mpa": [0.6]})
+    assert set(START_FUNCTIONS) == set(START_FAMILIES)
+    for family in START_FAMILIES:
+        plan = plan_throw(apply_overrides(params, {"solver.starts.pressure": [family]}),
+                          "pressure")
+        assert plan.candidates and all(c.name.startswith(family) for c in plan.candidates)
+        assert np.isfinite(plan.solution.cost)

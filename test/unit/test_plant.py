@@ -10,8 +10,8 @@ from pam_hybrid_control.model.arm import (
     arm_model_from_params,
     pam_torque,
     plant_force_law,
-    plant_step,
 )
+from pam_hybrid_control.model.integrators import plant_step
 from pam_hybrid_sim.plant import NS_PER_S, Plant, check_start_state
 
 T0 = 1_700_000_000 * NS_PER_S  # an epoch-like anchor: stamps as large as on the wire
