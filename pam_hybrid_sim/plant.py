@@ -44,8 +44,8 @@ from pam_hybrid_control.model.arm import (
     arm_model_from_params,
     pam_torque,
     plant_force_law,
-    rk4_step,
 )
+from pam_hybrid_control.model.integrators import rk4_step
 from pam_hybrid_msgs_py.wire import command_due, mpa_from_pa
 
 __all__ = ["PlantConfig", "Mismatch", "Sample", "Counters", "Plant", "MAX_COMMAND_LEAD_NS",
