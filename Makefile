@@ -44,7 +44,7 @@ bench: setup
 	$(VPY) benchmarks/run.py
 
 # Endurance and fault scripts through the real nodes (~25 minutes); see docs/reliability.md.
-# Their short versions are part of `make test` (test/test_reliability.py).
+# Their short versions are part of `make test` (test/reliability/).
 .PHONY: soak
 soak: setup
 	$(VPY) benchmarks/soak.py

@@ -1,14 +1,14 @@
 #!/usr/bin/env python3
-"""Endurance and fault soak (``make soak``): the long runs of test/test_reliability.py.
+"""Endurance and fault soak (``make soak``): the long runs of test/reliability/.
 
 Starts the plant, planner and monitor as real processes on a ROS domain of its own and runs
-every reliability scenario of docs/reliability.md many times: 1000+ random parameter changes
-per node, every class of bad params file on every executable, a 10 s flood of bad commands
-at 1 kHz, unreachable targets, 20 planner kills mid-throw, plant restarts and resets, an
-arm that leaves its plan, monitor
-SIGTERM/SIGINT/SIGKILL mid-throw, unusable record folders (a real full disk when it may
-mount a tmpfs), 50 concurrent throw requests, and 100 consecutive throws alternating the
-cost modes. Minutes, not hours (about 20 on a quiet 2-core machine).
+every reliability scenario of docs/reliability.md (the functions of pam_hybrid_testing) many
+times: 1000+ random parameter changes per node, every class of bad params file on every
+executable, a 10 s flood of bad commands at 1 kHz, unreachable targets, 20 planner kills
+mid-throw, plant restarts and resets, an arm that leaves its plan, monitor SIGTERM/SIGINT/SIGKILL
+mid-throw, unusable record folders (a real full disk when it may mount a tmpfs), 50 concurrent
+throw requests, and 100 consecutive throws alternating the cost modes. Minutes, not hours
+(about 20 on a quiet 2-core machine).
 
 Prints the figures of each scenario, then a table (scenario, trials, failures, worst
 safe-state time, records lost) whose last line is
@@ -34,10 +34,14 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "test" / "reliability"))
-sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO))  # pam_hybrid_testing is not installed
 
-from pam_hybrid_testing import ros_harness  # noqa: E402
+from pam_hybrid_msgs_py import DIAGNOSTICS, JOINT_STATES, PAM_PRESSURE, PLAN_EVENTS  # noqa: E402
+from pam_hybrid_testing import ros_harness, scenarios  # noqa: E402
+from pam_hybrid_testing.cluster import MODULES, PERIOD, Cluster  # noqa: E402
+from pam_hybrid_testing.parameter_fuzz import fuzz_parameters  # noqa: E402
+from pam_hybrid_testing.params_files import bad_file_cases, params_file_errors  # noqa: E402
+from pam_hybrid_testing.records import finished_records  # noqa: E402
 
 
 @dataclass
@@ -59,13 +63,10 @@ class Row:
 
 class Soak:
     def __init__(self, work: Path, client: Any, quick: bool) -> None:
-        import test_reliability as R
-
-        self.R = R
         self.work = work
         self.client = client
         self.quick = quick
-        self.cluster = R.Cluster(work / "logs", work / "runs")
+        self.cluster = Cluster(work / "logs", work / "runs")
         self.rows: list[Row] = []
 
     def scale(self, full: int, quick: int) -> int:
@@ -109,8 +110,7 @@ class Soak:
 
     def fuzz(self, name: str) -> Callable[[Row], None]:
         def body(row: Row) -> None:
-            result = self.R.fuzz_parameters(self.client, self.cluster, name,
-                                            self.scale(1000, 100))
+            result = fuzz_parameters(self.client, self.cluster, name, self.scale(1000, 100))
             failures = result.pop("failures")
             row.trials, row.failures = result["examples"], len(failures)
             row.errors += failures
@@ -118,10 +118,9 @@ class Soak:
         return body
 
     def params_files(self, row: Row) -> None:
-        R = self.R
-        cases = [(name, label, text, needle) for name in R.MODULES
-                 for label, text, needle in R.bad_file_cases(name)]
-        results = R.params_file_errors(self.work / "bad_params", cases)
+        cases = [(name, label, text, needle) for name in MODULES
+                 for label, text, needle in bad_file_cases(name)]
+        results = params_file_errors(self.work / "bad_params", cases)
         for result in results:
             row.trials += 1
             if not result["ok"]:
@@ -132,14 +131,14 @@ class Soak:
 
     def flood(self, row: Row) -> None:
         seconds = self.scale(10, 2)
-        self.trial(row, lambda: self.R.command_flood(self.client, self.cluster, seconds))
+        self.trial(row, lambda: scenarios.command_flood(self.client, self.cluster, seconds))
 
     def unreachable(self, row: Row) -> None:
         for overrides, mode in (({"task.via_theta_dot": 30.0}, "pressure"),
                                 ({"task.via_theta_dot": 30.0}, "torque"),
                                 ({"task.final_theta": 3.0}, "pressure"),
                                 ({"task.via_time": 0.04}, "pressure")):
-            self.trial(row, lambda o=overrides, m=mode: self.R.unreachable_target(
+            self.trial(row, lambda o=overrides, m=mode: scenarios.unreachable_target(
                 self.client, self.cluster, o, m))
 
     def planner_kills(self, row: Row) -> None:
@@ -148,7 +147,7 @@ class Soak:
         for k in range(n):
             into = 0.2 + 2.6 * k / max(1, n - 1)  # spread over the throw
             figures = self.trial(row, lambda t=into, m=("pressure", "torque")[k % 2]:
-                                 self.R.planner_kill_trial(self.client, self.cluster, t, m))
+                                 scenarios.planner_kill_trial(self.client, self.cluster, t, m))
             if figures is None:
                 continue
             row.worst_safe_ticks = max(row.worst_safe_ticks or 0.0, figures["safe_ticks"])
@@ -159,7 +158,7 @@ class Soak:
         row.records_lost = 0
         for k in range(self.scale(5, 2)):
             sig = (signal.SIGKILL, signal.SIGTERM)[k % 2]
-            figures = self.trial(row, lambda s=sig, t=0.5 + 0.5 * k: self.R.plant_restart_trial(
+            figures = self.trial(row, lambda s=sig, t=0.5 + 0.5 * k: scenarios.plant_restart_trial(
                 self.client, self.cluster, t, s))
             if figures is not None and not figures.get("record"):
                 row.lost(1)
@@ -167,28 +166,28 @@ class Soak:
     def plant_resets(self, row: Row) -> None:
         row.records_lost = 0
         for k in range(self.scale(5, 1)):
-            figures = self.trial(row, lambda t=0.3 + 0.6 * k: self.R.plant_reset_trial(
+            figures = self.trial(row, lambda t=0.3 + 0.6 * k: scenarios.plant_reset_trial(
                 self.client, self.cluster, t))
             if figures is not None and not figures.get("throw_id"):
                 row.lost(1)
 
     def deviations(self, row: Row) -> None:
         for limit in (0.02, 0.1)[:self.scale(2, 1)]:
-            self.trial(row, lambda x=limit: self.R.deviation_trial(self.client, self.cluster, x))
+            self.trial(row, lambda x=limit: scenarios.deviation_trial(self.client, self.cluster, x))
 
     def planner_pauses(self, row: Row) -> None:
         for k in range(self.scale(6, 2)):
             # Alternately before the first command and mid-throw, pauses of 0.5-1.0 s.
             into = None if k % 2 == 0 else 0.4 + 0.4 * k
-            self.trial(row, lambda t=into, p=0.5 + 0.1 * k: self.R.planner_pause_trial(
+            self.trial(row, lambda t=into, p=0.5 + 0.1 * k: scenarios.planner_pause_trial(
                 self.client, self.cluster, t, p))
 
     def monitor_stops(self, sig: int) -> Callable[[Row], None]:
         def body(row: Row) -> None:
             row.records_lost = 0
             for k in range(self.scale(3, 1)):
-                before = len(self.R.finished_records(self.cluster.record_dir))
-                figures = self.trial(row, lambda t=0.6 + 0.8 * k: self.R.monitor_stop_trial(
+                before = len(finished_records(self.cluster.record_dir))
+                figures = self.trial(row, lambda t=0.6 + 0.8 * k: scenarios.monitor_stop_trial(
                     self.client, self.cluster, sig, t))
                 # More than one new record: a record of an earlier (failed) trial came late.
                 if figures is not None and figures["records"] < before + 1:
@@ -196,11 +195,10 @@ class Soak:
         return body
 
     def record_dirs(self, row: Row) -> None:
-        R = self.R
-        self.trial(row, lambda: R.unusable_record_dir(self.client, self.cluster, "not a folder",
-                                                      self.work / "unwritable"))
-        self.trial(row, lambda: R.unusable_record_dir(self.client, self.cluster,
-                                                      "file size limit", self.work / "fsize"))
+        self.trial(row, lambda: scenarios.unusable_record_dir(
+            self.client, self.cluster, "not a folder", self.work / "unwritable"))
+        self.trial(row, lambda: scenarios.unusable_record_dir(
+            self.client, self.cluster, "file size limit", self.work / "fsize"))
         disk = self.work / "tiny_disk"
         disk.mkdir(exist_ok=True)
         mounted = os.geteuid() == 0 and subprocess.run(
@@ -210,15 +208,15 @@ class Soak:
             row.figures.append({"how": "full disk", "skipped": "cannot mount a tmpfs here"})
             return
         try:
-            self.trial(row, lambda: R.unusable_record_dir(self.client, self.cluster,
-                                                          "full disk", disk))
+            self.trial(row, lambda: scenarios.unusable_record_dir(
+                self.client, self.cluster, "full disk", disk))
         finally:
             subprocess.run(["umount", str(disk)], capture_output=True)
 
     def spam(self, row: Row) -> None:
         for _ in range(self.scale(3, 1)):
             def run() -> dict[str, Any]:
-                figures = self.R.service_spam(self.client, self.cluster)
+                figures = scenarios.service_spam(self.client, self.cluster)
                 assert figures["succeeded"] == 1, f"{figures['succeeded']} throws ran"
                 assert figures["busy"] == figures["answered"] - 1, figures
                 assert figures.get("answers_after"), f"no answer after the spam: {figures}"
@@ -234,7 +232,7 @@ class Soak:
             if done % 10 == 0 or done == total:
                 print(f"    {done}/{total} throws, {len(failures)} failed", flush=True)
 
-        result = self.R.endurance(self.client, self.cluster, n, progress)
+        result = scenarios.endurance(self.client, self.cluster, n, progress)
         row.trials, row.failures = n, len(result["failures"])
         row.errors += result["failures"]
         row.records_lost = result["lost"]
@@ -270,8 +268,7 @@ class Soak:
         ]
         self.cluster.start()
         try:
-            for topic in (self.R.JOINT_STATES, self.R.PAM_PRESSURE, self.R.DIAGNOSTICS,
-                          self.R.PLAN_EVENTS):
+            for topic in (JOINT_STATES, PAM_PRESSURE, DIAGNOSTICS, PLAN_EVENTS):
                 self.client.subscribe(topic)
             self.cluster.wait_ready(self.client)
             for name, body in plan:
@@ -292,7 +289,7 @@ class Soak:
         for row in self.rows:
             ticks = row.worst_safe_ticks
             worst = "-" if ticks is None else \
-                f"{ticks:.0f} ticks ({ticks * self.R.PERIOD * 1e3:.0f} ms)"
+                f"{ticks:.0f} ticks ({ticks * PERIOD * 1e3:.0f} ms)"
             lost = "-" if row.records_lost is None else str(row.records_lost)
             lines.append(f"{row.scenario:36} {row.trials:>7} {row.failures:>9} {worst:>20} "
                          f"{lost:>13}")

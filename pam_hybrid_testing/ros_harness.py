@@ -10,9 +10,9 @@
 * :class:`RosTestClient`: an in-process rclpy node with waiting helpers that
   spin its executor until a condition holds or a timeout passes (never sleeps).
 
-Usage from a test module (``test/`` is on sys.path under pytest)::
+Usage from a test module (``test/conftest.py`` puts the repo on sys.path) or a benchmark::
 
-    from ros_harness import NodeProcess, RosTestClient
+    from pam_hybrid_testing.ros_harness import NodeProcess, RosTestClient
 """
 
 from __future__ import annotations
