@@ -36,9 +36,8 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))  # pam_hybrid_testing is not installed
 
-from pam_hybrid_msgs_py import DIAGNOSTICS, JOINT_STATES, PAM_PRESSURE, PLAN_EVENTS  # noqa: E402
 from pam_hybrid_testing import ros_harness, scenarios  # noqa: E402
-from pam_hybrid_testing.cluster import MODULES, PERIOD, Cluster  # noqa: E402
+from pam_hybrid_testing.cluster import MODULES, PERIOD, WATCHED_TOPICS, Cluster  # noqa: E402
 from pam_hybrid_testing.parameter_fuzz import fuzz_parameters  # noqa: E402
 from pam_hybrid_testing.params_files import bad_file_cases, params_file_errors  # noqa: E402
 from pam_hybrid_testing.records import finished_records  # noqa: E402
@@ -268,7 +267,7 @@ class Soak:
         ]
         self.cluster.start()
         try:
-            for topic in (JOINT_STATES, PAM_PRESSURE, DIAGNOSTICS, PLAN_EVENTS):
+            for topic in WATCHED_TOPICS:
                 self.client.subscribe(topic)
             self.cluster.wait_ready(self.client)
             for name, body in plan:

@@ -13,6 +13,8 @@ import re
 import signal
 import time
 from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +27,7 @@ from pam_hybrid_msgs_py import (
     JOINT_STATES,
     LAST_SUMMARY,
     MONITOR_NODE,
+    PAM_PRESSURE,
     PLAN_EVENTS,
     PLAN_THROW,
     PLANNER_NODE,
@@ -57,6 +60,8 @@ MODULES = {"plant": "pam_hybrid_sim.plant_node", "planner": "pam_hybrid_control.
 NODE_NAMES = {"plant": PLANT_NODE, "planner": PLANNER_NODE, "monitor": MONITOR_NODE}
 SERVICES = {"plant": RESET, "planner": PLAN_THROW, "monitor": LAST_SUMMARY}
 NODE_KEYS = {"plant": P.PLANT_NODE, "planner": P.PLANNER_NODE, "monitor": P.MONITOR_NODE}
+# What the scenarios wait on: subscribed before the first throw so that nothing is missed.
+WATCHED_TOPICS = (JOINT_STATES, PAM_PRESSURE, DIAGNOSTICS, PLAN_EVENTS)
 
 
 # --------------------------------------------------------------------------------------
@@ -143,6 +148,19 @@ class Cluster:
     def stop_all(self) -> dict[str, int | None]:
         return {name: (proc.stop() if proc.running else proc.returncode)
                 for name, proc in self.procs.items()}
+
+    @contextmanager
+    def running(self, client: RosTestClient) -> Iterator[Cluster]:
+        """Every node started, ``client`` subscribed to :data:`WATCHED_TOPICS` and every node
+        ready; every node stopped on leaving."""
+        self.start()
+        try:
+            for topic in WATCHED_TOPICS:
+                client.subscribe(topic)
+            self.wait_ready(client)
+            yield self
+        finally:
+            self.stop_all()
 
 
 # --------------------------------------------------------------------------------------

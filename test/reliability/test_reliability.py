@@ -12,13 +12,14 @@ planner kills, 100 throws, ...).
 from __future__ import annotations
 
 import signal
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 from rcl_interfaces.msg import ParameterValue
 
-from pam_hybrid_msgs_py import DIAGNOSTICS, JOINT_STATES, PAM_PRESSURE, PLAN_EVENTS, ns_from_time
+from pam_hybrid_msgs_py import JOINT_STATES, ns_from_time
 from pam_hybrid_testing.cluster import DEFAULTS, NODE_NAMES, PERIOD_NS, Cluster
 from pam_hybrid_testing.parameter_fuzz import explicit_changes, fuzz_parameters, send_change
 from pam_hybrid_testing.params_files import bad_file_cases, params_file_errors
@@ -43,17 +44,12 @@ FUZZ_EXAMPLES = 300  # per node in make test; the soak runs 1000+
 
 
 @pytest.fixture(scope="module")
-def cluster(tmp_path_factory: pytest.TempPathFactory, ros_client: RosTestClient):
+def cluster(tmp_path_factory: pytest.TempPathFactory,
+            ros_client: RosTestClient) -> Iterator[Cluster]:
     nodes = Cluster(tmp_path_factory.mktemp("reliability_logs"),
                     tmp_path_factory.mktemp("reliability_runs"))
-    nodes.start()
-    try:
-        for topic in (JOINT_STATES, PAM_PRESSURE, DIAGNOSTICS, PLAN_EVENTS):
-            ros_client.subscribe(topic)
-        nodes.wait_ready(ros_client)
+    with nodes.running(ros_client):
         yield nodes
-    finally:
-        nodes.stop_all()
 
 
 @pytest.fixture
