@@ -3,14 +3,18 @@
 ``ros2 run`` finds ``share/ament_index/resource_index/packages/pam_hybrid``
 under a prefix on AMENT_PREFIX_PATH and executes ``<prefix>/lib/pam_hybrid/EXE``.
 There is no ros2 CLI here, so these tests do the same lookup with
-ament_index_python, with AMENT_PREFIX_PATH set to the virtualenv that
-``make setup`` installed the project into, and start what they find as a real
-process over real (localhost-only) DDS.
+ament_index_python, with AMENT_PREFIX_PATH set to the install prefix alone, and
+start what they find as a real process over real (localhost-only) DDS.
+
+The install prefix is the virtualenv running the suite (``sys.prefix``) or else
+the repository's ``.venv`` that ``make setup`` installs into; the wrappers in
+``lib/pam_hybrid`` run that prefix's own interpreter, so the executables are
+tested even when pytest runs from another one. With neither installed, every
+test here fails and says what to run.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
 import subprocess
@@ -19,31 +23,36 @@ from pathlib import Path
 
 import pytest
 
-PACKAGE = "pam_hybrid"
-PREFIX = Path(sys.prefix)
-MARKER = PREFIX / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE
-# executable -> (module that holds its main(), node name it brings up)
-EXECUTABLES = {
-    "planner": ("pam_hybrid_control.ros.planner_node", "pam_planner"),
-    "plant": ("pam_hybrid_sim.plant_node", "pam_plant"),
-    "monitor": ("pam_hybrid_control.ros.monitor_node", "pam_monitor"),
-}
+from pam_hybrid_msgs_py.wire import MONITOR_NODE, PACKAGE, PLANNER_NODE, PLANT_NODE
+from pam_hybrid_testing.ros_harness import REPO, RosTestClient, ros_env
+
+MARKER = Path("share") / "ament_index" / "resource_index" / "packages" / PACKAGE
+# Where the package may be installed: the suite's own interpreter first, then `make setup`'s.
+CANDIDATE_PREFIXES = (Path(sys.prefix), REPO / ".venv")
+# executable -> the node it brings up
+EXECUTABLES = {"planner": PLANNER_NODE, "plant": PLANT_NODE, "monitor": MONITOR_NODE}
 CONSOLE_SCRIPTS = ("pam-planner", "pam-plant", "pam-monitor", "pam-hybrid")
 # Generous: a node's first start may compile numba kernels, and CI is slow.
 START_TIMEOUT_S = 180.0
 STOP_TIMEOUT_S = 30.0
 
-pytestmark = pytest.mark.skipif(
-    not MARKER.is_file(),
-    reason=f"{PACKAGE} is not installed in sys.prefix={sys.prefix} (no {MARKER}); "
-           "run `make setup` and the suite with .venv/bin/python (`make test`)",
-)
+
+@pytest.fixture(scope="module")
+def prefix() -> Path:
+    """The prefix the package is installed into; fails (naming what is missing) if none."""
+    for candidate in CANDIDATE_PREFIXES:
+        if (candidate / MARKER).is_file():
+            return candidate
+    pytest.fail(f"{PACKAGE} is not installed: no {MARKER} under "
+                + " or ".join(str(p) for p in CANDIDATE_PREFIXES)
+                + f" (this suite runs with {sys.executable}); run `make setup`, then the "
+                "suite with .venv/bin/python (`make test`)", pytrace=False)
 
 
 @pytest.fixture(autouse=True)
-def ament_prefix(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Only the virtualenv on the index path, as after `pip install` + sourcing nothing."""
-    monkeypatch.setenv("AMENT_PREFIX_PATH", sys.prefix)
+def ament_prefix(prefix: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Only the install prefix on the index path, as after `pip install` + sourcing nothing."""
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(prefix))
 
 
 def _installed_prefix() -> Path:
@@ -56,14 +65,14 @@ def _executable(exe: str) -> Path:
     return _installed_prefix() / "lib" / PACKAGE / exe
 
 
-def test_index_finds_the_package() -> None:
+def test_index_finds_the_package(prefix: Path) -> None:
     from ament_index_python.packages import (
         get_package_share_directory,
         get_packages_with_prefixes,
     )
 
     assert PACKAGE in get_packages_with_prefixes()
-    assert _installed_prefix().resolve() == PREFIX.resolve()
+    assert _installed_prefix().resolve() == prefix.resolve()
     share = Path(get_package_share_directory(PACKAGE))
     assert f"<name>{PACKAGE}</name>" in (share / "package.xml").read_text()
 
@@ -76,10 +85,9 @@ def test_installed_config_is_valid() -> None:
     from pam_hybrid_control.config.params import default_params_path, load_params
 
     installed = Path(get_package_share_directory(PACKAGE)) / "config" / "pam_hybrid.yaml"
-    source = Path(__file__).resolve().parents[2] / "config" / "pam_hybrid.yaml"
-    if source.is_file():  # a source checkout: the installed copy must be current
-        assert installed.read_bytes() == source.read_bytes(), (
-            f"{installed} differs from {source}: the install is stale, run `make setup`")
+    source = REPO / "config" / "pam_hybrid.yaml"
+    assert installed.read_bytes() == source.read_bytes(), (
+        f"{installed} differs from {source}: the install is stale, run `make setup`")
     params = load_params(installed)
     assert params.planner["task.mode"] in ("pressure", "torque")
     assert default_params_path().is_file()
@@ -93,8 +101,8 @@ def test_executable_is_installed(exe: str) -> None:
 
 
 @pytest.mark.parametrize("script", CONSOLE_SCRIPTS)
-def test_console_script_is_installed(script: str) -> None:
-    path = PREFIX / "bin" / script
+def test_console_script_is_installed(prefix: Path, script: str) -> None:
+    path = prefix / "bin" / script
     assert path.is_file() and os.access(path, os.X_OK), f"{path} missing or not executable"
 
 
@@ -108,27 +116,21 @@ def _tail(log: Path, lines: int = 40) -> str:
 
 
 @pytest.mark.parametrize("exe", sorted(EXECUTABLES))
-def test_executable_starts_its_node(exe: str, request: pytest.FixtureRequest,
-                                    tmp_path: Path) -> None:
+def test_executable_starts_its_node(exe: str, prefix: Path, ros_client: RosTestClient,
+                                    ros_domain: int, tmp_path: Path) -> None:
     """Run ``lib/pam_hybrid/EXE`` as ros2 run would, with the installed params
     file: its node appears on the graph, and it exits 0 on SIGTERM and leaves."""
-    module, node_name = EXECUTABLES[exe]
-    if importlib.util.find_spec(module) is None:
-        pytest.skip(f"{module} does not exist yet (the {exe} node is being written)")
-    # Looked up only now, so that a node not written yet skips rather than errors.
-    ros_client = request.getfixturevalue("ros_client")
-    ros_domain = request.getfixturevalue("ros_domain")
     from ament_index_python.packages import get_package_share_directory
+
+    node_name = EXECUTABLES[exe]
 
     def on_graph() -> bool:
         return (node_name, "/") in ros_client.node.get_node_names_and_namespaces()
 
     params_file = Path(get_package_share_directory(PACKAGE)) / "config" / "pam_hybrid.yaml"
     assert not on_graph(), f"{node_name} already on domain {ros_domain}"
-    env = dict(os.environ, ROS_DOMAIN_ID=str(ros_domain),
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", AMENT_PREFIX_PATH=sys.prefix,
-               PYTHONUNBUFFERED="1")
-    env.pop("PYTHONPATH", None)  # the process must import the installed package ...
+    env = ros_env({"AMENT_PREFIX_PATH": str(prefix)})
+    env.pop("PYTHONPATH")  # the process must import the installed package ...
     log = tmp_path / f"{exe}.log"
     with open(log, "wb") as out:  # ... so it also runs outside the source tree
         proc = subprocess.Popen([str(_executable(exe)), "--ros-args", "--params-file",
