@@ -8,8 +8,8 @@
 # Units: SI, except pressures inside the model, which are in MPa (the unit the
 # paper's fitted force curves expect) and carry an `_mpa` suffix. Topics carry
 # pressure in Pa; the conversion happens once, in pam_hybrid_msgs_py.
-# Source column: Table/eq. of the paper, or [assumed]/[corrected] as in
-# shared/MODEL.md (see docs/model.md for the reasons).
+# Source column: Table/eq. of the paper, or [assumed]/[corrected]: docs/model.md,
+# "Assumptions and corrections", says what was assumed or corrected and why.
 
 # Model parameters shared by the planner and the plant.
 /**:
@@ -34,7 +34,7 @@
       theta_lower: -0.6            # rad, movable range (Fig. 4 caption)
       theta_upper: 1.6             # rad, movable range (Fig. 4 caption)
       p_ref_max_mpa: 0.8           # MPa, valve command limit [assumed]: rated maximum
-      tau_motor_max: 2.0           # N m, |tau_m| limit [assumed]: a light motor (MODEL.md 6)
+      tau_motor_max: 2.0           # N m, |tau_m| limit [assumed]: a light motor, the premise of the hybrid design
       force_model: clamped         # clamped: F = max(0, F_lin) [corrected]; paper_affine: eq. (2) as printed
     start:                         # the rest state a throw starts from (x_0), and the plant resets to
       theta: 0.0                   # rad
@@ -70,7 +70,7 @@ pam_planner:
         w_pam: 10.0                # on tau_p^2 [N^-2 m^-2 s^-1]
         w_motor: 1.0
       w_range: 1.0e+5              # movable-range penalty, per rad^2 s
-    solver:                        # box-constrained iLQG and its cold start (docs/planner.md)
+    solver:                        # box-constrained iLQG and its cold start (docs/model.md, "The dead zone")
       smoothing_force: 1.0         # N, eps_F: softplus width of the planned force clamp [assumed]
       max_iterations: 1000         # iLQG iterations per solve
       tolerance: 1.0e-7            # relative cost change that ends a final solve
@@ -135,7 +135,7 @@ pam_plant:
       hardware_like:               # errors of the paper's hardware size open loop (~80-90 mrad):
         inertia_scale: 1.2         #   inertia and friction misidentified, a weaker muscle
         friction_scale: 1.5        #   (wire slack, fit error) and a noisy pressure sensor
-        force_scale: 0.9           #   (MODEL.md 6, the paper's section V.B)
+        force_scale: 0.9           #   (the paper's section V.B; docs/experiment.md, "The plant's presets")
         pressure_noise_pa: 2000.0
         static_friction: 0.0
 

@@ -19,8 +19,9 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 
 from pam_hybrid_control.config import params as P
-from pam_hybrid_control.ros.parameters import declare_node_parameters, run_node
+from pam_hybrid_control.ros.parameters import declare_node_parameters
 from pam_hybrid_control.ros.queue import take_delivered
+from pam_hybrid_control.ros.runtime import run_node
 from pam_hybrid_msgs_py import (
     DIAGNOSTICS,
     JOINT_STATES,

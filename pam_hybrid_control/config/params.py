@@ -10,21 +10,23 @@ so a value is judged the same way wherever it enters.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-ALL_NODES = "/**"
-PLANNER_NODE = "pam_planner"
-PLANT_NODE = "pam_plant"
-MONITOR_NODE = "pam_monitor"
+from pam_hybrid_msgs_py.wire import MONITOR_NODE, PLANNER_NODE, PLANT_NODE
+
+ALL_NODES = "/**"  # the params-file key of the section every node reads (model.*, start.*)
 NODE_KEYS = (ALL_NODES, PLANNER_NODE, PLANT_NODE, MONITOR_NODE)
 COST_MODES = ("pressure", "torque")
 START_FAMILIES = ("motor_only", "terminal_burst", "precharge")
 EXECUTION_MODES = ("feedforward", "feedforward_scaled", "feedback")
+# The longest throw a planner may be asked for (task.horizon) [s]; the plant refuses
+# commands stamped further ahead than this.
+MAX_HORIZON = 60.0
 
 
 class ParameterError(ValueError):
@@ -140,7 +142,7 @@ MODEL_SCHEMA: dict[str, Spec] = {
 PLANNER_SCHEMA: dict[str, Spec] = {
     "lock_memory": _LOCK_MEMORY,
     "task.mode": Spec(str, "", "cost mode", choices=COST_MODES),
-    "task.horizon": _pos("s", "horizon T_f", high=60.0),
+    "task.horizon": _pos("s", "horizon T_f", high=MAX_HORIZON),
     "task.via_time": _pos("s", "via-point time T_th"),
     "task.via_theta": _num("rad", "target angle at T_th"),
     "task.via_theta_dot": _num("rad/s", "target velocity at T_th"),
@@ -378,8 +380,10 @@ def validate_section(node_key: str, values: dict[str, Any],
     if node_key == ALL_NODES:
         _check_model(checked)
     elif node_key == PLANNER_NODE:
-        period = (model or {}).get("model.control_period", 0.004)
-        _check_planner(checked, period)
+        if model is None:
+            raise TypeError("validate_section: the planner's section is checked against "
+                            "the shared one; pass model=")
+        _check_planner(checked, model["model.control_period"])
     return checked
 
 
@@ -397,6 +401,19 @@ class Params:
         """The ``model.*`` parameters without the prefix."""
         return {k.removeprefix("model."): v for k, v in self.model.items()
                 if k.startswith("model.")}
+
+    def section(self, node_key: str) -> dict[str, Any]:
+        """The section of ``node_key`` (one of :data:`NODE_KEYS`; ``/**`` is ``model``)."""
+        return getattr(self, _SECTION_FIELDS[node_key])
+
+    def with_section(self, node_key: str, values: dict[str, Any]) -> Params:
+        """A copy with the section of ``node_key`` replaced (not re-validated)."""
+        return replace(self, **{_SECTION_FIELDS[node_key]: dict(values)})
+
+
+# The field of :class:`Params` that holds each section.
+_SECTION_FIELDS = {ALL_NODES: "model", PLANNER_NODE: "planner", PLANT_NODE: "plant",
+                   MONITOR_NODE: "monitor"}
 
 
 def _validate_all(sections: dict[str, dict[str, Any]]) -> Params:

@@ -55,8 +55,9 @@ from pam_hybrid_control.analysis.tracking import (
 )
 from pam_hybrid_control.config import params as P
 from pam_hybrid_control.recording.record import ThrowRecord, recover_partials
-from pam_hybrid_control.ros.parameters import declare_node_parameters, run_node
+from pam_hybrid_control.ros.parameters import declare_node_parameters
 from pam_hybrid_control.ros.queue import take_delivered
+from pam_hybrid_control.ros.runtime import run_node
 from pam_hybrid_msgs_py import (
     DIAGNOSTICS,
     JOINT_NAME,

@@ -33,8 +33,9 @@ from pam_hybrid_control.execution.controller import (
     plant_change,
 )
 from pam_hybrid_control.model.arm import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT, rk4_step
-from pam_hybrid_control.ros.parameters import declare_node_parameters, run_node
+from pam_hybrid_control.ros.parameters import declare_node_parameters
 from pam_hybrid_control.ros.queue import take_delivered
+from pam_hybrid_control.ros.runtime import run_node
 from pam_hybrid_control.throw.cold_start import Plan, plan_throw
 from pam_hybrid_msgs_py import (
     DIAGNOSTICS,

@@ -15,6 +15,12 @@ from rclpy.parameter import Parameter
 
 from pam_hybrid_control.config import params as P
 from pam_hybrid_control.ros.parameters import ParameterStore, declare_node_parameters
+from pam_hybrid_control.ros.params_files import (
+    check_ros_arguments,
+    node_full_name,
+    node_key_pattern,
+)
+from pam_hybrid_control.ros.rclpy_compat import parameter_overrides
 from pam_hybrid_sim.plant import check_start_state
 
 _names = itertools.count()
@@ -139,9 +145,48 @@ def test_params_file_overrides_defaults(tmp_path: Path, make_node, ros_domain: i
         context.try_shutdown()
 
 
-def test_no_ros_arguments_at_all_is_fine():
-    """A node started bare (no --ros-args) must start: nothing to judge."""
-    from pam_hybrid_control.ros.parameters import check_ros_arguments
+@pytest.mark.parametrize("args", [[], ["pam-plant"], ["pam-plant", "--ros-args"],
+                                  ["pam-plant", "-p", "substeps:=0"],
+                                  ["pam-plant", "--ros-args", "--", "-p", "substeps:=0"]])
+def test_only_ros_arguments_are_judged(args: list[str]) -> None:
+    """A node started bare, or with a bad value outside ``--ros-args ... --`` (its own
+    arguments), starts: there is nothing for rcl to read."""
+    assert check_ros_arguments(args, P.PLANT_NODE) is None
+    inside = [*args[:1], "--ros-args", "-p", "substeps:=0"]
+    with pytest.raises(P.ParameterError, match="'substeps'"):
+        check_ros_arguments(inside, P.PLANT_NODE)
 
-    for args in ([], ["pam-plant"], ["pam-plant", "--ros-args"]):
-        check_ros_arguments(args, P.PLANT_NODE)
+
+@pytest.mark.parametrize("key,namespace,name,applies", [
+    ("/**", "/arm1", "pam_plant", True),
+    ("pam_plant", "/", "pam_plant", True),  # no leading slash: the root namespace
+    ("pam_plant", "/arm1", "pam_plant", False),
+    ("/arm1/pam_plant", "/arm1", "pam_plant", True),
+    ("/arm2/pam_plant", "/arm1", "pam_plant", False),
+    ("/arm1/*", "/arm1", "pam_plant", True),
+    ("/*/pam_plant", "/arm1", "pam_plant", True),
+    ("/*", "/arm1", "pam_plant", False),  # one token: the root namespace only
+    ("/**/pam_plant", "/a/b", "pam_plant", True),
+    ("/arm1/*", "/arm1", "pam_plant_b", True),
+    ("/arm1/pam_plant", "/arm1", "pam_plant_b", False),
+])
+def test_params_file_keys_match_as_rcl_matches_them(tmp_path: Path, ros_domain: int, key: str,
+                                                    namespace: str, name: str,
+                                                    applies: bool) -> None:
+    """The node keys the pre-check applies are the ones rcl applies (rcl's overrides of
+    a real node), for the node's namespace and name as remapped."""
+    path = tmp_path / "keyed.yaml"
+    path.write_text(yaml.safe_dump({key: {"ros__parameters": {"substeps": 7}}}))
+    context = rclpy.Context()
+    rclpy.init(args=["--ros-args", "--params-file", str(path)], context=context)
+    try:
+        node = Node(name, namespace=namespace, context=context)
+        rcl_applies = "substeps" in parameter_overrides(node)
+        node.destroy_node()
+    finally:
+        context.try_shutdown()
+    full_name = node_full_name(["--ros-args", "-r", f"__ns:={namespace}",
+                                "-r", f"__node:={name}"], P.PLANT_NODE)
+    assert full_name == f"{namespace.rstrip('/')}/{name}"
+    assert rcl_applies == applies
+    assert bool(node_key_pattern(key).match(full_name)) == applies

@@ -7,11 +7,15 @@ import yaml
 
 from pam_hybrid_control.config.params import (
     ALL_NODES,
+    NODE_KEYS,
     PLANNER_NODE,
+    PLANT_NODE,
+    SCHEMA,
     ParameterError,
     apply_overrides,
     default_params_path,
     load_params,
+    validate_section,
 )
 
 REPO_CONFIG = Path(__file__).resolve().parents[2] / "config" / "pam_hybrid.yaml"
@@ -25,13 +29,36 @@ def write_config(tmp_path, edit):
     return path
 
 
-def test_defaults_are_model_md_values():
+def test_the_packaged_file_is_the_one_home_of_every_default():
+    """Every parameter of the schema has exactly one default, in config/pam_hybrid.yaml:
+    no node section repeats a name of the shared one, and the file holds nothing the
+    schema does not know (load_params refuses unknown and missing names)."""
+    assert default_params_path() == REPO_CONFIG
     p = load_params()
-    assert default_params_path().name == "pam_hybrid.yaml"
-    assert p.model["model.inertia"] == 0.272 and p.model["model.tau_motor_max"] == 2.0
-    assert p.model["model.force_low_coeffs"] == [22142.0, -13431.0, 2031.0]
-    assert p.planner["cost.pressure.w_pam"] == 100.0 and p.planner["cost.torque.w_pam"] == 10.0
-    assert p.planner["task.via_time"] == 2.6 and p.planner["task.horizon"] == 3.0
+    for key in NODE_KEYS:
+        assert set(p.section(key)) == set(SCHEMA[key]), key
+        if key != ALL_NODES:
+            assert not set(SCHEMA[key]) & set(SCHEMA[ALL_NODES]), key
+    document = yaml.safe_load(REPO_CONFIG.read_text())
+    assert set(document) == set(NODE_KEYS)
+
+
+def test_the_planner_section_is_judged_against_the_shared_one():
+    """No fallback control period: the horizon's whole-period check needs the model."""
+    p = load_params()
+    with pytest.raises(TypeError, match="model="):
+        validate_section(PLANNER_NODE, p.planner)
+    slow = {**p.model, "model.control_period": 0.007}
+    with pytest.raises(ParameterError, match="task.horizon"):
+        validate_section(PLANNER_NODE, p.planner, slow)
+    assert validate_section(PLANNER_NODE, p.planner, p.model) == p.planner
+
+
+def test_with_section_replaces_one_section_only():
+    p = load_params()
+    changed = p.with_section(PLANT_NODE, {**p.plant, "substeps": 8})
+    assert changed.plant["substeps"] == 8 and p.plant["substeps"] != 8
+    assert changed.model == p.model and changed.planner == p.planner
 
 
 @pytest.mark.parametrize("section,key,value,needle", [
