@@ -10,6 +10,8 @@ so a value is judged the same way wherever it enters.
 from __future__ import annotations
 
 import math
+import re
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
@@ -287,41 +289,107 @@ def flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return flat
 
 
-def check_value(name: str, value: Any, spec: Spec) -> Any:
-    """Return ``value`` coerced to the spec's type, or raise ParameterError naming ``name``."""
+# A number as YAML 1.2 and rcl spell it: 3, -2.5, .5, 1e-6, 1.0E+5. PyYAML reads YAML 1.1,
+# in which 1e-6 (no dot) is a string, and `ros2 param set` / `ros2 param load` (rclpy's
+# get_parameter_value) send such a spelling on as a string parameter.
+_NUMBER = re.compile(r"[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][-+]?[0-9]+)?")
 
+
+def as_float(value: Any) -> float | None:
+    """``value`` as a float if it is a number (not a bool) or a string spelling one, else
+    None. Too large for a float: inf."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, str):
+        if not _NUMBER.fullmatch(value):
+            return None
+    elif not isinstance(value, (int, float)):
+        return None
+    try:
+        return float(value)
+    except OverflowError:  # an integer beyond the float range
+        return math.inf
+
+
+def _as_list(value: Any) -> list[Any] | None:
+    """A list or tuple as a list; a string holding a YAML flow list (what rclpy's
+    get_parameter_value makes of a list it cannot type, e.g. ``[1e-05, 0.5]``) parsed."""
+    if isinstance(value, str) and value.lstrip().startswith("["):
+        try:
+            value = yaml.safe_load(value)
+        except yaml.YAMLError:
+            return None
+    return list(value) if isinstance(value, (list, tuple)) else None
+
+
+def _complaint(name: str, spec: Spec) -> Callable[[str], ParameterError]:
     def bad(why: str) -> ParameterError:
         return ParameterError(f"parameter '{name}': {why}; allowed: {spec.allowed()}")
+    return bad
 
+
+def _item_spec(spec: Spec) -> Spec:
+    """What each item of a list parameter must be."""
+    return Spec(spec.item, spec.unit, "", low=spec.low, high=spec.high, open_low=spec.open_low,
+                open_high=spec.open_high, choices=spec.choices)
+
+
+def _why(err: ParameterError) -> str:
+    """The reason of an item's error, without its name and allowed values."""
+    return str(err).split(": ", 1)[1].split("; allowed")[0]
+
+
+def typed_value(name: str, value: Any, spec: Spec) -> Any:
+    """``value`` in the type of ``spec`` without judging its range: any number spelling
+    (int, float, a string such as ``'1e-6'``) as a float, a tuple as a list. Raises
+    ParameterError naming ``name`` if it cannot be of that type."""
+    bad = _complaint(name, spec)
+    if spec.kind is list:
+        items = _as_list(value)
+        if not items or (spec.length and len(items) != spec.length):
+            raise bad(f"got {value!r}")
+        try:
+            return [typed_value(f"{name}[{i}]", v, _item_spec(spec)) for i, v in enumerate(items)]
+        except ParameterError as err:
+            raise bad(_why(err)) from None
+    if spec.kind is float:
+        number = as_float(value)
+        if number is None:
+            raise bad(f"expected a number, got {type(value).__name__} {value!r}")
+        return number
     if spec.kind is bool:
         if not isinstance(value, bool):
             raise bad(f"expected true or false, got {value!r}")
         return value
-    if spec.kind is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise bad(f"expected a number, got {type(value).__name__} {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise bad(f"{value} is not finite")
-    elif spec.kind is int:
+    if spec.kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise bad(f"expected an integer, got {type(value).__name__} {value!r}")
-    elif spec.kind is str:
-        if not isinstance(value, str) or not value:
-            raise bad(f"expected a non-empty string, got {value!r}")
+        return value
+    if not isinstance(value, str) or not value:
+        raise bad(f"expected a non-empty string, got {value!r}")
+    return value
+
+
+def check_value(name: str, value: Any, spec: Spec) -> Any:
+    """Return ``value`` in the spec's type (see :func:`typed_value`) if it is allowed, or
+    raise ParameterError naming ``name``."""
+    value = typed_value(name, value, spec)
+    bad = _complaint(name, spec)
+    if spec.kind is list:
+        try:
+            for i, v in enumerate(value):
+                check_value(f"{name}[{i}]", v, _item_spec(spec))
+        except ParameterError as err:
+            raise bad(_why(err)) from None
+        return value
+    if spec.kind is bool:
+        return value
+    if spec.kind is str:
         if spec.choices and value not in spec.choices:
             raise bad(f"{value!r} is not a known value")
         return value
-    elif spec.kind is list:
-        if not isinstance(value, (list, tuple)) or not value or \
-                (spec.length and len(value) != spec.length):
-            raise bad(f"got {value!r}")
-        item = Spec(spec.item, spec.unit, "", low=spec.low, high=spec.high,
-                    open_low=spec.open_low, open_high=spec.open_high, choices=spec.choices)
-        try:
-            return [check_value(f"{name}[{i}]", v, item) for i, v in enumerate(value)]
-        except ParameterError as err:
-            raise bad(str(err).split(": ", 1)[1].split("; allowed")[0]) from None
+    if spec.kind is float and not math.isfinite(value):
+        raise bad(f"{value} is not finite")
     if spec.low is not None and (value < spec.low or (spec.open_low and value == spec.low)):
         raise bad(f"{value:g} is out of range")
     if spec.high is not None and (value > spec.high or (spec.open_high and value == spec.high)):

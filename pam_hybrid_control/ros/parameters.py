@@ -9,20 +9,33 @@ later, is judged by :func:`pam_hybrid_control.config.params.validate_section`, t
 same check the offline tools use, so a value means the same wherever it
 enters. The current values live in a :class:`ParameterStore`.
 
-Parameters are declared with dynamic typing so that a wrong type reaches our
-validator (which names the parameter and says what is allowed) instead of
-rclpy's generic "Wrong parameter type", and so that ``2`` for a float is
-accepted as ``2.0``.
+Types. Parameters are declared with dynamic typing so that a wrong type reaches
+our validator (which names the parameter and says what is allowed) instead of
+rclpy's generic "Wrong parameter type". A value that has the parameter's type in
+another spelling is stored in the parameter's own type: any number (``3``, or the
+string ``'1e-6'`` that ``ros2 param set`` and ``ros2 param load`` send for
+``1e-6``) for a float becomes a double, so a float parameter always reports itself
+as a double and ``ros2 param dump`` output loads back. Numeric bounds are declared
+as ``FloatingPointRange`` / ``IntegerRange`` (the closed hull of the allowed
+values; an open bound is enforced by the validator). No parameter is read-only:
+every node takes every change at run time (the plant rebuilds its model, the
+planner and the monitor read their values at each throw).
 """
 
 from __future__ import annotations
 
 import array
+import math
 import threading
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -36,15 +49,27 @@ __all__ = ["ParameterStore", "declare_node_parameters", "describe"]
 _RCLPY_OWN = frozenset({"use_sim_time", "start_type_description_service"})
 
 
-def describe(name: str, spec: P.Spec) -> ParameterDescriptor:
-    """The descriptor of one parameter: meaning, unit and allowed values."""
+def describe(name: str, spec: P.Spec, with_range: bool = True) -> ParameterDescriptor:
+    """The descriptor of one parameter: meaning, unit, allowed values and, for a bounded
+    number, its range (a missing bound is infinite)."""
     unit = f" [{spec.unit}]" if spec.unit else ""
-    return ParameterDescriptor(
+    descriptor = ParameterDescriptor(
         name=name,
         description=f"{spec.description}{unit}; allowed: {spec.allowed()}",
         additional_constraints=spec.allowed(),
         dynamic_typing=True,
     )
+    if not with_range or (spec.low is None and spec.high is None):
+        return descriptor
+    if spec.kind is float:
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=-math.inf if spec.low is None else float(spec.low),
+            to_value=math.inf if spec.high is None else float(spec.high), step=0.0)]
+    elif spec.kind is int:
+        # Every integer spec has both bounds (an unbounded one would need the int64 limits).
+        descriptor.integer_range = [IntegerRange(from_value=int(spec.low),
+                                                 to_value=int(spec.high), step=1)]
+    return descriptor
 
 
 def _python(value: Any) -> Any:
@@ -141,41 +166,33 @@ def declare_node_parameters(
     configuration (cross-checks included); a rejected set keeps the old value
     and answers ``successful=False`` with the reason.
     """
+    schema = {**P.SCHEMA[P.ALL_NODES], **P.SCHEMA[node_key]}
     try:
-        defaults = P.load_params()
-        default_values = {**defaults.model, **defaults.section(node_key)}
-        schema = {**P.SCHEMA[P.ALL_NODES], **P.SCHEMA[node_key]}
-        raw: dict[str, Any] = {}
-        for name, spec in schema.items():
-            declared = node.declare_parameter(name, default_values[name], describe(name, spec))
-            raw[name] = _python(declared.value)
-        unknown = sorted(set(parameter_overrides(node))
-                         - set(schema) - _RCLPY_OWN - set(allow_unknown))
-        if unknown:
-            raise P.ParameterError(f"unknown parameter '{unknown[0]}' for node "
-                                   f"'{node.get_name()}' (not in the '{node_key}' or "
-                                   f"'{P.ALL_NODES}' sections)")
-        store = ParameterStore(node_key, defaults, {}, {})
-        shared, own = store.validate(raw)
-        if extra_check is not None:
-            extra_check({**shared, **own})
-        store.commit(shared, own, [])
+        store = _declare(node, node_key, schema, extra_check, allow_unknown)
     except P.ParameterError as err:
         err.node_name = node.get_name()  # type: ignore[attr-defined]
         raise
 
-    def on_set(parameters: list[Parameter]) -> SetParametersResult:
+    def refusal(parameters: list[Parameter]) -> str:
+        """Why this set is refused ("" if it is not), logged."""
         changes = {p.name: _python(p.value) for p in parameters if p.name in schema}
         if not changes:
-            return SetParametersResult(successful=True)
+            return ""
         try:
             shared, own = store.validate(changes)
             if extra_check is not None:
                 extra_check({**shared, **own})
         except P.ParameterError as err:
             node.get_logger().warning(f"rejected parameter change: {err}")
-            return SetParametersResult(successful=False, reason=str(err))
-        return SetParametersResult(successful=True)
+            return str(err)
+        return ""
+
+    def in_own_type(parameters: list[Parameter]) -> list[Parameter]:
+        return [_in_own_type(p, schema.get(p.name)) for p in parameters]
+
+    def on_set(parameters: list[Parameter]) -> SetParametersResult:
+        reason = refusal(parameters)
+        return SetParametersResult(successful=not reason, reason=reason)
 
     def post_set(parameters: list[Parameter]) -> None:
         changes = {p.name: _python(p.value) for p in parameters if p.name in schema}
@@ -187,9 +204,57 @@ def declare_node_parameters(
         node.get_logger().info("parameters changed: " + ", ".join(
             f"{k}={store.values[k]!r}" for k in sorted(changes)))
 
+    node.add_pre_set_parameters_callback(in_own_type)
     node.add_on_set_parameters_callback(on_set)
     node.add_post_set_parameters_callback(post_set)
-    guard_set_parameter_services(node)
+    guard_set_parameter_services(node, refusal)
     if "lock_memory" in schema:
         runtime.follow_lock_memory(node, store)
     return store
+
+
+def _declare(node: Node, node_key: str, schema: dict[str, P.Spec],
+             extra_check: Callable[[dict[str, Any]], None] | None,
+             allow_unknown: Iterable[str]) -> ParameterStore:
+    """Declare, judge the initial values, store them in their own types, then add the
+    ranges (rclpy would judge an override against them first, with its own words)."""
+    defaults = P.load_params()
+    default_values = {**defaults.model, **defaults.section(node_key)}
+    raw: dict[str, Any] = {}
+    for name, spec in schema.items():
+        declared = node.declare_parameter(name, default_values[name],
+                                          describe(name, spec, with_range=False))
+        raw[name] = _python(declared.value)
+    unknown = sorted(set(parameter_overrides(node))
+                     - set(schema) - _RCLPY_OWN - set(allow_unknown))
+    if unknown:
+        raise P.ParameterError(f"unknown parameter '{unknown[0]}' for node "
+                               f"'{node.get_name()}' (not in the '{node_key}' or "
+                               f"'{P.ALL_NODES}' sections)")
+    store = ParameterStore(node_key, defaults, {}, {})
+    shared, own = store.validate(raw)
+    if extra_check is not None:
+        extra_check({**shared, **own})
+    store.commit(shared, own, [])
+    retyped = [typed for name in schema
+               if (typed := _in_own_type(node.get_parameter(name), schema[name]))
+               is not node.get_parameter(name)]
+    if retyped:
+        node.set_parameters(retyped)  # no callbacks yet: the values are judged already
+    for name, spec in schema.items():
+        node.set_descriptor(name, describe(name, spec))
+    return store
+
+
+def _in_own_type(parameter: Parameter, spec: P.Spec | None) -> Parameter:
+    """``parameter`` with its value in the spec's type (an integer or a numeric string
+    for a float as a double), or unchanged if it has that type already, is not ours,
+    or cannot have it (then the validator refuses it with the reason)."""
+    if spec is None:
+        return parameter
+    try:
+        value = P.typed_value(parameter.name, _python(parameter.value), spec)
+    except P.ParameterError:
+        return parameter
+    typed = Parameter(parameter.name, value=value)
+    return parameter if typed.type_ == parameter.type_ else typed

@@ -57,12 +57,16 @@ def node_full_name(ros_args: list[str], default_name: str) -> str:
     and ``__ns`` remaps among ``ros_args`` (e.g. ``/arm1/pam_planner``)."""
     name, namespace = default_name, "/"
     for flag, value in itertools.pairwise([*ros_args, ""]):  # each flag with what follows
-        if flag in ("-r", "--remap"):
-            target, _, replacement = value.rpartition(":=")
-            if target.rsplit(":", 1)[-1] == "__node":
-                name = replacement
-            elif target.rsplit(":", 1)[-1] == "__ns":
-                namespace = replacement if replacement.startswith("/") else "/" + replacement
+        if flag not in ("-r", "--remap"):
+            continue
+        target, _, replacement = value.rpartition(":=")
+        node, _, what = target.rpartition(":")  # "pam_plant:__ns": only for that node
+        if node and node != default_name:
+            continue
+        if what == "__node":
+            name = replacement
+        elif what == "__ns":
+            namespace = replacement if replacement.startswith("/") else "/" + replacement
     return namespace.rstrip("/") + "/" + name
 
 

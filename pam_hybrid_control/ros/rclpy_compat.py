@@ -7,7 +7,7 @@ rclpy; when rclpy changes, this is the one module to read.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from typing import Any
 
 from rcl_interfaces.msg import SetParametersResult
@@ -34,46 +34,79 @@ def parameter_overrides(node: Node) -> dict[str, Parameter]:
 
 _VALID_TYPES = frozenset(t.value for t in Parameter.Type)
 
+# judge(parameters) -> "" if rclpy may go on to set them, else the reason of the refusal.
+Judge = Callable[[list[Parameter]], str]
 
-def guard_set_parameter_services(node: Node) -> None:
+
+def guard_set_parameter_services(node: Node, judge: Judge) -> None:
     """Answer ``set_parameters`` / ``set_parameters_atomically`` requests that rclpy
-    mishandles with a failed result naming the parameter.
+    mishandles, and let ``judge`` refuse a set before rclpy applies its descriptors.
 
     Rebinds the callbacks of the node's two services (rclpy offers no hook there):
 
     * a ParameterValue whose type byte is not a ``Parameter.Type`` makes rclpy's
       callback raise ValueError, which ends the executor's spin and so the node: any
-      client could kill the plant with one request. Can go when rclpy answers such a
-      request (the reliability fuzz sends type 99).
+      client could kill the plant with one request. Refused, naming the parameter.
+      Can go when rclpy answers such a request (the reliability fuzz sends type 99).
     * an undeclared name is refused by rclpy with "Invalid access to undeclared
       parameter(s): []" (it builds the list from a generator that ``any()`` already
-      consumed). Can go when rclpy's reason lists the names.
+      consumed). Refused, naming it. Can go when rclpy's reason lists the names.
+    * rclpy judges a value by the descriptor (type, range) before the on-set callbacks
+      run and, with dynamic typing, records the new value's type in the stored
+      descriptor even when the set is then refused: one refused string for a float
+      parameter made ``describe_parameters`` report a string. ``judge`` (the node's own
+      validation) runs first, so a refused set never reaches rclpy and every refusal
+      has the node's reason. Can go when rclpy runs the on-set callbacks before it
+      touches the descriptor (``Node._set_parameters_atomically_common``).
+    * a read-only parameter set to the value it already has, as ``ros2 param load``
+      does with a dump (which holds rclpy's own read-only
+      ``start_type_description_service``), is answered successful: nothing changes.
+      rclpy refuses it. Can go when rclpy accepts a set that changes nothing.
     """
     for service in node.services:
         name = service.srv_name.rsplit("/", 1)[-1]
         if name == "set_parameters":
-            service.callback = _guard_each(node, service.callback)
+            service.callback = _guard_each(node, judge, service.callback)
         elif name == "set_parameters_atomically":
-            service.callback = _guard_atomic(node, service.callback)
+            service.callback = _guard_atomic(node, judge, service.callback)
 
 
-def _request_problem(node: Node, messages: Iterable[Any]) -> str:
-    """Why rclpy must not see these rcl_interfaces/Parameter messages ("" if it may)."""
-    for message in messages:
-        if message.value.type not in _VALID_TYPES:
-            return f"parameter '{message.name}': unknown parameter type {message.value.type}"
-        if not node.has_parameter(message.name):
-            return f"parameter '{message.name}' is not declared by node '{node.get_name()}'"
+def _message_problem(node: Node, message: Any) -> str:
+    """Why rclpy must not see this rcl_interfaces/Parameter message ("" if it may)."""
+    if message.value.type not in _VALID_TYPES:
+        return f"parameter '{message.name}': unknown parameter type {message.value.type}"
+    if not node.has_parameter(message.name):
+        return f"parameter '{message.name}' is not declared by node '{node.get_name()}'"
     return ""
 
 
-def _guard_each(node: Node, callback: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
+def _changes_nothing(node: Node, message: Any) -> bool:
+    """A valid message that sets a read-only parameter to the value it has."""
+    return (not _message_problem(node, message)
+            and node.describe_parameter(message.name).read_only
+            and Parameter.from_parameter_msg(message).value == node.get_parameter(
+                message.name).value)
+
+
+def _problem(node: Node, judge: Judge, messages: list[Any]) -> str:
+    """Why these messages are refused as one set ("" if rclpy may set them)."""
+    for message in messages:
+        problem = _message_problem(node, message)
+        if problem:
+            return problem
+    return judge([Parameter.from_parameter_msg(m) for m in messages])
+
+
+def _guard_each(node: Node, judge: Judge, callback: Callable[[Any, Any], Any]
+                ) -> Callable[[Any, Any], Any]:
     def guarded(request: Any, response: Any) -> Any:
-        if not _request_problem(node, request.parameters):
-            return callback(request, response)
-        # One result per parameter, as the service promises: the good ones set as usual.
+        # As rclpy does: one by one, each set atomically, so each is judged against the
+        # values the ones before it left; one result per parameter.
         for message in request.parameters:
-            problem = _request_problem(node, [message])
+            if _changes_nothing(node, message):
+                response.results.append(SetParametersResult(successful=True))
+                continue
+            problem = _problem(node, judge, [message])
             if problem:
                 response.results.append(SetParametersResult(successful=False, reason=problem))
             else:
@@ -83,13 +116,15 @@ def _guard_each(node: Node, callback: Callable[[Any, Any], Any]) -> Callable[[An
     return guarded
 
 
-def _guard_atomic(node: Node, callback: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
+def _guard_atomic(node: Node, judge: Judge, callback: Callable[[Any, Any], Any]
+                  ) -> Callable[[Any, Any], Any]:
     def guarded(request: Any, response: Any) -> Any:
-        problem = _request_problem(node, request.parameters)
-        if not problem:
-            return callback(request, response)
-        response.result = SetParametersResult(successful=False, reason=problem)
-        return response
+        messages = [m for m in request.parameters if not _changes_nothing(node, m)]
+        problem = _problem(node, judge, messages)
+        if problem or not messages:
+            response.result = SetParametersResult(successful=not problem, reason=problem)
+            return response
+        return callback(type(request)(parameters=messages), response)
     return guarded
 
 

@@ -580,6 +580,13 @@ def send_change(client: RosTestClient, node: str, atomic: bool,
     return list(response.results)
 
 
+def as_stored(name: str, param: str, value: Any) -> Any:
+    """What get_parameters returns once ``value`` was accepted: in the parameter's own
+    type (any number spelling for a float, e.g. the string '1.0', as a float)."""
+    spec = node_schema(name).get(param)
+    return value if spec is None else P.typed_value(param, value, spec)
+
+
 def _describe(params: list[tuple[str, ParameterValue]]) -> str:
     def text(v: ParameterValue) -> str:
         return f"type {v.type}" if v.type not in _VALID_TYPES else repr(pv_python(v))[:60]
@@ -636,7 +643,7 @@ def fuzz_parameters(client: RosTestClient, cluster: Cluster, name: str, examples
             stats["accepted"] += 1
             if any(n not in names for n in sent):
                 failures.append(f"{what}: an undeclared parameter was accepted")
-            changed = {n: pv_python(v) for n, v in sent.items()}
+            changed = {n: as_stored(name, n, pv_python(v)) for n, v in sent.items()}
             wrong = {n: (after.get(n), v) for n, v in changed.items() if after.get(n) != v}
             if wrong:
                 failures.append(f"{what}: accepted but get_parameters says {wrong}")

@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import yaml
+from rcl_interfaces.srv import GetParameters
 
 from pam_hybrid_msgs_py import JOINT_STATES, PAM_PRESSURE, PLAN_THROW, PLANNER_NODE
 from pam_hybrid_testing.ros_harness import START_TIMEOUT, NodeProcess, RosTestClient
@@ -46,8 +47,11 @@ def test_a_namespaced_planner_takes_its_own_sections_and_lives_under_the_namespa
     proc = node_process(PLANNER_MODULE, name="planner_arm1", ros_args=[
         "--params-file", str(overlay), "-r", f"__ns:={NAMESPACE}",
         "-r", f"{JOINT_STATES.name}:=/shared/{JOINT_STATES.name}"])
-    node = f"{NAMESPACE.lstrip('/')}/{PLANNER_NODE}"
-    assert ros_client.get_parameters(node, ["task.mode"], START_TIMEOUT) == {"task.mode": "torque"}
+    # Resent until answered: the first request may reach the node before it can answer.
+    response = ros_client.call_resending(
+        (GetParameters, f"{NAMESPACE}/{PLANNER_NODE}/get_parameters"),
+        lambda: GetParameters.Request(names=["task.mode"]), START_TIMEOUT, proc)
+    assert [v.string_value for v in response.values] == ["torque"]
 
     prefix = f"{NAMESPACE}/{PLANNER_NODE}/"
     services = wait_for_graph(ros_client, "service", PLANNER_NODE, NAMESPACE,

@@ -13,6 +13,7 @@ from pam_hybrid_control.config.params import (
     SCHEMA,
     ParameterError,
     apply_overrides,
+    check_value,
     default_params_path,
     load_params,
     validate_section,
@@ -126,3 +127,48 @@ def test_overrides_are_validated():
         apply_overrides(load_params(), {"model.nope": 1})
     with pytest.raises(ParameterError, match="model.tau_motor_max"):
         apply_overrides(load_params(), {"model.tau_motor_max": float("inf")})
+
+
+@pytest.mark.parametrize("value,expected", [
+    ("1e-6", 1e-6), ("1E-6", 1e-6), ("+2.5e3", 2500.0), (".5", 0.5), ("-3.", -3.0),
+    ("3", 3.0), (3, 3.0), (-2, -2.0), (1.0e-6, 1e-6),
+])
+def test_a_float_parameter_takes_any_number_spelling(value, expected):
+    """YAML 1.2 and rcl spell 1e-6 without a dot; PyYAML (YAML 1.1) and so `ros2 param
+    set` read it as a string. Whatever the spelling, the value is a float."""
+    spec = SCHEMA[PLANNER_NODE]["task.via_theta"]
+    got = check_value("task.via_theta", value, spec)
+    assert got == expected and type(got) is float
+
+
+@pytest.mark.parametrize("value,needle", [
+    ("abc", "expected a number"), ("1_000", "expected a number"), ("0x10", "expected a number"),
+    (" 1", "expected a number"), ("nan", "expected a number"), (True, "expected a number"),
+    (None, "expected a number"), ("1e400", "not finite"), (10 ** 400, "not finite"),
+])
+def test_what_is_not_a_finite_number_is_refused_by_name(value, needle):
+    with pytest.raises(ParameterError, match=rf"parameter 'task\.via_theta': .*{needle}"):
+        check_value("task.via_theta", value, SCHEMA[PLANNER_NODE]["task.via_theta"])
+
+
+def test_integers_and_lists_keep_their_own_rules():
+    assert check_value("substeps", 4, SCHEMA[PLANT_NODE]["substeps"]) == 4
+    for text in ("4", 4.0):
+        with pytest.raises(ParameterError, match="expected an integer"):
+            check_value("substeps", text, SCHEMA[PLANT_NODE]["substeps"])
+    widths = SCHEMA[PLANNER_NODE]["solver.continuation_widths"]
+    assert check_value("w", [300, "1e1", 3.0], widths) == [300.0, 10.0, 3.0]
+    assert check_value("w", "[3e2, 0.5]", widths) == [300.0, 0.5]  # as rclpy leaves it
+    with pytest.raises(ParameterError, match="'w'"):
+        check_value("w", "[3e2, x]", widths)
+
+
+def test_a_params_file_may_spell_floats_as_yaml_1_2_does(tmp_path):
+    text = REPO_CONFIG.read_text().replace("tolerance: 1.0e-7", "tolerance: 1e-7") \
+        .replace("horizon: 3.0", "horizon: 3")
+    assert "tolerance: 1e-7" in text and "horizon: 3 " in text
+    path = tmp_path / "spelled.yaml"
+    path.write_text(text)
+    p = load_params(path)
+    assert p.planner["solver.tolerance"] == 1e-7 and p.planner["task.horizon"] == 3.0
+    assert type(p.planner["task.horizon"]) is float
