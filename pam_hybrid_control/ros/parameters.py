@@ -236,9 +236,8 @@ def _declare(node: Node, node_key: str, schema: dict[str, P.Spec],
     if extra_check is not None:
         extra_check({**shared, **own})
     store.commit(shared, own, [])
-    retyped = [typed for name in schema
-               if (typed := _in_own_type(node.get_parameter(name), schema[name]))
-               is not node.get_parameter(name)]
+    current = [node.get_parameter(name) for name in schema]
+    retyped = [typed for p in current if (typed := _in_own_type(p, schema[p.name])) is not p]
     if retyped:
         node.set_parameters(retyped)  # no callbacks yet: the values are judged already
     for name, spec in schema.items():

@@ -38,7 +38,8 @@ def test_a_namespaced_planner_takes_its_own_sections_and_lives_under_the_namespa
         ros_client: RosTestClient, node_process, tmp_path: Path) -> None:
     overlay = tmp_path / "arms.yaml"
     overlay.write_text(yaml.safe_dump({
-        f"{NAMESPACE}/{PLANNER_NODE}": {"ros__parameters": {"task": {"mode": "torque"}}},
+        f"{NAMESPACE}/{PLANNER_NODE}": {"ros__parameters": {"task": {"mode": "torque"},
+                                                            "lock_memory": False}},
         # Another arm's planner and the root one: not this node's, so neither their
         # values (bad ones here) nor rcl's application of them concern it.
         f"/arm2/{PLANNER_NODE}": {"ros__parameters": {"task": {"mode": "speed"}}},
