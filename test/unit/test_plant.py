@@ -12,8 +12,8 @@ from pam_hybrid_control.model.arm import (
     arm_model_from_params,
     pam_torque,
     plant_force_law,
-    rk4_step,
 )
+from pam_hybrid_control.model.integrators import rk4_step
 from pam_hybrid_msgs_py.wire import STAMP_TOLERANCE_NS, command_due
 from pam_hybrid_sim.plant import (
     CLOCK_JUMP_LAG_NS,
