@@ -44,7 +44,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numba import njit
 
-from pam_hybrid_control.config.params import CLOCK_MODES, PLANNER_SCHEMA, ParameterError, Params
+from pam_hybrid_control.config.params import CLOCK_MODES, MAX_HORIZON, ParameterError, Params
 from pam_hybrid_control.model.arm import (
     FORCE_AFFINE,
     FORCE_CLAMPED,
@@ -69,7 +69,7 @@ NS_PER_S = 1_000_000_000
 # newest stamp (a plan may be sent ahead as a whole), so one command stamped years
 # ahead, by a sender with a wrong clock, would otherwise disable the command timeout.
 # No plan is longer than the longest horizon the schema allows.
-MAX_COMMAND_LEAD_NS = int(PLANNER_SCHEMA["task.horizon"].high * NS_PER_S)
+MAX_COMMAND_LEAD_NS = int(MAX_HORIZON * NS_PER_S)
 # A plant this far behind its clock (the process stalled) skips the lost time instead of
 # catching it up tick by tick: a burst of catch-up ticks would apply the commands late.
 CLOCK_JUMP_LAG_NS = NS_PER_S
