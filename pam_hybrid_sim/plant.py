@@ -27,7 +27,7 @@ the worst lateness since the last reset in :attr:`Plant.max_command_lateness_ns`
 Lockstep (:class:`Lockstep`). In ``clock.mode: lockstep`` the plant owns time: it
 advances a tick only when the commands of that tick are in (inside the newest plan's
 window), else at ``clock.real_time_factor`` times the wall pace; a stream that stops
-for ``command_timeout`` of wall time sends it to the safe state. The decision takes
+for ``clock.wait_timeout`` of wall time sends it to the safe state. The decision takes
 the wall time and the arrivals as arguments, so it is tested without ROS.
 
 Units: rad, rad/s, N m, MPa (model units; the node converts to Pa on the wire).
@@ -97,6 +97,7 @@ class PlantConfig:
     start: tuple[float, float, float]  # x0 = (rad, rad/s, MPa)
     clock_mode: str = WALL  # lockstep | wall (see Lockstep)
     real_time_factor: float = 1.0  # lockstep, idle: plant s per wall s (0: as fast as possible)
+    wait_timeout: float = 1.0  # s of wall time: lockstep, a tick's commands missing -> safe
 
     @property
     def period_ns(self) -> int:
@@ -105,6 +106,10 @@ class PlantConfig:
     @property
     def command_timeout_ns(self) -> int:
         return int(round(self.command_timeout * NS_PER_S))
+
+    @property
+    def wait_timeout_ns(self) -> int:
+        return int(round(self.wait_timeout * NS_PER_S))
 
     @classmethod
     def from_sections(cls, shared: dict[str, Any], plant: dict[str, Any]) -> PlantConfig:
@@ -124,6 +129,7 @@ class PlantConfig:
                    float(shared["start.pressure_mpa"])),
             clock_mode=str(plant["clock.mode"]),
             real_time_factor=float(plant["clock.real_time_factor"]),
+            wait_timeout=float(plant["clock.wait_timeout"]),
         )
 
 
@@ -516,8 +522,8 @@ class Plant:
         before = self.counters.command_timeouts
         self._select()  # what came for earlier ticks (late) says whether the stream ended safe
         self._end_stream(f"no command for the tick at t = {self.time:.3f} s after waiting "
-                         f"{waited_ns / NS_PER_S:.3f} s of wall time (lockstep, timeout "
-                         f"{self._config.command_timeout:g} s)")
+                         f"{waited_ns / NS_PER_S:.3f} s of wall time (lockstep, wait timeout "
+                         f"{self._config.wait_timeout:g} s)")
         return self.counters.command_timeouts > before
 
     def _end_stream(self, why: str) -> None:
@@ -601,7 +607,7 @@ class Lockstep:
     (b) c_k inside the window: once both channels hold a command stamped for c_k or later
         (within the held-command rule's tolerance) -- so a throw's result does not depend
         on how fast its sender runs.
-    (c) inside, but those commands have not come for ``command_timeout`` of wall time:
+    (c) inside, but those commands have not come for ``wait_timeout`` of wall time:
         TIME_OUT (the safe state), then the pace of (a) until the window ends or a newer
         command arrives. A stream that stops never stops the clock.
 
@@ -618,7 +624,7 @@ class Lockstep:
     def configure(self, config: PlantConfig) -> None:
         """New period, timeout, delay or factor (the pace restarts from the next decision)."""
         self._period_ns = config.period_ns
-        self._timeout_ns = config.command_timeout_ns
+        self._timeout_ns = config.wait_timeout_ns
         self._delay_ns = config.extra_delay_ticks * config.period_ns
         self._factor = config.real_time_factor
         self._pace = None

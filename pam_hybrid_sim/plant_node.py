@@ -150,8 +150,8 @@ class PlantNode(Node):
         self._publish_diagnostics()
         cfg = self._plant.config
         mismatch = asdict(Mismatch.from_section(self._store.section))
-        pace = (f", real-time factor {cfg.real_time_factor:g}"
-                if self._clock_mode == LOCKSTEP else "")
+        pace = (f", real-time factor {cfg.real_time_factor:g}, wait timeout "
+                f"{cfg.wait_timeout:g} s" if self._clock_mode == LOCKSTEP else "")
         self.get_logger().info(
             f"plant up: {1.0 / cfg.period:g} Hz, clock {self._clock_mode}{pace}, "
             f"{cfg.substeps} RK4 substeps, timeout {cfg.command_timeout:g} s, extra delay "

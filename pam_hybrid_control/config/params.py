@@ -226,6 +226,8 @@ PLANT_SCHEMA: dict[str, Spec] = {
     "clock.real_time_factor": Spec(float, "", "lockstep, no throw streaming: plant seconds "
                                    "per wall second (0: as fast as possible)", low=0.0,
                                    high=1000.0),
+    "clock.wait_timeout": _pos("s", "lockstep: wall time a throw's tick waits for its "
+                               "commands before the safe state", high=60.0),
     "mismatch.preset": Spec(str, "", "the mismatch in force: a named preset, or custom "
                             "(the mismatch.* values)", choices=("custom", "nominal",
                                                                 "hardware_like")),

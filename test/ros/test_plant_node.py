@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -138,24 +139,6 @@ def test_publishes_every_period_with_exact_stamps(at_rest: NodeProcess,
     assert all(ns(m.header.stamp) % DT_NS == stamps[0] % DT_NS for m in pressures)
 
 
-def test_command_stamped_ahead_takes_effect_at_its_tick(at_rest: NodeProcess,
-                                                        ros_client: RosTestClient) -> None:
-    latest = ns(ros_client.newest(JOINT_STATES, process=at_rest).header.stamp)
-    apply_at = latest + 125 * DT_NS  # 0.5 s ahead: well before the plant gets there
-    store = ros_client.subscribe(PAM_PRESSURE)
-    mark = store.total
-    send(ros_client, apply_at, p_ref_mpa=0.5)
-    ros_client.wait_for_messages(PAM_PRESSURE, 1, process=at_rest,
-                                 predicate=lambda m: ns(m.header.stamp) >= apply_at + 5 * DT_NS)
-    samples = [(ns(m.header.stamp), m.fluid_pressure) for m in store.since(mark)]
-    before = [p for t, p in samples if t <= apply_at]
-    after = [(t, p) for t, p in samples if t > apply_at]
-    assert before and all(p == 0.0 for p in before)
-    # Held from its stamp on: the pressure rises from the very next sample.
-    assert after[0][0] == apply_at + DT_NS and after[0][1] > 0.0
-    assert all(b[1] > a[1] for a, b in zip(after, after[1:], strict=False))
-
-
 def test_non_finite_and_malformed_commands_are_rejected(at_rest: NodeProcess,
                                                         ros_client: RosTestClient) -> None:
     before = int(fresh_diagnostics(ros_client, at_rest)["rejected_commands"])
@@ -193,49 +176,6 @@ def test_bad_parameter_is_rejected_with_its_name(at_rest: NodeProcess,
         "mismatch.force_scale": 0.9}
     [result] = ros_client.set_parameters(PLANT_NODE, {"mismatch.force_scale": 1.0})
     assert result.successful, result.reason
-
-
-def test_the_identified_model_parameters_reach_the_plants_physics(
-        at_rest: NodeProcess, ros_client: RosTestClient) -> None:
-    # model.coulomb_friction is a model parameter (shared with the planner): set on the
-    # running plant, it must rebuild the plant's arm. 0.3 N m of motor torque lifts the
-    # free arm by tens of mrad in 0.4 s; 0.5 N m of static friction all but holds it.
-    def highest_angle() -> float:
-        joints = ros_client.subscribe(JOINT_STATES)
-        mark = joints.total
-        last, _ = stream(ros_client, at_rest, 100, 0.0, 0.3, lead=50)
-        send(ros_client, last + DT_NS, p_ref_mpa=0.0, tau_m=0.0)
-        ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest,
-                                     predicate=lambda m: ns(m.header.stamp) > last)
-        return max(m.position[0] for m in joints.since(mark))
-
-    free = highest_angle()
-    reset_to_rest(ros_client, at_rest)
-    [result] = ros_client.set_parameters(PLANT_NODE, {"model.coulomb_friction": 0.5})
-    assert result.successful, result.reason
-    try:
-        held = highest_angle()
-    finally:
-        [result] = ros_client.set_parameters(PLANT_NODE, {"model.coulomb_friction": 0.0})
-        assert result.successful, result.reason
-    assert free > 0.03 and held < 0.2 * free, (free, held)
-
-
-def test_reset_returns_to_the_start_state(at_rest: NodeProcess,
-                                          ros_client: RosTestClient) -> None:
-    # Drive the arm away with a closed-loop stream, then end it with the safe command.
-    last, _ = stream(ros_client, at_rest, 50, 0.2, 1.5)
-    send(ros_client, last + DT_NS, p_ref_mpa=0.0, tau_m=0.0)
-    ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest,
-                                 predicate=lambda m: m.position[0] > 0.01)
-    response = ros_client.call(RESET, process=at_rest)
-    assert response.success and "reset" in response.message
-    ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest,
-                                 predicate=lambda m: m.position[0] == 0.0)
-    joints = ros_client.wait_for_messages(JOINT_STATES, 25, process=at_rest)
-    pressures = ros_client.wait_for_messages(PAM_PRESSURE, 5, process=at_rest)
-    assert all((m.position[0], m.velocity[0], m.effort[0]) == (0.0, 0.0, 0.0) for m in joints)
-    assert all(m.fluid_pressure == 0.0 for m in pressures)
 
 
 def test_stream_stopping_mid_throw_makes_the_plant_safe(at_rest: NodeProcess,
@@ -319,14 +259,40 @@ def test_sigterm_stops_the_node_cleanly(plant: NodeProcess) -> None:
 # plant's; /clock is absolute, and only this one publishes it).
 
 LOCKSTEP_NS = "/lockstep"
-# Wall time the lockstep plant waits for a tick's commands: generous, so that this test
-# client, starved on a busy machine, is not taken for a stopped stream.
-LOCKSTEP_TIMEOUT = 1.0
-LS_JOINT_STATES, LS_DIAGNOSTICS, LS_PRESSURE_COMMAND, LS_MOTOR_COMMAND, LS_PLAN = (
+# Wall time the lockstep plant waits for a tick's commands (its default).
+WAIT_TIMEOUT = DEFAULTS.plant["clock.wait_timeout"]
+LS_JOINT_STATES, LS_PRESSURE, LS_DIAGNOSTICS, LS_PRESSURE_COMMAND, LS_MOTOR_COMMAND, LS_PLAN = (
     dataclasses.replace(topic, name=f"{LOCKSTEP_NS}/{topic.name}")
-    for topic in (JOINT_STATES, DIAGNOSTICS, PRESSURE_COMMAND, MOTOR_COMMAND, PLAN_REFERENCE))
+    for topic in (JOINT_STATES, PAM_PRESSURE, DIAGNOSTICS, PRESSURE_COMMAND, MOTOR_COMMAND,
+                  PLAN_REFERENCE))
 LS_RESET = (RESET.type, f"{LOCKSTEP_NS}{RESET.full_name}")
 LS_NODE = f"{LOCKSTEP_NS.strip('/')}/{PLANT_NODE}"
+
+
+class LatestClock:
+    """The newest /clock this client heard, on a reader as shallow as ROS's time source
+    (the harness's recorder reader may hold seconds of backlog when this client lags)."""
+
+    def __init__(self, client: RosTestClient) -> None:
+        self.client, self.ns, self.count = client, 0, 0
+        client.node.create_subscription(CLOCK.type, CLOCK.name, self._on_clock, CLOCK.qos)
+
+    def _on_clock(self, msg) -> None:
+        self.ns, self.count = ns(msg.clock), self.count + 1
+
+    def now(self, plant: NodeProcess) -> int:
+        """The plant's time [ns] from a /clock heard after this call."""
+        heard = self.count
+        self.client.wait_until(lambda: self.count > heard, 30, "a /clock", plant)
+        return self.ns
+
+    def wait(self, plant: NodeProcess, at_least_ns: int) -> None:
+        self.client.wait_until(lambda: self.ns >= at_least_ns, 30, "the plant's time", plant)
+
+
+@pytest.fixture(scope="module")
+def clock(ros_client: RosTestClient) -> LatestClock:
+    return LatestClock(ros_client)
 
 
 @pytest.fixture(scope="module")
@@ -334,12 +300,11 @@ def lockstep(ros_client: RosTestClient, node_log_dir: Path) -> Iterator[NodeProc
     started_ns = time.time_ns()
     proc = NodeProcess("pam_hybrid_sim.plant_node", node_log_dir, name="plant_lockstep",
                        params_file=None,  # so that -p wins (see the wall-mode fixture)
-                       params={"clock.mode": "lockstep", "clock.real_time_factor": 1.0,
-                               "command_timeout": LOCKSTEP_TIMEOUT},
+                       params={"clock.mode": "lockstep", "clock.real_time_factor": 1.0},
                        ros_args=["-r", f"__ns:={LOCKSTEP_NS}"]).start()
     proc.started_ns = started_ns  # type: ignore[attr-defined]
     try:
-        for topic in (CLOCK, LS_JOINT_STATES, LS_DIAGNOSTICS):
+        for topic in (CLOCK, LS_JOINT_STATES, LS_PRESSURE, LS_DIAGNOSTICS):
             ros_client.subscribe(topic)
         ros_client.wait_for_service(LS_RESET, START_TIMEOUT, process=proc)
         ros_client.wait_for_messages(CLOCK, 1, START_TIMEOUT, process=proc)
@@ -349,16 +314,6 @@ def lockstep(ros_client: RosTestClient, node_log_dir: Path) -> Iterator[NodeProc
     finally:
         if proc.running:
             proc.stop()
-
-
-def clock_now(client: RosTestClient, plant: NodeProcess) -> int:
-    """The lockstep plant's newest time [ns] (its newest /clock)."""
-    return ns(client.newest(CLOCK, process=plant).clock)
-
-
-def wait_clock(client: RosTestClient, plant: NodeProcess, at_least_ns: int) -> None:
-    client.wait_for_messages(CLOCK, 1, timeout=30, process=plant,
-                             predicate=lambda m: ns(m.clock) >= at_least_ns)
 
 
 def ls_diagnostics(client: RosTestClient, plant: NodeProcess, since_ns: int,
@@ -379,13 +334,42 @@ def ls_send(client: RosTestClient, stamp_ns: int, p_ref_mpa: float, tau_m: float
     client.publish(LS_MOTOR_COMMAND, msg)
 
 
-def ls_plan(client: RosTestClient, plant: NodeProcess, ticks_ahead: int,
+@contextlib.contextmanager
+def ls_parameters(client: RosTestClient, values: dict) -> Iterator[None]:
+    """The lockstep plant with ``values`` set for the block, then back to the defaults."""
+    [result] = client.set_parameters(LS_NODE, values)
+    assert result.successful, result.reason
+    try:
+        yield
+    finally:
+        [result] = client.set_parameters(LS_NODE, {k: DEFAULTS.plant.get(k, DEFAULTS.model.get(k))
+                                                   for k in values})
+        assert result.successful, result.reason
+
+
+def ls_throw_ahead(client: RosTestClient, clock: LatestClock, plant: NodeProcess,
+                   commands: list[tuple[float, float]],
+                   ticks_ahead: int = 25) -> tuple[list, dict[str, str], dict[str, str]]:
+    """A throw of ``commands`` [(P_ref MPa, tau_m N m)] on the lockstep plant, then the safe
+    command, all sent as soon as the plan is in (so nothing waits on this client). Returns
+    the joint states from its start to its end and the counters before and after."""
+    start, before = ls_plan(client, clock, plant, ticks_ahead, len(commands))
+    for k, (p_ref, tau_m) in enumerate([*commands, (0.0, 0.0)]):
+        ls_send(client, start + k * DT_NS, p_ref, tau_m)
+    end = start + len(commands) * DT_NS
+    client.wait_for_messages(LS_JOINT_STATES, 1, process=plant,
+                             predicate=lambda m: ns(m.header.stamp) > end)
+    joints = [m for m in client.messages(LS_JOINT_STATES) if start <= ns(m.header.stamp) <= end]
+    return joints, before, ls_diagnostics(client, plant, end)
+
+
+def ls_plan(client: RosTestClient, clock: LatestClock, plant: NodeProcess, ticks_ahead: int,
             n: int) -> tuple[int, dict[str, str]]:
     """Reset the lockstep plant and announce a throw of ``n`` commands (then the safe
     command) starting ``ticks_ahead`` ticks from now; returns its start [ns] and the
     counters once the plant has the plan."""
     assert client.call(LS_RESET, process=plant).success
-    start = clock_now(client, plant) + ticks_ahead * DT_NS
+    start = clock.now(plant) + ticks_ahead * DT_NS
     plan = trajectory_msg(0.0, DT_NS * 1e-9, [JOINT_NAME], [[0.0]] * (n + 1))
     plan.header.stamp = time_msg(start)
     client.publish(LS_PLAN, plan)
@@ -414,21 +398,23 @@ def test_lockstep_plant_publishes_its_time_on_clock(lockstep: NodeProcess,
     assert values["clock_mode"] == "lockstep" and values["real_time_factor"] == "1.0"
 
 
-def test_lockstep_plant_waits_for_the_command_stream(lockstep: NodeProcess,
-                                                     ros_client: RosTestClient) -> None:
+def test_lockstep_plant_waits_for_the_command_stream(
+        lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
     n = 60
-    start, before = ls_plan(ros_client, lockstep, 50, n)
-    # It idles up to the start, then holds its clock for the first command: the last
-    # sample it publishes is the one before the window.
-    wait_clock(ros_client, lockstep, start - DT_NS)
-    ros_client.spin_for(0.3 * LOCKSTEP_TIMEOUT)  # a slow sender: observe nothing moves
-    assert clock_now(ros_client, lockstep) == start - DT_NS
-    assert max(ns(m.header.stamp) for m in ros_client.messages(LS_JOINT_STATES)) < start
-    # Stream as the planner does: command k released on /clock start + (k - 1) dt.
-    torque = [0.01 * (k % 30) for k in range(n)] + [0.0]  # the last: the safe command
-    for k in range(n + 1):
-        wait_clock(ros_client, lockstep, start + (k - 1) * DT_NS)
-        ls_send(ros_client, start + k * DT_NS, 0.0, torque[k])
+    # A wait timeout longer than this client can be starved: the test is the waiting.
+    with ls_parameters(ros_client, {"clock.wait_timeout": 60.0}):
+        start, before = ls_plan(ros_client, clock, lockstep, 50, n)
+        # It idles up to the start, then holds its clock for the first command: the last
+        # sample it publishes is the one before the window.
+        clock.wait(lockstep, start - DT_NS)
+        ros_client.spin_for(0.5)  # a slow sender: observe that nothing moves
+        assert clock.now(lockstep) == start - DT_NS
+        assert max(ns(m.header.stamp) for m in ros_client.messages(LS_JOINT_STATES)) < start
+        # Stream as the planner does: command k released on /clock start + (k - 1) dt.
+        torque = [0.01 * (k % 30) for k in range(n)] + [0.0]  # the last: the safe command
+        for k in range(n + 1):
+            clock.wait(lockstep, start + (k - 1) * DT_NS)
+            ls_send(ros_client, start + k * DT_NS, 0.0, torque[k])
     end = start + n * DT_NS
     ros_client.wait_for_messages(LS_JOINT_STATES, 1, process=lockstep,
                                  predicate=lambda m: ns(m.header.stamp) > end)
@@ -445,27 +431,27 @@ def test_lockstep_plant_waits_for_the_command_stream(lockstep: NodeProcess,
 
 
 def test_lockstep_stream_that_stops_goes_safe_after_the_wall_timeout_and_time_goes_on(
-        lockstep: NodeProcess, ros_client: RosTestClient) -> None:
-    start, before = ls_plan(ros_client, lockstep, 25, 200)
+        lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
+    start, before = ls_plan(ros_client, clock, lockstep, 25, 200)
     said = lockstep.log_text().count("wall time (lockstep")
-    sent = 20
+    sent = 20  # all at once: the plant runs through them without waiting on this client
     for k in range(sent):
-        wait_clock(ros_client, lockstep, start + (k - 1) * DT_NS)
+        last_sent = time.monotonic()  # before the plant can have the last one
         ls_send(ros_client, start + k * DT_NS, 0.3, 0.5)
-    last_sent = time.monotonic()
     stopped_at = start + sent * DT_NS  # the tick whose commands never come
     values = ls_diagnostics(ros_client, lockstep, stopped_at, lambda v: v["safe_state"] == "true")
-    # The plant waited command_timeout of wall time (it cannot have begun before our last
-    # command), then went safe at that very tick, counted once.
-    assert time.monotonic() - last_sent >= LOCKSTEP_TIMEOUT
+    # The plant waited wait_timeout of wall time (it cannot have begun before our last
+    # command came), then went safe at that very tick, counted once.
+    assert time.monotonic() - last_sent >= WAIT_TIMEOUT
     assert int(values["safe_since_ns"]) == stopped_at
     assert int(values["command_timeouts"]) == int(before["command_timeouts"]) + 1
     assert float(values["held_p_ref_pa"]) == 0.0 and float(values["held_tau_m_nm"]) == 0.0
     # And its clock moves on (inside the window still) at the idle pace: vented, no torque.
-    wait_clock(ros_client, lockstep, stopped_at + 25 * DT_NS)
+    ros_client.wait_for_messages(LS_JOINT_STATES, 1, timeout=30, process=lockstep,
+                                 predicate=lambda m: ns(m.header.stamp) >= stopped_at + 25 * DT_NS)
     after = [m for m in ros_client.messages(LS_JOINT_STATES)
              if stopped_at <= ns(m.header.stamp) <= stopped_at + 25 * DT_NS]
-    assert len(after) >= 20 and all(m.effort[0] == 0.0 for m in after)
+    assert len(after) == 26 and all(m.effort[0] == 0.0 for m in after)
     assert lockstep.log_text().count("wall time (lockstep") == said + 1
 
 
@@ -482,9 +468,9 @@ def test_lockstep_plant_at_factor_zero_still_serves_and_keeps_its_mode(
                                               process=lockstep)
         stamps = [ns(m.header.stamp) for m in joints]
         steps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
-        # (A gap could only be samples this client's reader queue dropped while starved.)
+        # (A gap can only be samples this client's reader queue dropped: it may not keep
+        # up with a plant at factor 0.)
         assert all(s > 0 and s % DT_NS == 0 for s in steps), sorted(set(steps))[:10]
-        assert sum(s == DT_NS for s in steps) >= 0.9 * len(steps)
         values = ls_diagnostics(ros_client, lockstep, stamps[-1])
         assert values["real_time_factor"] == "0.0"
         # The clock's owner cannot be switched while running (time would jump).
@@ -493,3 +479,53 @@ def test_lockstep_plant_at_factor_zero_still_serves_and_keeps_its_mode(
     finally:
         [result] = ros_client.set_parameters(LS_NODE, {"clock.real_time_factor": 1.0})
         assert result.successful, result.reason
+
+
+def test_the_identified_model_parameters_reach_the_plants_physics(
+        lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
+    # model.coulomb_friction is a model parameter (shared with the planner): set on the
+    # running plant, it must rebuild the plant's arm. 0.3 N m of motor torque lifts the
+    # free arm by tens of mrad in 0.4 s; 0.5 N m of static friction all but holds it.
+    # (Lockstep: the physics under test, not this client's timing.)
+    def highest_angle() -> float:
+        joints, before, after = ls_throw_ahead(ros_client, clock, lockstep, [(0.0, 0.3)] * 100)
+        assert after["late_commands"] == before["late_commands"]
+        return max(m.position[0] for m in joints)
+
+    free = highest_angle()
+    with ls_parameters(ros_client, {"model.coulomb_friction": 0.5}):
+        held = highest_angle()
+    assert free > 0.03 and held < 0.2 * free, (free, held)
+    assert highest_angle() == free  # the same throw again, to the last bit
+
+
+def test_reset_returns_to_the_start_state(
+        lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
+    # Drive the arm away, the stream ending with the safe command; then reset.
+    joints, _, _ = ls_throw_ahead(ros_client, clock, lockstep, [(0.2, 1.5)] * 50)
+    assert joints[-1].position[0] > 0.01
+    response = ros_client.call(LS_RESET, process=lockstep)
+    assert response.success and "reset" in response.message
+    ros_client.wait_for_messages(LS_JOINT_STATES, 1, process=lockstep,
+                                 predicate=lambda m: m.position[0] == 0.0)
+    joints = ros_client.wait_for_messages(LS_JOINT_STATES, 25, process=lockstep)
+    pressures = ros_client.wait_for_messages(LS_PRESSURE, 5, process=lockstep)
+    assert all((m.position[0], m.velocity[0], m.effort[0]) == (0.0, 0.0, 0.0) for m in joints)
+    assert all(m.fluid_pressure == 0.0 for m in pressures)
+
+
+def test_command_stamped_ahead_takes_effect_at_its_tick(
+        lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
+    # P_ref 0.5 from the 50th tick on, every command sent well before its tick.
+    joints, before, after = ls_throw_ahead(ros_client, clock, lockstep,
+                                           [(0.0, 0.0)] * 50 + [(0.5, 0.0)] * 20)
+    start = ns(joints[0].header.stamp)
+    ros_client.wait_for_messages(LS_PRESSURE, 1, process=lockstep,
+                                 predicate=lambda m: ns(m.header.stamp) >= start + 70 * DT_NS)
+    pressures = {ns(m.header.stamp): m.fluid_pressure for m in ros_client.messages(LS_PRESSURE)
+                 if start <= ns(m.header.stamp) <= start + 70 * DT_NS}
+    series = [pressures[start + k * DT_NS] for k in range(71)]
+    # Held from its stamp on: no pressure up to the 50th tick, rising from the very next.
+    assert all(p == 0.0 for p in series[:51])
+    assert all(b > a for a, b in zip(series[50:], series[51:], strict=False))
+    assert after["late_commands"] == before["late_commands"]

@@ -622,7 +622,7 @@ def window_ahead(plant: Plant, first: int, last: int) -> Window:
 
 def test_lockstep_in_the_window_waits_for_both_channels(base: P.Params) -> None:
     plant, clock = lockstep_plant(base, 0.0)
-    period, timeout = dt_ns(plant), plant.config.command_timeout_ns
+    period, timeout = dt_ns(plant), plant.config.wait_timeout_ns
     clock.expect(window_ahead(plant, 2, 10))
     wall = 5 * NS_PER_S
     samples, step = clock.advance(plant, lambda: wall, 100)  # idle up to the window's start
@@ -659,7 +659,7 @@ def test_lockstep_with_extra_delay_waits_for_the_delayed_commands(base: P.Params
 def test_a_stream_that_stops_times_out_on_wall_time_and_the_clock_moves_on(
         base: P.Params) -> None:
     plant, clock = lockstep_plant(base, 1.0)
-    period, timeout = dt_ns(plant), plant.config.command_timeout_ns
+    period, timeout = dt_ns(plant), plant.config.wait_timeout_ns
     clock.expect(window_ahead(plant, 0, 100))
     wall = 0
     for _ in range(20):  # the sender keeps up for 20 ticks
@@ -670,7 +670,7 @@ def test_a_stream_that_stops_times_out_on_wall_time_and_the_clock_moves_on(
         samples, step = clock.advance(plant, lambda w=wall: w, 10)
         assert len(samples) == 1 and step.for_commands  # one tick, then waiting again
     stopped_at = plant.time_ns
-    # Silence: the plant holds its clock for command_timeout of wall time...
+    # Silence: the plant holds its clock for wait_timeout of wall time...
     samples, step = clock.advance(plant, lambda: wall + timeout - 1, 10)
     assert samples == [] and step == Step(WAIT, wall + timeout, True)
     assert plant.counters.command_timeouts == 0 and plant.time_ns == stopped_at
@@ -702,7 +702,7 @@ def test_a_timeout_on_the_safe_command_is_an_orderly_end(base: P.Params) -> None
     # A sender that ends its stream early with the safe command (an aborted throw): the
     # plant waits, then paces on without a timeout or the safe state.
     plant, clock = lockstep_plant(base, 0.0)
-    timeout = plant.config.command_timeout_ns
+    timeout = plant.config.wait_timeout_ns
     clock.expect(window_ahead(plant, 0, 100))
     plant.command_pressure(None, 0.0, stamp_ns=plant.time_ns)
     plant.command_torque(None, 0.0, stamp_ns=plant.time_ns)
@@ -768,9 +768,9 @@ def run_lockstep_throw(base: P.Params, delays_ns: list[int], late_plan_ticks: in
 def test_a_lockstep_throw_does_not_depend_on_how_fast_the_sender_runs(base: P.Params) -> None:
     n = 150
     rng = np.random.default_rng(11)
-    timeout = int(base.plant["command_timeout"] * NS_PER_S)
+    timeout = int(base.plant["clock.wait_timeout"] * NS_PER_S)
     prompt, _ = run_lockstep_throw(base, [0] * (n + 1))
-    # A sender taking up to 90 % of the command timeout per command, at random.
+    # A sender taking up to 90 % of the wait timeout per command, at random.
     slow, plant = run_lockstep_throw(base, list(rng.integers(0, int(0.9 * timeout), n + 1)))
     assert len(prompt) == n + 6 and slow == prompt  # every sample equal, to the last bit
     # Each sample holds the command stamped at its time (the plan's u_k), and moved the arm.
