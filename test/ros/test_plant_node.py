@@ -529,3 +529,30 @@ def test_command_stamped_ahead_takes_effect_at_its_tick(
     assert all(p == 0.0 for p in series[:51])
     assert all(b > a for a, b in zip(series[50:], series[51:], strict=False))
     assert after["late_commands"] == before["late_commands"]
+
+
+def test_lockstep_plant_confirms_a_plan_at_once_and_a_reset_clears_it(
+        lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
+    start = clock.now(lockstep) + 2500 * DT_NS  # 10 s ahead: the plant is nowhere near it
+    plan = trajectory_msg(0.0, DT_NS * 1e-9, [JOINT_NAME], [[0.0]] * 11)
+    plan.header.stamp = time_msg(start)
+    ros_client.publish(LS_PLAN, plan)
+    # Published on arrival, stamped with the plant's time then: a planner sees that its
+    # plan came before its start.
+    [confirmed] = ros_client.wait_for_messages(
+        LS_DIAGNOSTICS, 1, process=lockstep,
+        predicate=lambda m: int(diag_values(m)["window_start_ns"]) == start)
+    assert ns(confirmed.header.stamp) < start
+    assert int(diag_values(confirmed)["window_end_ns"]) == start + 10 * DT_NS
+    assert ros_client.call(LS_RESET, process=lockstep).success
+    values = ls_diagnostics(ros_client, lockstep, 0, lambda v: v["window_start_ns"] == "0")
+    assert values["window_end_ns"] == "0"
+    # A plan that cannot be a window is refused and counted.
+    before = int(values["rejected_plans"])
+    empty = trajectory_msg(0.0, DT_NS * 1e-9, [JOINT_NAME], [])
+    empty.header.stamp = time_msg(start)
+    ros_client.publish(LS_PLAN, empty)
+    values = ls_diagnostics(ros_client, lockstep, 0,
+                            lambda v: int(v["rejected_plans"]) == before + 1)
+    assert values["window_start_ns"] == "0"
+    assert "rejected a plan: malformed plan: plan without points" in lockstep.log_text()
