@@ -114,12 +114,12 @@ pam_plant:
   ros__parameters:
     lock_memory: false             # mlockall: keep every page in RAM, so that no page fault pauses the node (wall-clock timing)
     substeps: 4                    # RK4 substeps per control period (1 ms)
-    command_timeout: 0.1           # s, no command this long during a throw -> safe state
+    command_timeout: 0.1           # s of plant time, no command this long during a throw -> safe state (lockstep: outside a plan's window)
     extra_delay_ticks: 0           # deliberate input delay for experiments, whole periods
     stop_margin: 0.05              # rad, hard stops this far outside the movable range: the cost's
                                    #   range term is soft (the paper's), and the optimal throw
                                    #   dips 9.5 mrad below -0.6 rad
-    seed: 0                        # seed of the pressure-sensor noise RNG, re-seeded at every reset
+    seed: 0                        # seed of the pressure-sensor noise RNG, re-seeded at every reset (lockstep: and at each plan's start)
     clock:                         # who owns time (docs/interfaces.md, "Simulation time")
       mode: wall                   # lockstep: the plant publishes /clock and waits for each tick's commands during a throw
                                    #   (run planner and monitor with use_sim_time); wall: ticks on the wall clock (real-time rehearsal)

@@ -340,7 +340,7 @@ class Plant:
         self._safe_since_ns = self.time_ns
         self.counters.safe_state = False
         self.counters.resets += 1
-        self._rng = np.random.default_rng(self._config.seed)
+        self.reseed()
         self._sample = self._make_sample()
         return self._sample
 
@@ -400,6 +400,11 @@ class Plant:
         """Count a command that could not even be parsed (a malformed message), and why."""
         self.counters.rejected_commands += 1
         self.last_rejection = reason
+
+    def reseed(self) -> None:
+        """Restart the measurement noise from ``seed`` (as a reset does), keeping the state:
+        a lockstep throw's noise then does not depend on how many idle ticks preceded it."""
+        self._rng = np.random.default_rng(self._config.seed)
 
     def reject_plan(self, reason: str) -> None:
         """Count a plan (a lockstep window) that was refused, and why."""
@@ -611,6 +616,9 @@ class Lockstep:
         TIME_OUT (the safe state), then the pace of (a) until the window ends or a newer
         command arrives. A stream that stops never stops the clock.
 
+    The measurement noise restarts from its seed at the window's first sample, so that a
+    throw's samples do not depend on the idle ticks before it either.
+
     Pure: the wall time [ns, monotonic] and the newest stamps come in as arguments.
     """
 
@@ -671,6 +679,12 @@ class Lockstep:
         self._waiting, self._abandoned = None, newest
         return Step(TIME_OUT, waited_ns=waited)
 
+    def _enters_window(self, tick_ns: int) -> bool:
+        """The tick starting at ``tick_ns`` ends at the window's first command time."""
+        command_ns = tick_ns - self._delay_ns
+        return (self._window is not None and not self._window.holds(command_ns)
+                and self._window.holds(command_ns + self._period_ns))
+
     def _paced(self, tick_ns: int, wall_ns: int) -> Step:
         if self._factor <= 0.0:
             return Step(TICK)
@@ -705,6 +719,8 @@ class Lockstep:
             samples.append(plant.settle())
             if on_sample is not None:
                 on_sample(samples[-1])
+            if self._enters_window(plant.time_ns):
+                plant.reseed()  # the window's first sample (this tick's end) starts the noise
             plant.tick()
         return samples, Step(TICK)
 

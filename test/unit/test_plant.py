@@ -713,18 +713,20 @@ def test_a_timeout_on_the_safe_command_is_an_orderly_end(base: P.Params) -> None
 
 
 def run_lockstep_throw(base: P.Params, delays_ns: list[int], late_plan_ticks: int | None = None,
-                       lead_ticks: int = 1, **overrides) -> tuple[list, Plant]:
+                       lead_ticks: int = 1, idle_ticks: int = 10,
+                       **overrides) -> tuple[list, Plant]:
     """A throw of ``len(delays_ns) - 1`` commands (then the safe command) through a lockstep
     plant at factor 0, driven as the node drives it, by a sender like the planner: on each
     sample (then /clock) at t it releases the commands stamped up to t + ``lead_ticks``
     periods, command k reaching the plant ``delays_ns[k]`` of wall time later (in order).
     ``late_plan_ticks``: the plan (and with it the sender) reaches the plant only when its
-    time is that many ticks past the start (None: known from the beginning). Returns the
-    samples from the start to a little after the end, and the plant."""
+    time is that many ticks past the start (None: known from the beginning); the start
+    lies ``idle_ticks`` ahead. Returns the samples from the start to a little after the
+    end, and the plant."""
     plant, clock = lockstep_plant(base, 0.0, **overrides)
     period, n = dt_ns(plant), len(delays_ns) - 1
     u = np.vstack([command_sequence(n), np.zeros((1, 2))])
-    start = plant.time_ns + 10 * period
+    start = plant.time_ns + idle_ticks * period
     window = Window(start, start + n * period)
     wall, released, last_clock = 0, 0, plant.time_ns - period
     inbox: list[tuple[int, int]] = []  # (arrival wall ns, k), in order
@@ -778,6 +780,17 @@ def test_a_lockstep_throw_does_not_depend_on_how_fast_the_sender_runs(base: P.Pa
     assert [(s.p_ref, s.tau_m) for s in slow[:n]] == [tuple(row) for row in u]
     assert max(s.theta for s in slow) > 0.05
     assert plant.counters.late_commands == 0 and plant.counters.command_timeouts == 0
+
+
+def test_a_lockstep_throw_has_the_same_noise_however_long_the_plant_idled_before(
+        base: P.Params) -> None:
+    noisy = {"mismatch.pressure_noise_pa": 2000.0}
+    throws = [run_lockstep_throw(base, [0] * 61, idle_ticks=idle, **noisy)[0]
+              for idle in (10, 37)]
+    # Equal but for the stamps (the second started 27 ticks later).
+    first, second = ([s[1:] for s in throw] for throw in throws)
+    assert first == second
+    assert len({s.pressure - s.pressure_true for s in throws[0]}) == len(throws[0])  # noisy
 
 
 def test_a_sender_without_lead_starves_the_lockstep_plant(base: P.Params) -> None:
