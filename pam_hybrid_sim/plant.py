@@ -534,6 +534,7 @@ class Plant:
     def _end_stream(self, why: str) -> None:
         self._active = False
         self._queues = ([], [])
+        self._newest_ns = [None, None]  # the dropped commands are not in any more
         if self._held == [0.0, 0.0]:
             return  # the stream ended on the safe command: an orderly end
         self._held = [0.0, 0.0]
@@ -676,8 +677,13 @@ class Lockstep:
         if wall_ns < deadline:
             return Step(WAIT, deadline, for_commands=True)
         waited = wall_ns - self._waiting[1]
-        self._waiting, self._abandoned = None, newest
+        self._waiting = None
         return Step(TIME_OUT, waited_ns=waited)
+
+    def abandon(self, newest: tuple[int | None, int | None]) -> None:
+        """After a TIME_OUT: pace on through the window until a command newer than
+        ``newest`` (the plant's stamps after :meth:`Plant.time_out`) arrives."""
+        self._abandoned = newest
 
     def _enters_window(self, tick_ns: int) -> bool:
         """The tick starting at ``tick_ns`` ends at the window's first command time."""
@@ -715,6 +721,7 @@ class Lockstep:
                 return samples, step
             if step.action == TIME_OUT:
                 plant.time_out(step.waited_ns)
+                self.abandon(plant.newest_stamps_ns)
                 continue
             samples.append(plant.settle())
             if on_sample is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import math
 import os
 import resource
@@ -107,16 +108,15 @@ def fresh_diagnostics(client: RosTestClient, plant: NodeProcess) -> dict[str, st
 
 
 def stream(client: RosTestClient, plant: NodeProcess, n: int, p_ref_mpa: float, tau_m: float,
-           lead: int = 1) -> tuple[int, int]:
+           lead: int = 1) -> int:
     """A closed-loop stream like the planner's: per new joint state, one command pair
-    stamped ``lead`` periods after it. Returns (last stamp, ROS time it was sent) [ns]."""
-    last = sent_at = 0
+    stamped ``lead`` periods after it. Returns the last stamp [ns]."""
+    last = 0
     for _ in range(n):
         m = client.newest(JOINT_STATES, process=plant)
         last = ns(m.header.stamp) + lead * DT_NS
         send(client, last, p_ref_mpa, tau_m)
-        sent_at = client.node.get_clock().now().nanoseconds
-    return last, sent_at
+    return last
 
 
 def test_publishes_every_period_with_exact_stamps(at_rest: NodeProcess,
@@ -184,17 +184,17 @@ def test_stream_stopping_mid_throw_makes_the_plant_safe(at_rest: NodeProcess,
     said = at_rest.log_text().count("safe state, P_ref = 0")
     # Sent well ahead (as the planner may), so that a stall of this test process on
     # a busy machine is not yet a silence.
-    last, sent_at = stream(ros_client, at_rest, 75, 0.3, 0.5, lead=50)
+    last = stream(ros_client, at_rest, 75, 0.3, 0.5, lead=50)
     [diag] = ros_client.wait_for_messages(
         DIAGNOSTICS, 1, timeout=10, process=at_rest,
         predicate=lambda m: diag_values(m)["safe_state"] == "true"
         and ns(m.header.stamp) >= last)
     values = diag_values(diag)
-    safe_at = ns(diag.header.stamp)
-    # Silence counts from the last command's stamp, or its arrival if later (this
-    # client may run behind); the plant's clock is the same ROS clock as ours.
-    assert last + TIMEOUT_NS <= safe_at
-    assert safe_at <= max(last, sent_at) + TIMEOUT_NS + 100_000_000  # + delivery, generous
+    safe_at = int(values["safe_since_ns"])
+    # Silence counts from the last command's stamp, or its arrival if later (this client
+    # may run behind): judged on what the plant measured, not on this client's clock.
+    covered = int(values["commands_cover_until_ns"])
+    assert last <= covered and safe_at == covered + TIMEOUT_NS
     timeouts = int(values["command_timeouts"])
     assert timeouts >= int(before["command_timeouts"]) + 1
     assert float(values["held_p_ref_pa"]) == 0.0 and float(values["held_tau_m_nm"]) == 0.0
@@ -238,11 +238,14 @@ def test_the_plant_locks_its_memory_on_request_only(
     [result] = ros_client.set_parameters(PLANT_NODE, {"lock_memory": True})
     assert result.successful and plant.running
     soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
-    if os.geteuid() == 0 or soft == resource.RLIM_INFINITY:
-        assert _locked_kb(plant) > 50_000  # every mapped page, libraries included
+    may_lock = os.geteuid() == 0 or soft == resource.RLIM_INFINITY
+    if "lock_memory: mlockall failed" in plant.log_text():
+        # Refused by the system (not allowed, or short of memory): said, and it runs on.
+        short = (os.strerror(errno.ENOMEM), os.strerror(errno.EAGAIN))
+        assert not may_lock or any(why in plant.log_text() for why in short)
+    else:
+        assert may_lock and _locked_kb(plant) > 50_000  # every page, libraries included
         assert "kB locked in RAM" in plant.log_text()
-    else:  # refused by the system: said once, and the node runs on
-        assert "lock_memory: mlockall failed" in plant.log_text()
     [result] = ros_client.set_parameters(PLANT_NODE, {"lock_memory": False})
     assert result.successful, result.reason
     assert _locked_kb(plant) == 0
@@ -366,16 +369,25 @@ def ls_throw_ahead(client: RosTestClient, clock: LatestClock, plant: NodeProcess
 def ls_plan(client: RosTestClient, clock: LatestClock, plant: NodeProcess, ticks_ahead: int,
             n: int) -> tuple[int, dict[str, str]]:
     """Reset the lockstep plant and announce a throw of ``n`` commands (then the safe
-    command) starting ``ticks_ahead`` ticks from now; returns its start [ns] and the
-    counters once the plant has the plan."""
+    command) starting at least ``ticks_ahead`` ticks from now, confirmed as a planner
+    should: the plant's diagnostics at the plan's arrival are stamped before its start
+    (else this client was slower than the plant's idle time: announce it further ahead).
+    Returns the start [ns] and the counters the plant confirmed it with."""
     assert client.call(LS_RESET, process=plant).success
-    start = clock.now(plant) + ticks_ahead * DT_NS
-    plan = trajectory_msg(0.0, DT_NS * 1e-9, [JOINT_NAME], [[0.0]] * (n + 1))
-    plan.header.stamp = time_msg(start)
-    client.publish(LS_PLAN, plan)
-    values = ls_diagnostics(client, plant, 0, lambda v: int(v["window_start_ns"]) == start)
-    assert int(values["window_end_ns"]) == start + n * DT_NS
-    return start, values
+    for _ in range(4):
+        start = clock.now(plant) + ticks_ahead * DT_NS
+        plan = trajectory_msg(0.0, DT_NS * 1e-9, [JOINT_NAME], [[0.0]] * (n + 1))
+        plan.header.stamp = time_msg(start)
+        client.publish(LS_PLAN, plan)
+        [msg] = client.wait_for_messages(
+            LS_DIAGNOSTICS, 1, timeout=30, process=plant,
+            predicate=lambda m, start=start: int(diag_values(m)["window_start_ns"]) == start)
+        values = diag_values(msg)
+        assert int(values["window_end_ns"]) == start + n * DT_NS
+        if ns(msg.header.stamp) < start:
+            return start, values
+        ticks_ahead *= 4
+    raise AssertionError("the plan never reached the lockstep plant before its start")
 
 
 def test_lockstep_plant_publishes_its_time_on_clock(lockstep: NodeProcess,
@@ -455,42 +467,18 @@ def test_lockstep_stream_that_stops_goes_safe_after_the_wall_timeout_and_time_go
     assert lockstep.log_text().count("wall time (lockstep") == said + 1
 
 
-def test_lockstep_plant_at_factor_zero_still_serves_and_keeps_its_mode(
-        lockstep: NodeProcess, ros_client: RosTestClient) -> None:
-    [result] = ros_client.set_parameters(LS_NODE, {"clock.real_time_factor": 0.0})
-    assert result.successful, result.reason
-    try:
-        # As fast as it can, in batches: services are still answered, and its clock still
-        # steps one period per tick.
-        response = ros_client.call(LS_RESET, process=lockstep)
-        assert response.success
-        joints = ros_client.wait_for_messages(LS_JOINT_STATES, 250, timeout=60,
-                                              process=lockstep)
-        stamps = [ns(m.header.stamp) for m in joints]
-        steps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
-        # (A gap can only be samples this client's reader queue dropped: it may not keep
-        # up with a plant at factor 0.)
-        assert all(s > 0 and s % DT_NS == 0 for s in steps), sorted(set(steps))[:10]
-        values = ls_diagnostics(ros_client, lockstep, stamps[-1])
-        assert values["real_time_factor"] == "0.0"
-        # The clock's owner cannot be switched while running (time would jump).
-        [result] = ros_client.set_parameters(LS_NODE, {"clock.mode": "wall"})
-        assert not result.successful and "'clock.mode'" in result.reason
-    finally:
-        [result] = ros_client.set_parameters(LS_NODE, {"clock.real_time_factor": 1.0})
-        assert result.successful, result.reason
-
-
 def test_the_identified_model_parameters_reach_the_plants_physics(
         lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
     # model.coulomb_friction is a model parameter (shared with the planner): set on the
     # running plant, it must rebuild the plant's arm. 0.3 N m of motor torque lifts the
     # free arm by tens of mrad in 0.4 s; 0.5 N m of static friction all but holds it.
     # (Lockstep: the physics under test, not this client's timing.)
-    def highest_angle() -> float:
+    def highest_angle() -> float:  # at the end of the push (the arm still rises there)
         joints, before, after = ls_throw_ahead(ros_client, clock, lockstep, [(0.0, 0.3)] * 100)
         assert after["late_commands"] == before["late_commands"]
-        return max(m.position[0] for m in joints)
+        assert after["command_timeouts"] == before["command_timeouts"]
+        assert len(joints) == 101  # every sample of the window
+        return joints[-1].position[0]
 
     free = highest_angle()
     with ls_parameters(ros_client, {"model.coulomb_friction": 0.5}):
@@ -556,3 +544,30 @@ def test_lockstep_plant_confirms_a_plan_at_once_and_a_reset_clears_it(
                             lambda v: int(v["rejected_plans"]) == before + 1)
     assert values["window_start_ns"] == "0"
     assert "rejected a plan: malformed plan: plan without points" in lockstep.log_text()
+
+
+def test_lockstep_plant_at_factor_zero_still_serves_and_keeps_its_mode(
+        lockstep: NodeProcess, ros_client: RosTestClient) -> None:
+    # Last in the module: at factor 0 the plant floods this client, which drops samples.
+    [result] = ros_client.set_parameters(LS_NODE, {"clock.real_time_factor": 0.0})
+    assert result.successful, result.reason
+    try:
+        # As fast as it can, in batches: services are still answered, and its clock still
+        # steps one period per tick.
+        response = ros_client.call(LS_RESET, process=lockstep)
+        assert response.success
+        joints = ros_client.wait_for_messages(LS_JOINT_STATES, 250, timeout=60,
+                                              process=lockstep)
+        stamps = [ns(m.header.stamp) for m in joints]
+        steps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+        # (A gap can only be samples this client's reader queue dropped: it may not keep
+        # up with a plant at factor 0.)
+        assert all(s > 0 and s % DT_NS == 0 for s in steps), sorted(set(steps))[:10]
+        values = ls_diagnostics(ros_client, lockstep, stamps[-1])
+        assert values["real_time_factor"] == "0.0"
+        # The clock's owner cannot be switched while running (time would jump).
+        [result] = ros_client.set_parameters(LS_NODE, {"clock.mode": "wall"})
+        assert not result.successful and "'clock.mode'" in result.reason
+    finally:
+        [result] = ros_client.set_parameters(LS_NODE, {"clock.real_time_factor": 1.0})
+        assert result.successful, result.reason

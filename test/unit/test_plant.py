@@ -698,6 +698,30 @@ def test_a_stream_that_stops_times_out_on_wall_time_and_the_clock_moves_on(
     assert len(samples) == 1 and step.for_commands
 
 
+def test_after_a_timeout_the_dropped_commands_do_not_count_as_arrived(base: P.Params) -> None:
+    plant, clock = lockstep_plant(base, 0.0)
+    period, timeout = dt_ns(plant), plant.config.wait_timeout_ns
+    clock.expect(window_ahead(plant, 0, 100))
+    t0 = plant.time_ns
+    for k in range(10):  # P_ref sent 10 ticks ahead, tau_m for the first tick only
+        plant.command_pressure(None, 0.3, stamp_ns=t0 + k * period)
+    plant.command_torque(None, 0.5, stamp_ns=t0)
+    samples, step = clock.advance(plant, lambda: 0, 50)
+    assert len(samples) == 1 and step.for_commands  # waiting for tau_m at t1
+    clock.advance(plant, lambda: timeout, 1)  # times out, drops the queue, paces a tick
+    assert plant.counters.command_timeouts == 1 and plant.pending == 0
+    assert plant.time_ns == t0 + 2 * period  # still among the dropped P_ref stamps
+    # A new stream on one channel: the plant waits for the other again, instead of
+    # taking the dropped P_ref commands for arrived.
+    t_k = plant.time_ns
+    plant.command_torque(None, 0.5, stamp_ns=t_k)
+    samples, step = clock.advance(plant, lambda: timeout, 50)
+    assert samples == [] and step.for_commands
+    plant.command_pressure(None, 0.2, stamp_ns=t_k)
+    samples, _ = clock.advance(plant, lambda: timeout, 50)
+    assert (samples[0].stamp_ns, samples[0].p_ref, samples[0].tau_m) == (t_k, 0.2, 0.5)
+
+
 def test_a_timeout_on_the_safe_command_is_an_orderly_end(base: P.Params) -> None:
     # A sender that ends its stream early with the safe command (an aborted throw): the
     # plant waits, then paces on without a timeout or the safe state.
