@@ -139,8 +139,8 @@ DIAGNOSTICS = Topic("diagnostics", DiagnosticArray, EVENT_QOS,
 # The simulation time of a lockstep plant (absolute, as ROS's time source expects; remap
 # it per arm, -r /clock:=/arm1/clock, when several lockstep plants share a domain).
 CLOCK = Topic("/clock", Clock, CLOCK_QOS,
-              "clock: the lockstep plant's time, exact ns, once per tick (after that tick's "
-              "samples)")
+              "clock: the lockstep plant's time, exact ns, as it reaches each tick (before "
+              "it waits for that tick's commands; the sample at that time follows them)")
 # The project's topics, each recorded by the monitor (/clock is not: the stamps carry it).
 TOPICS = (JOINT_STATES, PAM_PRESSURE, PRESSURE_COMMAND, MOTOR_COMMAND, PLAN_REFERENCE,
           PLAN_PAM, PLAN_EVENTS, TRACKING_ERROR, DIAGNOSTICS)

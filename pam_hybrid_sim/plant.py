@@ -603,7 +603,7 @@ class Window(NamedTuple):
 
 class Lockstep:
     """When a lockstep plant simulates its next tick, the one starting at its time t_k
-    (and publishes the sample at t_k, then /clock = t_k, just before it).
+    (and publishes the sample at t_k just before it; /clock = t_k came when it got there).
 
     Let c_k = t_k - extra_delay_ticks * period, the stamp of the commands the tick applies.
 
@@ -704,12 +704,15 @@ class Lockstep:
 
     def advance(self, plant: Plant, wall_ns: Callable[[], int], max_ticks: int,
                 before_step: Callable[[], None] | None = None,
-                on_sample: Callable[[Sample], None] | None = None) -> tuple[list[Sample], Step]:
+                on_sample: Callable[[Sample], None] | None = None,
+                on_time: Callable[[int], None] | None = None) -> tuple[list[Sample], Step]:
         """Simulate the ticks this rule allows now, at most ``max_ticks``; returns the
         samples at their starts and the step that stopped it (TICK: more is due at once).
         Each tick's sample, with the inputs it holds (:meth:`Plant.settle`), goes to
-        ``on_sample(sample)`` (the node publishes it, then /clock) just before the tick is
-        simulated. A TIME_OUT is applied to ``plant`` on the way. ``before_step()`` runs
+        ``on_sample(sample)`` just before the tick is simulated, and the plant's new time
+        to ``on_time(time_ns)`` (the node publishes /clock) right after it: so /clock t
+        comes before the plant waits for the commands of t, the sample at t once they
+        are in. A TIME_OUT is applied to ``plant`` on the way. ``before_step()`` runs
         before each decision (the node takes the commands already delivered);
         ``wall_ns()`` reads the wall clock."""
         samples: list[Sample] = []
@@ -729,6 +732,8 @@ class Lockstep:
             if self._enters_window(plant.time_ns):
                 plant.reseed()  # the window's first sample (this tick's end) starts the noise
             plant.tick()
+            if on_time is not None:
+                on_time(plant.time_ns)
         return samples, Step(TICK)
 
 

@@ -11,9 +11,10 @@ on a change (the safe state at once, other counters at most at 20 Hz), and serve
 * ``wall``: ticks at 1 / control_period with the plant clock locked to the wall clock,
   catching up whole ticks when a callback runs late (real-time rehearsal).
 * ``lockstep``: the plant is the clock. Its time starts at the wall time at start-up and
-  advances exactly one period per tick; after each tick's samples it publishes ``/clock``.
-  It subscribes ``plan/reference`` and, inside the newest plan's window, ticks only once
-  that tick's commands are in (:class:`pam_hybrid_sim.plant.Lockstep`); otherwise it runs
+  advances exactly one period per tick; it publishes ``/clock`` as it reaches each time
+  t, and the sample at t once the commands of the tick from t are in, just before that
+  tick. It subscribes ``plan/reference`` and, inside the newest plan's window, ticks only
+  once that tick's commands are in (:class:`pam_hybrid_sim.plant.Lockstep`); otherwise it runs
   at ``clock.real_time_factor`` (0: as fast as possible, in batches between which the
   executor serves commands, services and parameters).
 
@@ -147,6 +148,7 @@ class PlantNode(Node):
         if self._lockstep is not None:
             # Time starts now, once built (loading the physics kernels takes seconds).
             self._plant.reanchor(self._wall_ns(), jump=False)
+            self._publish_clock(self._plant.time_ns)
         self._publish_diagnostics()
         cfg = self._plant.config
         mismatch = asdict(Mismatch.from_section(self._store.section))
@@ -217,7 +219,8 @@ class PlantNode(Node):
             _, step = self._lockstep.advance(self._plant, time.monotonic_ns,
                                              MAX_TICKS_PER_CALLBACK,
                                              before_step=self._take_delivered,
-                                             on_sample=self._publish_sample)
+                                             on_sample=self._publish_sample,
+                                             on_time=self._publish_clock)
         finally:
             self._running = False
         if step.action == TICK:
@@ -332,10 +335,12 @@ class PlantNode(Node):
         pressure.header.stamp = stamp
         self._pub_joint.publish(joint)
         self._pub_pressure.publish(pressure)
-        if self._lockstep is not None:
-            # After the samples: a node that sees time t has been sent the samples at t.
-            self._pub_clock.publish(clock_msg(sample.stamp_ns))
-            self._clock_ns = sample.stamp_ns
+
+    def _publish_clock(self, time_ns: int) -> None:
+        """Lockstep: the plant's time is now ``time_ns`` (it waits there for the commands
+        of a throw's tick; their sample follows once they are in)."""
+        self._pub_clock.publish(clock_msg(time_ns))
+        self._clock_ns = time_ns
 
     def _after_change(self, force: bool = False) -> None:
         """Log the plant's events once and publish diagnostics if a counter changed (the

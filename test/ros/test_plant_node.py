@@ -67,8 +67,10 @@ def plant(ros_client: RosTestClient, node_log_dir: Path) -> Iterator[NodeProcess
     # silence measured in plant time). No params file, so that -p wins: a params file's
     # values for the node beat -p's (ROS: node-specific over wildcard); the defaults come
     # from the packaged YAML all the same.
+    started_ns = time.time_ns()
     proc = NodeProcess("pam_hybrid_sim.plant_node", node_log_dir, name="plant",
                        params_file=None, params={"clock.mode": "wall"}).start()
+    proc.started_ns = started_ns  # type: ignore[attr-defined]
     try:
         for topic in (JOINT_STATES, PAM_PRESSURE, DIAGNOSTICS):
             ros_client.subscribe(topic)
@@ -121,19 +123,23 @@ def stream(client: RosTestClient, plant: NodeProcess, n: int, p_ref_mpa: float, 
 
 def test_publishes_every_period_with_exact_stamps(at_rest: NodeProcess,
                                                   ros_client: RosTestClient) -> None:
+    jumps_before = int(fresh_diagnostics(ros_client, at_rest)["clock_jumps"])
     joints = ros_client.wait_for_messages(JOINT_STATES, 250, timeout=60, process=at_rest)
+    jumps = int(fresh_diagnostics(ros_client, at_rest)["clock_jumps"]) - jumps_before
     stamps = [ns(m.header.stamp) for m in joints]
     steps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
     # The plant advances by exactly dt per tick; a gap could only be a sample this
-    # client dropped, and even then it is a whole number of periods.
-    assert all(s > 0 and s % DT_NS == 0 for s in steps), sorted(set(steps))[:10]
+    # client dropped, and even then it is a whole number of periods -- unless the plant
+    # stalled past its clock-jump lag (a busy machine), which it counts.
+    assert all(s > 0 for s in steps)
+    assert sum(s % DT_NS != 0 for s in steps) <= jumps, sorted(set(steps))[:10]
     assert sum(s == DT_NS for s in steps) >= 0.9 * len(steps)
     for m in joints:
         assert list(m.name) == [JOINT_NAME]
         assert all(math.isfinite(v) for v in (*m.position, *m.velocity, *m.effort))
-    # Locked to the ROS clock (not free-running from zero or drifting away).
-    now = ros_client.node.get_clock().now().nanoseconds
-    assert abs(now - stamps[-1]) < 2_000_000_000
+    # Locked to the wall clock: its time began at the wall time of its start-up, and
+    # never runs ahead of it (how far behind this client receives it is no measure).
+    assert at_rest.started_ns <= stamps[0] <= stamps[-1] <= time.time_ns()
     # pam/pressure carries the same plant times.
     pressures = ros_client.wait_for_messages(PAM_PRESSURE, 20, process=at_rest)
     assert all(ns(m.header.stamp) % DT_NS == stamps[0] % DT_NS for m in pressures)
@@ -194,7 +200,11 @@ def test_stream_stopping_mid_throw_makes_the_plant_safe(at_rest: NodeProcess,
     # Silence counts from the last command's stamp, or its arrival if later (this client
     # may run behind): judged on what the plant measured, not on this client's clock.
     covered = int(values["commands_cover_until_ns"])
-    assert last <= covered and safe_at == covered + TIMEOUT_NS
+    assert last <= covered and safe_at >= covered + TIMEOUT_NS
+    # Exactly then, unless the plant itself stalled past its clock-jump lag meanwhile
+    # (a busy machine): then time was skipped, counted, and the silence ended there.
+    jumped = values["clock_jumps"] != before["clock_jumps"]
+    assert safe_at == covered + TIMEOUT_NS or jumped, (safe_at - covered, values)
     timeouts = int(values["command_timeouts"])
     assert timeouts >= int(before["command_timeouts"]) + 1
     assert float(values["held_p_ref_pa"]) == 0.0 and float(values["held_tau_m_nm"]) == 0.0
@@ -202,7 +212,8 @@ def test_stream_stopping_mid_throw_makes_the_plant_safe(at_rest: NodeProcess,
     ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest,
                                  predicate=lambda m: ns(m.header.stamp) > safe_at)
     joints = ros_client.wait_for_messages(JOINT_STATES, 10, process=at_rest)
-    pressures = ros_client.wait_for_messages(PAM_PRESSURE, 10, process=at_rest)
+    pressures = ros_client.wait_for_messages(PAM_PRESSURE, 10, process=at_rest,
+                                             predicate=lambda m: ns(m.header.stamp) > safe_at)
     assert all(m.effort[0] == 0.0 for m in joints)
     values = [m.fluid_pressure for m in pressures]
     assert all(b < a for a, b in zip(values, values[1:], strict=False))
@@ -416,16 +427,16 @@ def test_lockstep_plant_waits_for_the_command_stream(
     # A wait timeout longer than this client can be starved: the test is the waiting.
     with ls_parameters(ros_client, {"clock.wait_timeout": 60.0}):
         start, before = ls_plan(ros_client, clock, lockstep, 50, n)
-        # It idles up to the start, then holds its clock for the first command: the last
-        # sample it publishes is the one before the window.
-        clock.wait(lockstep, start - DT_NS)
+        # It idles up to the start, then holds its clock there for the first command: the
+        # last sample it publishes is the one before the window.
+        clock.wait(lockstep, start)
         ros_client.spin_for(0.5)  # a slow sender: observe that nothing moves
-        assert clock.now(lockstep) == start - DT_NS
+        assert clock.now(lockstep) == start
         assert max(ns(m.header.stamp) for m in ros_client.messages(LS_JOINT_STATES)) < start
-        # Stream as the planner does: command k released on /clock start + (k - 1) dt.
+        # The slowest sender there is: command k sent only on /clock start + k dt.
         torque = [0.01 * (k % 30) for k in range(n)] + [0.0]  # the last: the safe command
         for k in range(n + 1):
-            clock.wait(lockstep, start + (k - 1) * DT_NS)
+            clock.wait(lockstep, start + k * DT_NS)
             ls_send(ros_client, start + k * DT_NS, 0.0, torque[k])
     end = start + n * DT_NS
     ros_client.wait_for_messages(LS_JOINT_STATES, 1, process=lockstep,

@@ -608,10 +608,12 @@ def test_lockstep_publishes_exact_clock_stamps_one_period_per_tick(base: P.Param
                               now_ns=odd_anchor)
     clock = Lockstep(plant.config)
     published: list[int] = []
-    clock.advance(plant, lambda: 0, 300,
-                  on_sample=lambda s: published.append(ns_from_time(clock_msg(s.stamp_ns).clock)))
+    samples, _ = clock.advance(plant, lambda: 0, 300, on_time=lambda t: published.append(
+        ns_from_time(clock_msg(t).clock)))
     period = dt_ns(plant)
-    assert published == [odd_anchor + k * period for k in range(300)]
+    # Each time as the plant reaches it (the sample at that time follows with the tick).
+    assert published == [odd_anchor + k * period for k in range(1, 301)]
+    assert [s.stamp_ns for s in samples] == [odd_anchor + k * period for k in range(300)]
     assert float(published[-1] / NS_PER_S) * NS_PER_S != published[-1]  # ns, not float s
 
 
@@ -741,8 +743,8 @@ def run_lockstep_throw(base: P.Params, delays_ns: list[int], late_plan_ticks: in
                        **overrides) -> tuple[list, Plant]:
     """A throw of ``len(delays_ns) - 1`` commands (then the safe command) through a lockstep
     plant at factor 0, driven as the node drives it, by a sender like the planner: on each
-    sample (then /clock) at t it releases the commands stamped up to t + ``lead_ticks``
-    periods, command k reaching the plant ``delays_ns[k]`` of wall time later (in order).
+    /clock t it releases the commands stamped up to t + ``lead_ticks`` periods, command k
+    reaching the plant ``delays_ns[k]`` of wall time later (in order).
     ``late_plan_ticks``: the plan (and with it the sender) reaches the plant only when its
     time is that many ticks past the start (None: known from the beginning); the start
     lies ``idle_ticks`` ahead. Returns the samples from the start to a little after the
@@ -752,7 +754,7 @@ def run_lockstep_throw(base: P.Params, delays_ns: list[int], late_plan_ticks: in
     u = np.vstack([command_sequence(n), np.zeros((1, 2))])
     start = plant.time_ns + idle_ticks * period
     window = Window(start, start + n * period)
-    wall, released, last_clock = 0, 0, plant.time_ns - period
+    wall, released, last_clock = 0, 0, plant.time_ns
     inbox: list[tuple[int, int]] = []  # (arrival wall ns, k), in order
     if late_plan_ticks is None:
         clock.expect(window)
@@ -773,18 +775,18 @@ def run_lockstep_throw(base: P.Params, delays_ns: list[int], late_plan_ticks: in
             plant.command_pressure(None, u[k, 0], stamp_ns=start + k * period)
             plant.command_torque(None, u[k, 1], stamp_ns=start + k * period)
 
-    def sender(sample) -> None:
+    def sender(time_ns: int) -> None:  # on /clock
         nonlocal last_clock
-        last_clock = sample.stamp_ns
+        last_clock = time_ns
         if clock.window is not None:
-            release(sample.stamp_ns + lead_ticks * period)
+            release(time_ns + lead_ticks * period)
 
     def read_wall() -> int:
         return wall
 
     samples: list = []
     while plant.time_ns <= window.end_ns + 5 * period:
-        got, step = clock.advance(plant, read_wall, 50, before_step=deliver, on_sample=sender)
+        got, step = clock.advance(plant, read_wall, 50, before_step=deliver, on_time=sender)
         samples += got
         if step.action == WAIT:  # the node sleeps until an arrival or the wake-up time
             wall = min([step.wake_ns] + [t for t, _ in inbox[:1]])
@@ -817,12 +819,14 @@ def test_a_lockstep_throw_has_the_same_noise_however_long_the_plant_idled_before
     assert len({s.pressure - s.pressure_true for s in throws[0]}) == len(throws[0])  # noisy
 
 
-def test_a_sender_without_lead_starves_the_lockstep_plant(base: P.Params) -> None:
-    # The protocol needs commands one period ahead: /clock t comes only once the commands
-    # for t are in, so a sender that waits for t to send them waits for ever -- the plant
-    # times out (and the commands that then come are late).
-    _, plant = run_lockstep_throw(base, [0] * 51, lead_ticks=0)
-    assert plant.counters.command_timeouts >= 1 and plant.counters.late_commands >= 1
+def test_a_sender_without_lead_gets_the_same_throw(base: P.Params) -> None:
+    # /clock t comes before the plant waits for the commands of t: a sender may send them
+    # on /clock t itself (no lead), and the throw is the same.
+    rng = np.random.default_rng(5)
+    ahead, _ = run_lockstep_throw(base, [0] * 81)
+    on_time, plant = run_lockstep_throw(base, list(rng.integers(0, 10**8, 81)), lead_ticks=0)
+    assert on_time == ahead
+    assert plant.counters.command_timeouts == 0 and plant.counters.late_commands == 0
 
 
 def test_a_plan_that_arrives_after_its_start_makes_late_commands_counted(
