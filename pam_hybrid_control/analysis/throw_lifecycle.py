@@ -3,7 +3,9 @@
 Pure Python (no ROS): the monitor node hands over every message it receives as a
 :class:`Received` (role, CDR bytes for the record, content parsed on demand) with the
 time of its clock, and gets the results through the callbacks given to
-:class:`ThrowLifecycle`. Times are s of the monitor's clock unless named ``_ns``.
+:class:`ThrowLifecycle`. Times are s of the monitor's ROS clock (the simulated clock of
+a lockstep plant when the monitor runs with ``use_sim_time``, else the system clock)
+unless named ``_ns``; a received message's ``received_ns`` is on that clock too.
 
 - **Opening.** A ``started`` event on plan/events opens a throw once the plan/reference
   of the same start (:func:`~pam_hybrid_control.analysis.tracking.same_step`) is here, and
@@ -19,6 +21,9 @@ time of its clock, and gets the results through the callbacks given to
   the horizon) plus ``close_delay``. ``aborted``: once the joint states up to the abort's
   ``end_time`` are in, or ``close_delay`` after the event. ``timeout``: ``end_margin``
   after the horizon without ``finished``. ``stopped``: :meth:`ThrowLifecycle.shutdown`.
+  ``timeout`` too when the clock stands still for :data:`CLOCK_STALL_LIMIT` s of wall
+  time during a throw: the simulated clock stops with its plant, and every wait above
+  would then last for ever. This is the lifecycle's only wait on the wall clock.
 - **Errors.** A message its parser rejects is counted in ``malformed_messages``; an
   exception of our own code while tracking is logged with its traceback and counted in
   ``internal_errors``; both counts go into each summary.
@@ -50,7 +55,8 @@ from pam_hybrid_control.recording.record import ThrowRecord
 from pam_hybrid_msgs_py.wire import PAM_CHANNELS, mpa_from_pa
 
 __all__ = ["Role", "Received", "MalformedMessage", "UndecodableMessage", "ClosedThrow",
-           "ThrowLifecycle", "PLAN_WAIT", "FLUSH_PERIOD", "WARNING_INTERVAL"]
+           "ThrowLifecycle", "PLAN_WAIT", "FLUSH_PERIOD", "WARNING_INTERVAL",
+           "CLOCK_STALL_LIMIT"]
 
 # A started event whose plan has not arrived after this long is tracked without the
 # pressure side of the plan (if the reference is there) or dropped.
@@ -61,6 +67,11 @@ FLUSH_PERIOD = 0.5  # s
 # A warning repeated at the streams' rate (malformed messages, internal errors) is
 # logged at most this often; every occurrence is counted.
 WARNING_INTERVAL = 5.0  # s
+# A throw is closed when the monitor's clock has not moved for this long in wall time: a
+# simulated clock stops when its plant dies (a lockstep plant waits on a silent planner
+# for command_timeout only, then goes on at its pace). Long enough that a plant process
+# starved by a busy machine is not taken for a dead one.
+CLOCK_STALL_LIMIT = 5.0  # s of wall time
 # Throw ids remembered as done, so that their replayed started events are ignored.
 DONE_MEMORY = 100
 
@@ -216,6 +227,7 @@ class ThrowLifecycle:
         self._latest_counters: dict[str, int] | None = None
         self._done_ids: deque[str] = deque(maxlen=DONE_MEMORY)
         self._warned_at: dict[str, float] = {}
+        self._clock_moved: tuple[float, float] | None = None  # (clock s, wall s) it last moved
         self.malformed_messages = 0
         self.internal_errors = 0
 
@@ -259,8 +271,14 @@ class ThrowLifecycle:
         if self._pending is not None and item.role in _PLANS:
             self._try_open(now)
 
-    def on_timer(self, now: float) -> None:
-        """Open a pending throw whose plan came or close one that ended; flush the record."""
+    def on_timer(self, now: float, wall: float | None = None) -> None:
+        """Open a pending throw whose plan came or close one that ended; flush the record.
+
+        ``wall`` [s] is a steady wall clock (any origin): with it, a throw is closed when
+        ``now`` stood still for :data:`CLOCK_STALL_LIMIT` s of it. None: ``now`` is a wall
+        clock itself (no simulated time), nothing to watch."""
+        if wall is not None:
+            self._watch_clock(now, wall)
         if self._pending is not None:
             self._try_open(now)
         self._check_end(now)
@@ -283,6 +301,16 @@ class ThrowLifecycle:
                              level=self._log.error)
 
     # ---------------------------------------------------------------- helpers
+    def _watch_clock(self, now: float, wall: float) -> None:
+        """Close the open throw if the clock has not moved for CLOCK_STALL_LIMIT of wall."""
+        if self._clock_moved is None or now != self._clock_moved[0]:
+            self._clock_moved = (now, wall)
+            return
+        still = wall - self._clock_moved[1]
+        if self._throw is not None and still >= CLOCK_STALL_LIMIT:
+            self._close(END_TIMEOUT, f"the clock stood still at {now:.3f} s for {still:.1f} s "
+                        "of wall time (its plant stopped?)")
+
     def _warn_throttled(self, key: str, text: str, now: float,
                         level: Callable[[str], object] | None = None) -> None:
         last = self._warned_at.get(key)

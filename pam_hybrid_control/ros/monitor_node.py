@@ -17,6 +17,13 @@ ROS:
   startup, records left ``.partial`` by a killed monitor are salvaged (see
   :func:`pam_hybrid_control.recording.record.recover_partials`).
 
+Time: every time the monitor uses (``close_delay``, ``end_margin``, ``pre_roll``, the
+lifecycle's clock, the log times in the bag, the stamp of what it publishes) is the
+node's ROS clock, so with ``use_sim_time: true`` it follows a lockstep plant's
+``/clock``. Its timer runs on the steady clock, so that a stopped simulated clock (a dead
+plant) is noticed: the lifecycle's one wall-clock wait
+(:data:`~pam_hybrid_control.analysis.throw_lifecycle.CLOCK_STALL_LIMIT`).
+
 A record that cannot be written (unwritable folder, full disk) is logged once and
 dropped; tracking and summaries go on, the summary then carries ``record_path: null``
 and ``record_error``.
@@ -29,11 +36,11 @@ import json
 import math
 import queue
 import threading
-import time
 from collections.abc import Callable
 from typing import Any
 
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message, serialize_message
@@ -80,7 +87,7 @@ from pam_hybrid_msgs_py import (
     to_json,
 )
 
-TIMER_PERIOD = 0.05  # s: how often open throws are checked for their end
+TIMER_PERIOD = 0.05  # s of wall time: how often open throws are checked for their end
 # Bound on the messages taken per topic at shutdown (a reader keeps at most 100).
 DRAIN_LIMIT = 1000
 NO_SUMMARY = "no throw recorded yet"
@@ -143,6 +150,7 @@ class MonitorNode(Node):
         # One lock for the lifecycle and the summary: data callbacks, timer, service,
         # writer thread and close() may run on different threads.
         self._lock = threading.RLock()
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         data_group = MutuallyExclusiveCallbackGroup()
         self._last_summary: dict[str, Any] | None = None
         self._record_error_logged = False
@@ -180,7 +188,8 @@ class MonitorNode(Node):
                 # No QoS-event handlers: each is one more entity in every wait of the
                 # executor, which wakes ~500 times a second for the plant's streams.
                 event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False)))
-        self.create_timer(TIMER_PERIOD, self._on_timer, callback_group=data_group)
+        self.create_timer(TIMER_PERIOD, self._on_timer, callback_group=data_group,
+                          clock=self._steady)
         self.create_service(LAST_SUMMARY.type, LAST_SUMMARY.name, self._on_last_summary,
                             qos_profile=SERVICE_QOS,
                             callback_group=MutuallyExclusiveCallbackGroup())
@@ -190,8 +199,12 @@ class MonitorNode(Node):
 
     # ------------------------------------------------------------------ helpers
 
+    def _now_ns(self) -> int:
+        """The node's ROS clock [ns]: simulated time under ``use_sim_time``."""
+        return self.get_clock().now().nanoseconds
+
     def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
+        return self._now_ns() * 1e-9
 
     def _log_record_error(self, text: str) -> None:
         # Logged once while the folder stays unwritable; again after a success.
@@ -215,14 +228,17 @@ class MonitorNode(Node):
         error = joint_state_msg(sample.stamp, sample.error_theta, sample.error_theta_dot, 0.0)
         error.effort = []
         self._error_pub.publish(error)
-        return self._error_topic, serialize_message(error), time.time_ns()
+        return self._error_topic, serialize_message(error), self._now_ns()
 
     # --------------------------------------------------------------- callbacks
 
     def _on_message(self, topic: Topic, role: Role, parse: Callable[[Any], Any], name: str,
                     data: bytes, info: dict[str, Any]) -> None:
-        received = int(info.get("received_timestamp") or time.time_ns())
-        published = int(info.get("source_timestamp") or received)
+        # Log time: the ROS clock at the take (pre_roll counts on it). Publish time: the
+        # DDS source stamp, which is system time, so only when the ROS clock is too.
+        received = self._now_ns()
+        published = received if self.get_clock().ros_time_is_active else \
+            int(info.get("source_timestamp") or received)
         data = bytes(data)
         item = Received(role, name, data, received, published,
                         functools.partial(_content, topic.type, parse, data))
@@ -231,7 +247,7 @@ class MonitorNode(Node):
 
     def _on_timer(self) -> None:
         with self._lock:
-            self._lifecycle.on_timer(self._now())
+            self._lifecycle.on_timer(self._now(), self._steady.now().nanoseconds * 1e-9)
 
     def _finalise_loop(self) -> None:
         while True:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import pytest
 
 from pam_hybrid_control.analysis.throw_lifecycle import (
+    CLOCK_STALL_LIMIT,
     FLUSH_PERIOD,
     PLAN_WAIT,
     MalformedMessage,
@@ -344,6 +345,57 @@ def test_shutdown_stops_the_open_throw_and_a_pending_abort_keeps_its_reason():
     assert monitor.summaries()[1]["aborted_reason"] == "operator"
     monitor.lifecycle.shutdown()  # nothing open: nothing happens
     assert len(monitor.closed) == 2
+
+
+def test_a_throw_on_simulated_time_closes_on_that_clock_however_long_the_wall_takes():
+    # A lockstep plant's clock may run far from the wall clock, slower or faster: the
+    # close_delay and end_margin count on the clock given as `now`, never on `wall`.
+    monitor = Monitor()
+    monitor.run_throw(START)
+    monitor.event("finished", END)
+    wall = 5000.0
+    for i in range(40):  # the simulated clock creeps: 40 wall steps of 1 s, 2 ms each
+        monitor.lifecycle.on_timer(END + 0.002 * i, wall=wall + i)
+    assert not monitor.closed  # 0.078 s of simulated time: close_delay not over
+    monitor.lifecycle.on_timer(END + 0.1, wall=wall + 40)
+    summary, = monitor.summaries()
+    assert summary["end_reason"] == "finished" and summary["complete"] is True
+
+
+def test_a_clock_standing_still_closes_the_throw_after_the_stall_limit_of_wall_time():
+    monitor = Monitor()
+    monitor.run_throw(START)  # the plant dies here: its clock stays at START + N periods
+    wall = 5000.0
+    monitor.lifecycle.on_timer(END, wall=wall)
+    monitor.lifecycle.on_timer(END, wall=wall + 0.99 * CLOCK_STALL_LIMIT)
+    assert not monitor.closed
+    monitor.lifecycle.on_timer(END, wall=wall + CLOCK_STALL_LIMIT)
+    summary, = monitor.summaries()
+    assert summary["end_reason"] == "timeout" and summary["complete"] is False
+    assert "clock stood still" in summary["incomplete_reason"]
+
+
+def test_an_abort_on_a_clock_that_stopped_closes_with_the_planners_reason():
+    monitor = Monitor()
+    monitor.run_throw(START)
+    monitor.event("aborted", END, reason="no joint state for 0.2 s", end_time=END + 1.0)
+    monitor.lifecycle.on_timer(END, wall=0.0)
+    monitor.lifecycle.on_timer(END, wall=CLOCK_STALL_LIMIT)
+    summary, = monitor.summaries()
+    assert summary["end_reason"] == "aborted"
+    assert summary["aborted_reason"] == "no joint state for 0.2 s"
+
+
+def test_a_still_clock_closes_nothing_while_idle_or_when_it_is_the_wall_clock():
+    monitor = Monitor()
+    monitor.lifecycle.on_timer(START - 1.0, wall=0.0)  # idle: nothing to close
+    monitor.lifecycle.on_timer(START - 1.0, wall=2 * CLOCK_STALL_LIMIT)
+    monitor.run_throw(START)
+    monitor.lifecycle.on_timer(START + 0.01, wall=2 * CLOCK_STALL_LIMIT + 1.0)  # it moved
+    monitor.lifecycle.on_timer(START + 0.01, wall=3 * CLOCK_STALL_LIMIT)  # still < limit
+    assert not monitor.closed
+    monitor.lifecycle.on_timer(START + 0.01)  # no wall clock given: nothing watched
+    assert not monitor.closed
 
 
 def test_the_open_record_is_flushed_every_flush_period():
