@@ -17,13 +17,16 @@ unless named ``_ns``; a received message's ``received_ns`` is on that clock too.
   replays, records salvaged at startup: :meth:`ThrowLifecycle.mark_done`) and those of a
   throw that was over before the monitor heard of it.
 - **Superseded.** A started event while a throw is open closes that one as aborted.
-- **Closing.** ``finished``: once the last plan step has a sample (or ``end_margin`` after
-  the horizon) plus ``close_delay``. ``aborted``: once the joint states up to the abort's
-  ``end_time`` are in, or ``close_delay`` after the event. ``timeout``: ``end_margin``
-  after the horizon without ``finished``. ``stopped``: :meth:`ThrowLifecycle.shutdown`.
-  ``timeout`` too when the clock stands still for :data:`CLOCK_STALL_LIMIT` s of wall
-  time during a throw: the simulated clock stops with its plant, and every wait above
-  would then last for ever. This is the lifecycle's only wait on the wall clock.
+- **Closing.** ``finished``: once the last plan step has a sample and, if the plant
+  reports diagnostics, one stamped at or after the horizon is in (so that the counters
+  cover the whole throw: the plant publishes late commands at most every 50 ms and at
+  2 Hz), or ``end_margin`` after the horizon; then ``close_delay``. ``aborted``: once
+  the joint states up to the abort's ``end_time`` are in, or ``close_delay`` after the
+  event. ``timeout``: ``end_margin`` after the horizon without ``finished``, and when
+  the clock stands still for :data:`CLOCK_STALL_LIMIT` s of wall time during a throw
+  (the simulated clock stops with its plant, and every wait above would then last for
+  ever): the lifecycle's only wait on the wall clock. ``stopped``:
+  :meth:`ThrowLifecycle.shutdown`.
 - **Errors.** A message its parser rejects is counted in ``malformed_messages``; an
   exception of our own code while tracking is logged with its traceback and counted in
   ``internal_errors``; both counts go into each summary.
@@ -116,8 +119,8 @@ class Received:
     rad/s, effort N m or NaN); PAM_PRESSURE and PRESSURE_COMMAND (stamp s, MPa);
     MOTOR_COMMAND (stamp s, N m); PLAN_REFERENCE and PLAN_PAM the
     ``pam_hybrid_msgs_py.parse_trajectory`` dict (pressures in Pa); PLAN_EVENTS the
-    event dict; DIAGNOSTICS the plant counters
-    (:func:`~pam_hybrid_control.analysis.tracking.counters_from_status`) or None. It
+    event dict; DIAGNOSTICS (stamp s of plant time, the plant counters of
+    :func:`~pam_hybrid_control.analysis.tracking.counters_from_status`) or None. It
     raises :class:`MalformedMessage` (or :class:`UndecodableMessage`) for a bad message
     and is called at most once successfully (most stream messages between throws only
     pass through the pre-roll and are never parsed).
@@ -172,6 +175,7 @@ class _OpenThrow:
     flushed_at: float = -math.inf  # s
     abort: _Abort | None = None  # the planner's abort, its last samples still to come
     newest_joint_stamp: float = -math.inf  # s, plant time of the newest joint state taken
+    newest_status_stamp: float = -math.inf  # s, plant time of the newest diagnostics taken
 
 
 @dataclass
@@ -224,7 +228,7 @@ class ThrowLifecycle:
         self._pending: _Pending | None = None
         self._pre_roll: deque[Received] = deque()
         self._latest_plan: dict[Role, tuple[Received, dict[str, Any]]] = {}
-        self._latest_counters: dict[str, int] | None = None
+        self._latest_counters: dict[str, float] | None = None  # None: no plant status yet
         self._done_ids: deque[str] = deque(maxlen=DONE_MEMORY)
         self._warned_at: dict[str, float] = {}
         self._clock_moved: tuple[float, float] | None = None  # (clock s, wall s) it last moved
@@ -328,7 +332,7 @@ class ThrowLifecycle:
             return
         if item.role is Role.DIAGNOSTICS:
             if content is not None:
-                self._latest_counters = content
+                self._latest_counters = content[1]
         else:
             self._latest_plan[item.role] = (item, content)
 
@@ -369,7 +373,10 @@ class ThrowLifecycle:
         elif role is Role.MOTOR_COMMAND:
             tracker.add_motor_command(*item.content)
         elif role is Role.DIAGNOSTICS and item.content is not None:
-            tracker.add_counters(item.content)
+            stamp, counters = item.content
+            if stamp >= tracker.plan.start_time:  # older ones (pre-roll) are the baseline's
+                throw.newest_status_stamp = max(throw.newest_status_stamp, stamp)
+                tracker.add_counters(counters)
 
     def _on_event(self, item: Received, now: float) -> None:
         try:
@@ -524,7 +531,11 @@ class ThrowLifecycle:
                     now >= throw.abort.heard_at + close_delay:
                 self._close(END_ABORTED)
         elif throw.finished:
-            if throw.closable_at is None and (throw.tracker.has_step(plan.horizon) or late):
+            # The plant's counters up to the end too, from a plant that reports them.
+            counted = self._latest_counters is None or \
+                throw.newest_status_stamp >= plan.end_time
+            if throw.closable_at is None and (
+                    (throw.tracker.has_step(plan.horizon) and counted) or late):
                 throw.closable_at = now
             if throw.closable_at is not None and now >= throw.closable_at + close_delay:
                 self._close(END_FINISHED)

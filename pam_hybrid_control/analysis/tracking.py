@@ -19,6 +19,15 @@ by the plant's own rule (:func:`pam_hybrid_msgs_py.wire.command_due`), clipped t
 or the plant's safe state; the plant counters (``command_timeouts``) in the
 summary tell when the latter happened. The measured PAM torque is then
 ``tau_p = effort - tau_m_applied`` (the plant publishes effort = tau_m + tau_p).
+
+Timing: a throw may be complete and still not have run as planned in time. The
+summary's ``timing`` is ``degraded`` when, during the throw, the plant applied
+commands at a later tick than their stamp (``late_commands``), skipped time
+(``clock_jumps``) or timed out waiting for commands (``command_timeouts``), or the
+planner's feedback fell back to feed-forward on stale measurements
+(``execution_stats.stale_measurements``); ``timing_issues`` holds those counts.
+``ok`` when none happened, ``unknown`` when the plant never reported
+``late_commands`` during the throw.
 """
 
 from __future__ import annotations
@@ -34,7 +43,17 @@ import numpy as np
 from pam_hybrid_msgs_py.wire import command_due, json_safe
 
 # Plant counters whose increase during a throw goes into the summary.
-COUNTERS = ("saturations", "rejected_commands", "command_timeouts", "clock_jumps", "resets")
+COUNTERS = ("saturations", "rejected_commands", "command_timeouts", "clock_jumps", "resets",
+            "late_commands")
+# Plant figures that are the worst since its last reset (not cumulative), with their type:
+# the worst lateness of a late command [ns], the worst lag of a wall-mode tick [ms].
+WORST_SINCE_RESET = {"max_command_lateness_ns": int, "max_tick_lag_ms": float}
+# The counts that make a throw's timing degraded (plant counters, then the planner's).
+TIMING_COUNTERS = ("late_commands", "clock_jumps", "command_timeouts")
+TIMING_EXECUTION_STATS = ("stale_measurements",)
+TIMING_OK = "ok"
+TIMING_DEGRADED = "degraded"
+TIMING_UNKNOWN = "unknown"
 
 # Ways a throw ends.
 END_FINISHED = "finished"
@@ -53,15 +72,16 @@ def same_step(t_a: float, t_b: float, period: float) -> bool:
     return abs(t_a - t_b) <= 0.5 * period
 
 
-def counters_from_status(status: dict[str, str] | None) -> dict[str, int] | None:
-    """The :data:`COUNTERS` in the plant's diagnostics key/values (those that are integers),
-    or None when the message held no plant status."""
+def counters_from_status(status: dict[str, str] | None) -> dict[str, float] | None:
+    """The :data:`COUNTERS` (integers) and :data:`WORST_SINCE_RESET` figures in the plant's
+    diagnostics key/values (those that parse), or None when the message held no plant
+    status."""
     if status is None:
         return None
-    counters = {}
-    for key in COUNTERS:
+    counters: dict[str, float] = {}
+    for key, kind in {**dict.fromkeys(COUNTERS, int), **WORST_SINCE_RESET}.items():
         try:
-            counters[key] = int(status[key])
+            counters[key] = kind(status[key])
         except (KeyError, ValueError):
             continue
     return counters
@@ -229,8 +249,8 @@ class ThrowTracker:
         self._pressure_stamp = np.full(n_points, np.nan)
         self._motor: list[tuple[int, float]] = []  # (stamp ns, tau_m), sorted by stamp
         self._valve: list[tuple[int, float]] = []  # (stamp ns, P_ref MPa), sorted by stamp
-        self._counters_start: dict[str, int] | None = None
-        self._counters_end: dict[str, int] | None = None
+        self._counters_start: dict[str, float] | None = None
+        self._counters_end: dict[str, float] | None = None
         self.end_reason: str | None = None
         self.end_detail: str = ""
         self.ignored_samples = 0  # outside 0..N or non-finite
@@ -296,12 +316,12 @@ class ThrowTracker:
         if self.end_reason is None:
             self._insert(self._valve, stamp, p_ref_mpa)
 
-    def set_baseline_counters(self, counters: dict[str, int] | None) -> None:
+    def set_baseline_counters(self, counters: dict[str, float] | None) -> None:
         """The plant counters as they were when the throw started."""
         if counters is not None:
             self._counters_start = dict(counters)
 
-    def add_counters(self, counters: dict[str, int]) -> None:
+    def add_counters(self, counters: dict[str, float]) -> None:
         """The plant counters from a diagnostics message received during the throw."""
         if self.end_reason is not None:
             return
@@ -358,6 +378,29 @@ class ThrowTracker:
         # A smaller value means the plant restarted: count from its restart.
         return int(end[name] - base) if end[name] >= base else int(end[name])
 
+    def _worst_during(self, name: str, counter: str | None = None) -> float | None:
+        """A worst-since-reset plant figure over the throw: its value at the end if it
+        changed during the throw (it grew, or the plant was reset or restarted), or if
+        ``counter`` (the events it is the worst of) grew: the throw's worst is then at most
+        that value. 0 if neither, None if the plant never reported it."""
+        start, end = self._counters_start or {}, self._counters_end
+        if end is None or name not in end:
+            return None
+        if end[name] != start.get(name) or (counter and self._counter_increase(counter)):
+            return end[name]
+        return 0
+
+    def timing(self) -> tuple[str, dict[str, int]]:
+        """(``ok`` | ``degraded`` | ``unknown``, the counts > 0 that degraded it): see the
+        module docstring."""
+        counts = {name: self._counter_increase(name) for name in TIMING_COUNTERS}
+        stats = self.execution_stats or {}
+        counts.update({name: stats.get(name) for name in TIMING_EXECUTION_STATS})
+        issues = {name: int(n) for name, n in counts.items() if n}
+        if issues:
+            return TIMING_DEGRADED, issues
+        return (TIMING_UNKNOWN if counts["late_commands"] is None else TIMING_OK), {}
+
     def _state_error(self, k: int, target: tuple[float, float]) -> dict[str, float | None]:
         return {"theta": _finite_or_none(self._theta[k] - target[0]),
                 "theta_dot": _finite_or_none(self._theta_dot[k] - target[1])}
@@ -409,11 +452,14 @@ class ThrowTracker:
         end_reason = self.end_reason
         incomplete_reason = self._incomplete_reason()
         complete = incomplete_reason is None
+        timing, timing_issues = self.timing()
         summary = {
             "throw_id": plan.throw_id,
             "mode": plan.mode,
             "execution": plan.execution,
             "complete": bool(complete),
+            "timing": timing,
+            "timing_issues": timing_issues,
             "end_reason": end_reason,
             "aborted_reason": (self.end_detail or "aborted") if end_reason == END_ABORTED
             else None,
@@ -449,6 +495,10 @@ class ThrowTracker:
             "planned_sum_P_MPa": _finite_or_none(float(np.sum(plan.pressure[:n]))),
             "planned_sum_abs_tau_m_Nm": float(np.sum(np.abs(plan.tau_m[:n]))),
             **{name: self._counter_increase(name) for name in COUNTERS},
+            # The worst of the throw (bounds: see _worst_during).
+            "max_command_lateness_ns": self._worst_during("max_command_lateness_ns",
+                                                          "late_commands"),
+            "max_tick_lag_ms": self._worst_during("max_tick_lag_ms"),
             "plan": plan.planner_summary,
         }
         return json_safe(summary)

@@ -76,6 +76,7 @@ from pam_hybrid_msgs_py import (
     TRACKING_ERROR,
     MessageError,
     Topic,
+    from_time,
     joint_state_msg,
     parse_event,
     parse_joint_state,
@@ -100,8 +101,9 @@ def _joint_state(msg: Any) -> tuple[float, float, float, float]:
     return stamp, theta, theta_dot, effort
 
 
-def _plant_counters(msg: Any) -> dict[str, int] | None:
-    return counters_from_status(parse_plant_status(msg))
+def _plant_counters(msg: Any) -> tuple[float, dict[str, float]] | None:
+    counters = counters_from_status(parse_plant_status(msg))
+    return None if counters is None else (from_time(msg.header.stamp), counters)
 
 
 # Each subscribed topic: its role in the lifecycle and the parser of its content.

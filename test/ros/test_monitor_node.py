@@ -32,6 +32,7 @@ from pam_hybrid_msgs_py import (
     joint_state_msg,
     motor_command_msg,
     pressure_msg,
+    to_time,
     trajectory_msg,
 )
 
@@ -53,12 +54,16 @@ def plan_theta(k: int) -> float:
     return 0.01 * k
 
 
-def diagnostics(saturations: int, timeouts: int) -> DiagnosticArray:
-    values = {"saturations": saturations, "rejected_commands": 0, "command_timeouts": timeouts,
-              "safe_state": "false", "ticks": 1000}
+def diagnostics(stamp: float, saturations: int, late_commands: int) -> DiagnosticArray:
+    """The plant's status at plant time ``stamp``."""
+    values = {"saturations": saturations, "rejected_commands": 0, "command_timeouts": 0,
+              "late_commands": late_commands, "clock_jumps": 0, "safe_state": "false",
+              "ticks": 1000}
     status = DiagnosticStatus(name=PLANT_NODE, level=DiagnosticStatus.OK,
                               values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
-    return DiagnosticArray(status=[status])
+    array = DiagnosticArray(status=[status])
+    array.header.stamp = to_time(stamp)
+    return array
 
 
 def start_monitor(node_process, record_dir: Path, **params):
@@ -161,11 +166,13 @@ def test_a_throw_is_tracked_summarised_and_recorded(ros_client, node_process, tm
     assert answer.success is False and answer.message == "no throw recorded yet"
 
     start = ros_client.node.get_clock().now().nanoseconds * 1e-9 + 0.3
-    ros_client.publish(DIAGNOSTICS, diagnostics(saturations=4, timeouts=0))
+    ros_client.publish(DIAGNOSTICS, diagnostics(start - 0.2, saturations=4, late_commands=2))
     start_throw(ros_client, "throw-a", start)
     play_plant(ros_client, start, range(N + 1))
     errors = wait_errors(ros_client, start, N + 1, monitor)
-    ros_client.publish(DIAGNOSTICS, diagnostics(saturations=7, timeouts=0))
+    # Stamped after the horizon: the counters up to the throw's end, which it waits for.
+    ros_client.publish(DIAGNOSTICS, diagnostics(start + (N + 1) * PERIOD, saturations=7,
+                                                late_commands=5))
     ros_client.publish(PLAN_EVENTS, event_msg({"event": "finished", "throw_id": "throw-a",
                                                "end_time": start + N * PERIOD}))
 
@@ -189,6 +196,8 @@ def test_a_throw_is_tracked_summarised_and_recorded(ros_client, node_process, tm
     assert summary["planned_sum_P_MPa"] == pytest.approx(N * 0.2)
     assert summary["sum_abs_tau_m_Nm"] == pytest.approx(N * TAU_M)
     assert summary["saturations"] == 3 and summary["command_timeouts"] == 0
+    assert summary["late_commands"] == 3
+    assert summary["timing"] == "degraded" and summary["timing_issues"] == {"late_commands": 3}
     assert summary["plan"] == {"status": "test", "iterations": 0}
     assert summary["malformed_messages"] == 0 and summary["internal_errors"] == 0
 

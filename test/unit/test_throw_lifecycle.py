@@ -398,6 +398,41 @@ def test_a_still_clock_closes_nothing_while_idle_or_when_it_is_the_wall_clock():
     assert not monitor.closed
 
 
+def test_a_finished_throw_waits_for_the_plants_counters_up_to_its_end():
+    # The plant publishes counter changes at most every 50 ms (and at 2 Hz): the late
+    # commands of the last ticks come in a status stamped after the horizon.
+    monitor = Monitor()
+    counters = {"late_commands": 5, "clock_jumps": 0, "command_timeouts": 0}
+    monitor.send(Role.DIAGNOSTICS, (START - 0.5, counters), START - 0.5, "status:before")
+    monitor.run_throw(START)
+    monitor.send(Role.DIAGNOSTICS, (END - PERIOD, dict(counters, late_commands=6)), END,
+                 "status:mid")
+    monitor.event("finished", END)
+    monitor.lifecycle.on_timer(END + 0.3)
+    assert not monitor.closed  # every sample is in, the counters up to the end are not
+    monitor.send(Role.DIAGNOSTICS, (END + 0.01, dict(counters, late_commands=8)), END + 0.4,
+                 "status:after")
+    monitor.lifecycle.on_timer(END + 0.45)  # close_delay starts
+    monitor.lifecycle.on_timer(END + 0.55)
+    summary, = monitor.summaries()
+    assert summary["complete"] is True and summary["late_commands"] == 3
+    assert summary["timing"] == "degraded" and summary["timing_issues"] == {"late_commands": 3}
+    assert monitor.records[0].labels[-1] == "status:after"
+
+
+def test_a_finished_throw_closes_at_end_margin_when_the_plant_stops_reporting():
+    monitor = Monitor(end_margin=0.5)
+    monitor.send(Role.DIAGNOSTICS, (START - 0.5, {"late_commands": 0}), START - 0.5, "status")
+    monitor.run_throw(START)
+    monitor.event("finished", END)
+    monitor.lifecycle.on_timer(END + 0.5)
+    monitor.lifecycle.on_timer(END + 0.51)  # late: close_delay starts
+    monitor.lifecycle.on_timer(END + 0.61)
+    summary, = monitor.summaries()
+    assert summary["end_reason"] == "finished" and summary["samples"] == N + 1
+    assert summary["timing"] == "unknown"  # no status during the throw
+
+
 def test_the_open_record_is_flushed_every_flush_period():
     monitor = Monitor()
     monitor.run_throw(START)

@@ -280,10 +280,76 @@ def test_same_step_is_within_half_a_period():
     assert not same_step(START, START - 0.51 * PERIOD, PERIOD)
 
 
-def test_counters_from_status_keeps_the_integer_counters():
-    status = {"saturations": "4", "command_timeouts": "x", "ticks": "9", "resets": "1"}
-    assert counters_from_status(status) == {"saturations": 4, "resets": 1}
+def test_counters_from_status_keeps_the_counters_and_the_worst_figures():
+    status = {"saturations": "4", "command_timeouts": "x", "ticks": "9", "resets": "1",
+              "late_commands": "12", "max_command_lateness_ns": "4000000",
+              "max_tick_lag_ms": "1.25", "clock_mode": "wall"}
+    assert counters_from_status(status) == {"saturations": 4, "resets": 1, "late_commands": 12,
+                                            "max_command_lateness_ns": 4_000_000,
+                                            "max_tick_lag_ms": 1.25}
     assert counters_from_status(None) is None
+
+
+def finished_throw(baseline, end, execution_stats=None):
+    tracker = ThrowTracker(make_plan())
+    tracker.set_baseline_counters(baseline)
+    fill(tracker)
+    if end is not None:
+        tracker.add_counters(end)
+    tracker.execution_stats = execution_stats
+    tracker.close("finished")
+    return tracker.summary()
+
+
+QUIET = {"late_commands": 3, "clock_jumps": 0, "command_timeouts": 0}
+
+
+def test_timing_is_ok_when_nothing_was_late_during_the_throw():
+    # Late commands before the throw (3) are not this throw's.
+    s = finished_throw(QUIET, QUIET, {"stale_measurements": 0, "commands": 4})
+    assert s["complete"] is True and s["timing"] == "ok" and s["timing_issues"] == {}
+    assert s["late_commands"] == 0
+
+
+def test_late_commands_and_stale_measurements_degrade_the_timing_of_a_complete_throw():
+    s = finished_throw(QUIET, dict(QUIET, late_commands=7),
+                       {"stale_measurements": 2, "commands": 4})
+    assert s["complete"] is True  # every sample, finished: complete, but not on time
+    assert s["timing"] == "degraded" and s["late_commands"] == 4
+    assert s["timing_issues"] == {"late_commands": 4, "stale_measurements": 2}
+
+
+@pytest.mark.parametrize("counter", ["clock_jumps", "command_timeouts"])
+def test_a_stalled_or_silent_plant_degrades_the_timing(counter):
+    s = finished_throw(QUIET, dict(QUIET, **{counter: 1}))
+    assert s["timing"] == "degraded" and s["timing_issues"] == {counter: 1}
+    assert s["complete"] is False
+
+
+def test_timing_is_unknown_without_the_plants_late_command_counter():
+    assert finished_throw(None, None)["timing"] == "unknown"
+    older_plant = {"saturations": 0, "clock_jumps": 0}  # no late_commands key
+    assert finished_throw(older_plant, older_plant)["timing"] == "unknown"
+    # ...unless what it does report shows a degraded throw.
+    s = finished_throw(None, None, {"stale_measurements": 5})
+    assert s["timing"] == "degraded" and s["timing_issues"] == {"stale_measurements": 5}
+
+
+def test_the_worst_lateness_of_the_throw_is_taken_when_it_or_its_count_changed():
+    before = {"late_commands": 1, "max_command_lateness_ns": 2_000_000, "max_tick_lag_ms": 3.0}
+    worse = finished_throw(before, dict(before, late_commands=2,
+                                        max_command_lateness_ns=6_000_000, max_tick_lag_ms=4.5))
+    assert worse["max_command_lateness_ns"] == 6_000_000 and worse["max_tick_lag_ms"] == 4.5
+    # A late command no worse than the worst since the reset: that worst bounds it.
+    bounded = finished_throw(before, dict(before, late_commands=2))
+    assert bounded["max_command_lateness_ns"] == 2_000_000
+    # Nothing late in the throw: 0, whatever happened before it.
+    quiet = finished_throw(before, before)
+    assert quiet["max_command_lateness_ns"] == 0 and quiet["max_tick_lag_ms"] == 0
+    # After a reset the plant's worst starts again: its value is the throw's.
+    reset = finished_throw(before, dict(before, max_command_lateness_ns=0, max_tick_lag_ms=0.5))
+    assert reset["max_tick_lag_ms"] == 0.5
+    assert finished_throw(None, None)["max_command_lateness_ns"] is None
 
 
 def test_held_commands_follow_the_plants_stamp_tolerance():
