@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from builtin_interfaces.msg import Duration, Time
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import FluidPressure, JointState
@@ -24,7 +24,7 @@ __all__ = [
     "PACKAGE", "PLANNER_NODE", "PLANT_NODE", "MONITOR_NODE", "JOINT_NAME",
     "PAM_CHANNELS", "Topic", "Service", "JOINT_STATES", "PAM_PRESSURE",
     "PRESSURE_COMMAND", "MOTOR_COMMAND", "PLAN_REFERENCE", "PLAN_PAM", "PLAN_EVENTS",
-    "TRACKING_ERROR", "DIAGNOSTICS", "PLAN_THROW", "RESET", "LAST_SUMMARY",
+    "TRACKING_ERROR", "TRACKING_SUMMARY", "DIAGNOSTICS", "PLAN_THROW", "RESET", "LAST_SUMMARY",
     "parameter_service", "STREAM_QOS",
     "PLAN_QOS", "EVENT_QOS", "SERVICE_QOS", "RECORDER_DEPTH", "recorder_qos", "TOPICS",
     "MessageError", "pa_from_mpa",
@@ -33,6 +33,7 @@ __all__ = [
     "parse_pressure",
     "joint_state_msg", "parse_joint_state", "motor_command_msg", "parse_motor_command",
     "trajectory_msg", "parse_trajectory", "event_msg", "parse_event", "parse_plant_status",
+    "status_array_msg",
 ]
 
 from pam_hybrid_msgs_py.wire import (  # noqa: E402,F401  (re-exported)
@@ -130,6 +131,14 @@ DIAGNOSTICS = Topic("diagnostics", DiagnosticArray, EVENT_QOS,
                     "held commands, instance as key/value pairs, stamp = plant time; "
                     "at 2 Hz and on changes (at most 20 Hz; safe state, timeouts, resets "
                     "and clock jumps at once)")
+# The monitor's view of the last throw for typed tools (ros2 topic echo --field, plotters);
+# plan QoS: the latest throw stays available to a late joiner. Published after the
+# throw's record is written, so not in TOPICS (not recorded).
+TRACKING_SUMMARY = Topic("tracking/summary", DiagnosticArray, PLAN_QOS,
+                         "status pam_monitor, hardware_id = throw id, one key/value per "
+                         "outcome figure, SI units in the key names (e.g. "
+                         "mean_abs_error_theta_rad, sum_P_Pa); level OK complete, WARN "
+                         "timing not ok, ERROR incomplete; stamp = the throw's start")
 TOPICS = (JOINT_STATES, PAM_PRESSURE, PRESSURE_COMMAND, MOTOR_COMMAND, PLAN_REFERENCE,
           PLAN_PAM, PLAN_EVENTS, TRACKING_ERROR, DIAGNOSTICS)
 
@@ -286,3 +295,19 @@ def parse_plant_status(msg: DiagnosticArray) -> dict[str, str] | None:
         if status.name == PLANT_NODE:
             return {pair.key: pair.value for pair in status.values}
     return None
+
+
+_LEVELS = {"ok": DiagnosticStatus.OK, "warn": DiagnosticStatus.WARN,
+           "error": DiagnosticStatus.ERROR, "stale": DiagnosticStatus.STALE}
+
+
+def status_array_msg(name: str, level: str, message: str, values: dict[str, str],
+                     stamp: float, hardware_id: str = "") -> DiagnosticArray:
+    """A DiagnosticArray of one status: ``level`` ok | warn | error | stale, ``values``
+    (key -> text) as KeyValue pairs in their order, header stamp ``stamp`` s."""
+    status = DiagnosticStatus(level=_LEVELS[level], name=name, message=message,
+                              hardware_id=hardware_id,
+                              values=[KeyValue(key=k, value=v) for k, v in values.items()])
+    array = DiagnosticArray(status=[status])
+    array.header.stamp = to_time(stamp)
+    return array

@@ -176,6 +176,7 @@ class _OpenThrow:
     abort: _Abort | None = None  # the planner's abort, its last samples still to come
     newest_joint_stamp: float = -math.inf  # s, plant time of the newest joint state taken
     newest_status_stamp: float = -math.inf  # s, plant time of the newest diagnostics taken
+    baseline_stamp: float = -math.inf  # s, plant time of the status the counters start at
 
 
 @dataclass
@@ -228,7 +229,8 @@ class ThrowLifecycle:
         self._pending: _Pending | None = None
         self._pre_roll: deque[Received] = deque()
         self._latest_plan: dict[Role, tuple[Received, dict[str, Any]]] = {}
-        self._latest_counters: dict[str, float] | None = None  # None: no plant status yet
+        # The newest plant status (stamp s, counters); None: the plant reported none yet.
+        self._latest_status: tuple[float, dict[str, float]] | None = None
         self._done_ids: deque[str] = deque(maxlen=DONE_MEMORY)
         self._warned_at: dict[str, float] = {}
         self._clock_moved: tuple[float, float] | None = None  # (clock s, wall s) it last moved
@@ -332,7 +334,8 @@ class ThrowLifecycle:
             return
         if item.role is Role.DIAGNOSTICS:
             if content is not None:
-                self._latest_counters = content[1]
+                if self._latest_status is None or content[0] >= self._latest_status[0]:
+                    self._latest_status = content
         else:
             self._latest_plan[item.role] = (item, content)
 
@@ -374,7 +377,11 @@ class ThrowLifecycle:
             tracker.add_motor_command(*item.content)
         elif role is Role.DIAGNOSTICS and item.content is not None:
             stamp, counters = item.content
-            if stamp >= tracker.plan.start_time:  # older ones (pre-roll) are the baseline's
+            if stamp < tracker.plan.start_time:
+                if stamp > throw.baseline_stamp:  # from before the throw, heard late
+                    throw.baseline_stamp = stamp
+                    tracker.set_baseline_counters(counters)
+            else:
                 throw.newest_status_stamp = max(throw.newest_status_stamp, stamp)
                 tracker.add_counters(counters)
 
@@ -482,9 +489,11 @@ class ThrowLifecycle:
 
     def _open(self, plan: ThrowPlan, pending: _Pending, now: float) -> None:
         tracker = ThrowTracker(plan, tau_motor_max=self._setting("model.tau_motor_max"))
-        tracker.set_baseline_counters(self._latest_counters)
+        if self._latest_status is not None:
+            tracker.set_baseline_counters(self._latest_status[1])
         record = self._open_record(plan, pending.event)
-        self._throw = _OpenThrow(tracker, record)
+        self._throw = _OpenThrow(tracker, record, baseline_stamp=(
+            self._latest_status[0] if self._latest_status is not None else -math.inf))
         # The plan messages first (they may predate the pre-roll), then the buffer
         # in arrival order, then the started event itself. Buffered plans and events
         # of other throws (e.g. transient-local replays of old ones) stay out.
@@ -532,7 +541,7 @@ class ThrowLifecycle:
                 self._close(END_ABORTED)
         elif throw.finished:
             # The plant's counters up to the end too, from a plant that reports them.
-            counted = self._latest_counters is None or \
+            counted = self._latest_status is None or \
                 throw.newest_status_stamp >= plan.end_time
             if throw.closable_at is None and (
                     (throw.tracker.has_step(plan.horizon) and counted) or late):

@@ -416,7 +416,10 @@ class ThrowTracker:
         if end_reason is None:
             return "throw still running"
         if not self.all_seen():
-            return f"{n + 1 - self.samples} of {n + 1} samples missing"
+            missing = f"{n + 1 - self.samples} of {n + 1} samples missing"
+            if end_reason == END_TIMEOUT and self.end_detail:  # e.g. the clock stood still
+                return f"{missing} ({self.end_detail})"
+            return missing
         if end_reason != END_FINISHED:
             return ("no 'finished' event from the planner"
                     + (f" ({self.end_detail})" if self.end_detail else ""))

@@ -549,6 +549,7 @@ def recover_partials(record_dir: str | os.PathLike[str], log: Log | None = None)
                                      f"{count} messages recovered at the next start"
                                      + (f" (reading stopped at: {stopped})" if stopped else ""),
                 "recovered_messages": count,
+                "record_dir": str(root.resolve()),
                 "record_path": str(final.resolve()),
                 "bag_path": str((final / BAG_FOLDER).resolve()),
                 "start_time": event.get("start_time"),

@@ -10,8 +10,9 @@ ROS:
 - publishes ``tracking/error`` for every joint state aligned with the plan;
 - finalises each closed throw's record (:mod:`pam_hybrid_control.recording.record`, with
   the files of :mod:`pam_hybrid_control.analysis.tracking_files`) in a worker thread so
-  that streams keep flowing, then serves its summary (with ``record_path``) on
-  ``~/last_summary``;
+  that streams keep flowing, then serves its summary (with ``record_dir`` and
+  ``record_path``, absolute) on ``~/last_summary`` and publishes its outcome figures
+  (:mod:`pam_hybrid_control.analysis.outcome`) as key/values on ``tracking/summary``;
 - on SIGTERM/SIGINT mid-throw the throw is closed as ``stopped`` and its record
   finalised (``complete: false``, bag closed and readable) before the process exits; at
   startup, records left ``.partial`` by a killed monitor are salvaged (see
@@ -37,6 +38,7 @@ import math
 import queue
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -45,6 +47,7 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message, serialize_message
 
+from pam_hybrid_control.analysis.outcome import outcome
 from pam_hybrid_control.analysis.throw_lifecycle import (
     ClosedThrow,
     MalformedMessage,
@@ -74,6 +77,7 @@ from pam_hybrid_msgs_py import (
     SERVICE_QOS,
     TOPICS,
     TRACKING_ERROR,
+    TRACKING_SUMMARY,
     MessageError,
     Topic,
     from_time,
@@ -85,6 +89,7 @@ from pam_hybrid_msgs_py import (
     parse_pressure,
     parse_trajectory,
     recorder_qos,
+    status_array_msg,
     to_json,
 )
 
@@ -92,6 +97,7 @@ TIMER_PERIOD = 0.05  # s of wall time: how often open throws are checked for the
 # Bound on the messages taken per topic at shutdown (a reader keeps at most 100).
 DRAIN_LIMIT = 1000
 NO_SUMMARY = "no throw recorded yet"
+WRITER_JOIN_TIMEOUT = 60.0  # s of wall time: how long shutdown waits for the last records
 
 
 def _joint_state(msg: Any) -> tuple[float, float, float, float]:
@@ -160,13 +166,15 @@ class MonitorNode(Node):
         self._error_pub = self.create_publisher(TRACKING_ERROR.type, TRACKING_ERROR.name,
                                                 TRACKING_ERROR.qos)
         self._error_topic = self.resolve_topic_name(TRACKING_ERROR.name)
+        self._summary_pub = self.create_publisher(TRACKING_SUMMARY.type, TRACKING_SUMMARY.name,
+                                                  TRACKING_SUMMARY.qos)
         self._lifecycle = ThrowLifecycle(self._store.get, self._open_record,
                                          self._publish_error, self._jobs.put, self.get_logger())
         self._worker = threading.Thread(target=self._finalise_loop, name="record-writer",
                                         daemon=True)
         self._worker.start()
 
-        record_dir = self._store.get("record_dir")
+        record_dir = self._record_dir()
         for path in recover_partials(record_dir, self.get_logger().warning):
             self.get_logger().warning(f"salvaged an interrupted record: {path}")
             try:  # done: its replayed (transient-local) started event must not reopen it
@@ -196,7 +204,7 @@ class MonitorNode(Node):
                             qos_profile=SERVICE_QOS,
                             callback_group=MutuallyExclusiveCallbackGroup())
         self.get_logger().info(
-            f"monitor up: records in '{record_dir}', end margin "
+            f"monitor up: records in {record_dir}, end margin "
             f"{self._store.get('end_margin'):g} s, pre-roll {self._store.get('pre_roll'):g} s")
 
     # ------------------------------------------------------------------ helpers
@@ -207,6 +215,11 @@ class MonitorNode(Node):
 
     def _now(self) -> float:
         return self._now_ns() * 1e-9
+
+    def _record_dir(self) -> Path:
+        """The ``record_dir`` parameter as an absolute path (relative: to the working
+        folder of the monitor process)."""
+        return Path(self._store.get("record_dir")).resolve()
 
     def _log_record_error(self, text: str) -> None:
         # Logged once while the folder stays unwritable; again after a success.
@@ -219,7 +232,7 @@ class MonitorNode(Node):
             self.get_logger().debug(text)
 
     def _open_record(self, plan: ThrowPlan, started: dict[str, Any]) -> ThrowRecord:
-        record = ThrowRecord(self._store.get("record_dir"), plan.mode, started=started,
+        record = ThrowRecord(self._record_dir(), plan.mode, started=started,
                              log=self._log_record_error)
         for topic in TOPICS:
             record.add_topic(self.resolve_topic_name(topic.name), topic.type_name,
@@ -265,8 +278,9 @@ class MonitorNode(Node):
                 self._jobs.task_done()
 
     def _finalise(self, closed: ClosedThrow) -> None:
-        summary, files = tracking_files(closed.summary, closed.rows)
         record = closed.record
+        summary, files = tracking_files(dict(closed.summary, record_dir=str(record.record_dir)),
+                                        closed.rows)
         path = record.finalise(summary, files)
         if path is not None:
             summary = dict(record.written_summary or summary)
@@ -277,6 +291,13 @@ class MonitorNode(Node):
             if path is not None:
                 self._record_error_logged = False  # a later failure is news again
             self._last_summary = summary
+        self._publish_outcome(summary)
+
+    def _publish_outcome(self, summary: dict[str, Any]) -> None:
+        figures = outcome(summary)
+        self._summary_pub.publish(status_array_msg(
+            MONITOR_NODE, figures.level, figures.message, figures.values,
+            summary.get("start_time") or 0.0, hardware_id=str(summary.get("throw_id"))))
 
     def _on_last_summary(self, request: Any, response: Any) -> Any:
         with self._lock:
@@ -300,7 +321,13 @@ class MonitorNode(Node):
         with self._lock:
             self._lifecycle.shutdown()
         self._jobs.put(None)
-        self._worker.join(timeout=60.0)
+        self._worker.join(timeout=WRITER_JOIN_TIMEOUT)
+        if self._worker.is_alive():
+            self.get_logger().warning(
+                f"monitor stopped with a record still being written (not done in "
+                f"{WRITER_JOIN_TIMEOUT:g} s); records in {self._record_dir()}")
+        else:
+            self.get_logger().info(f"monitor stopped; records in {self._record_dir()}")
 
     @property
     def last_summary(self) -> dict[str, Any] | None:

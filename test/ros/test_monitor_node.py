@@ -13,6 +13,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 from mcap_ros2.reader import read_ros2_messages
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
 
 from pam_hybrid_msgs_py import (
     DIAGNOSTICS,
@@ -28,6 +30,8 @@ from pam_hybrid_msgs_py import (
     PLANT_NODE,
     PRESSURE_COMMAND,
     TRACKING_ERROR,
+    TRACKING_SUMMARY,
+    Topic,
     event_msg,
     joint_state_msg,
     motor_command_msg,
@@ -46,6 +50,10 @@ OFFSET = 0.002  # rad: the "plant" follows the plan this far above it
 DOT_OFFSET = -0.01  # rad/s
 P_MPA = 0.1
 TAU_M = 0.5
+# The simulated clock this test plays (pam_hybrid_msgs_py.CLOCK once the lockstep plant's
+# interfaces are on main); reliable, so that no tick is lost on the way.
+SIM_CLOCK = Topic("/clock", Clock, QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE),
+                  "clock")
 FED = (JOINT_STATES, PAM_PRESSURE, MOTOR_COMMAND, PRESSURE_COMMAND, PLAN_REFERENCE, PLAN_PAM,
        PLAN_EVENTS, DIAGNOSTICS)
 
@@ -66,11 +74,12 @@ def diagnostics(stamp: float, saturations: int, late_commands: int) -> Diagnosti
     return array
 
 
-def start_monitor(node_process, record_dir: Path, **params):
+def start_monitor(node_process, record_dir: Path | str, cwd: Path | None = None, **params):
     # No params file: a node-specific value in it would win over -p (rcl's precedence);
     # the defaults come from the packaged YAML anyway.
     return node_process(MODULE, params_file=None,
-                        params={"record_dir": str(record_dir), "close_delay": 0.5, **params})
+                        params={"record_dir": str(record_dir), "close_delay": 0.5, **params},
+                        **({"cwd": cwd} if cwd is not None else {}))
 
 
 def connect(client, monitor) -> None:
@@ -160,8 +169,11 @@ def bag_messages(record: Path) -> list:
 
 def test_a_throw_is_tracked_summarised_and_recorded(ros_client, node_process, tmp_path):
     root = tmp_path / "runs"
-    monitor = start_monitor(node_process, root)
+    # record_dir relative to the monitor's working folder, shown resolved.
+    monitor = start_monitor(node_process, "runs", cwd=tmp_path)
     connect(ros_client, monitor)
+    ros_client.wait_for_publishers(TRACKING_SUMMARY)
+    assert f"records in {root.resolve()}," in monitor.log_text()
     answer = ros_client.call(LAST_SUMMARY, process=monitor)
     assert answer.success is False and answer.message == "no throw recorded yet"
 
@@ -205,6 +217,7 @@ def test_a_throw_is_tracked_summarised_and_recorded(ros_client, node_process, tm
     [record] = records(root)
     assert record.name.endswith("_pressure")
     assert summary["record_path"] == str(record.resolve())
+    assert summary["record_dir"] == str(root.resolve())
     assert not [p for p in root.iterdir() if p.name.startswith(".")]
     assert json.loads((record / "summary.json").read_text()) == summary
     with open(record / "tracking.csv") as handle:
@@ -230,6 +243,89 @@ def test_a_throw_is_tracked_summarised_and_recorded(ros_client, node_process, tm
     assert [s.position[0] for s in states] == pytest.approx(
         [plan_theta(k) + OFFSET for k in range(N + 1)])
     assert summary["bag_messages"]["/joint_states"] == N + 1
+
+    # The typed view: one key/value per outcome figure, SI units in the keys.
+    [typed] = ros_client.wait_until(
+        lambda: [m for m in ros_client.messages(TRACKING_SUMMARY)
+                 if m.status[0].hardware_id == "throw-a"], 30.0, "the typed summary", monitor)
+    status = typed.status[0]
+    values = {pair.key: pair.value for pair in status.values}
+    assert status.name == "pam_monitor" and status.level == DiagnosticStatus.WARN
+    assert status.message == "complete, timing degraded: late_commands 3"
+    assert float(values["mean_abs_error_theta_rad"]) == summary["mean_abs_error_theta_rad"]
+    assert float(values["max_abs_error_theta_rad"]) == pytest.approx(OFFSET, abs=1e-12)
+    assert float(values["via_error_theta_dot_rad_s"]) == pytest.approx(DOT_OFFSET, abs=1e-12)
+    assert float(values["final_error_theta_rad"]) == pytest.approx(OFFSET, abs=1e-12)
+    assert float(values["sum_P_Pa"]) == pytest.approx(N * P_MPA * 1e6)
+    assert float(values["sum_abs_tau_m_Nm"]) == pytest.approx(N * TAU_M)
+    assert values["complete"] == "true" and values["timing"] == "degraded"
+    assert values["late_commands"] == "3" and values["record_path"] == str(record.resolve())
+    assert values["plan_cost"] == "nan"  # the test's plan summary has no cost
+    assert typed.header.stamp.sec + typed.header.stamp.nanosec * 1e-9 == pytest.approx(start)
+
+    assert monitor.stop() == 0
+    assert f"monitor stopped; records in {root.resolve()}" in monitor.log_text()
+
+
+def test_on_sim_time_the_monitor_runs_on_the_clock_it_is_given(ros_client, node_process,
+                                                               tmp_path):
+    # A lockstep plant's clock, played by this test: far from the wall clock (a monitor on
+    # the wall clock would take this throw as long over and ignore it), and moving only
+    # when the test moves it.
+    root = tmp_path / "runs"
+    monitor = start_monitor(node_process, root, use_sim_time=True)
+    connect(ros_client, monitor)
+    ros_client.wait_for_subscribers(SIM_CLOCK)
+    sim = {"now": 1000.0}
+
+    def tick(t: float) -> None:
+        sim["now"] = t
+        ros_client.publish(SIM_CLOCK, Clock(clock=to_time(t)))
+
+    start = sim["now"] + 0.3
+    tick(start - 0.3)
+    ros_client.publish(DIAGNOSTICS, diagnostics(start - 0.3, saturations=0, late_commands=0))
+    start_throw(ros_client, "throw-s", start)
+    for k in range(N + 1):
+        tick(start + k * PERIOD)
+        play_plant(ros_client, start, range(k, k + 1))
+    wait_errors(ros_client, start, N + 1, monitor)
+    ros_client.publish(DIAGNOSTICS, diagnostics(start + (N + 1) * PERIOD, saturations=0,
+                                                late_commands=0))
+    ros_client.publish(PLAN_EVENTS, event_msg({"event": "finished", "throw_id": "throw-s",
+                                               "end_time": start + N * PERIOD}))
+
+    found: dict = {}
+
+    def closed_on_sim_time() -> bool:
+        tick(sim["now"] + 0.02)  # close_delay (0.5 s) passes on this clock only
+        response = ros_client.call(LAST_SUMMARY, process=monitor)
+        if response.success and json.loads(response.message)["throw_id"] == "throw-s":
+            found.update(json.loads(response.message))
+        return bool(found)
+
+    ros_client.wait_until(closed_on_sim_time, 60.0, "the summary of throw-s", monitor)
+    assert found["complete"] is True and found["timing"] == "ok", found
+    assert found["samples"] == N + 1
+    assert found["mean_abs_error_theta_rad"] == pytest.approx(OFFSET, abs=1e-12)
+    # The bag's log times are the simulated clock's.
+    [record] = records(root)
+    log_times = [m.log_time_ns * 1e-9 for m in bag_messages(record)]
+    assert min(log_times) >= start - 1.0 and max(log_times) <= sim["now"] + 1e-6
+    assert all(m.publish_time_ns == m.log_time_ns for m in bag_messages(record))
+
+    # The plant dies mid-throw: its clock stops. The throw is closed after the stall limit
+    # of wall time (the monitor's one wall-clock wait), not left open for ever.
+    start = sim["now"] + 0.3
+    tick(start - 0.1)
+    start_throw(ros_client, "throw-dead", start)
+    for k in range(10):
+        tick(start + k * PERIOD)
+        play_plant(ros_client, start, range(k, k + 1))
+    wait_errors(ros_client, start, 10, monitor)
+    summary = wait_summary(ros_client, "throw-dead", monitor)
+    assert summary["end_reason"] == "timeout" and summary["samples"] == 10, summary
+    assert "clock stood still" in summary["incomplete_reason"]
 
 
 def test_sigterm_mid_throw_finalises_an_incomplete_readable_record(ros_client, node_process,

@@ -226,7 +226,8 @@ def run_python(script: str, *args: str, **kwargs) -> subprocess.CompletedProcess
                           text=True, timeout=120, **kwargs)
 
 
-def test_a_killed_writer_leaves_a_partial_folder_that_recovery_finalises(tmp_path):
+def test_a_killed_writer_leaves_a_partial_folder_that_recovery_finalises(tmp_path,
+                                                                         monkeypatch):
     result = run_python(CRASH, str(tmp_path))
     assert result.returncode == -signal.SIGKILL, result.stderr
     names = sorted(p.name for p in tmp_path.iterdir())
@@ -242,12 +243,15 @@ def test_a_killed_writer_leaves_a_partial_folder_that_recovery_finalises(tmp_pat
             make_reader(handle).get_summary().statistics  # noqa: B018
 
     logs: list[str] = []
-    recovered = recover_partials(tmp_path, logs.append)
+    monkeypatch.chdir(tmp_path.parent)  # a record_dir relative to the working folder
+    recovered = recover_partials(tmp_path.name, logs.append)
     assert len(recovered) == 1 and recovered[0].name.endswith("_pressure")
     assert not any(p.name.startswith(".") for p in tmp_path.iterdir())
     summary = json.loads((recovered[0] / "summary.json").read_text())
     assert summary["complete"] is False and summary["end_reason"] == "killed"
     assert summary["throw_id"] == "killed" and summary["mode"] == "pressure"
+    assert summary["record_dir"] == str(tmp_path.resolve())  # shown resolved
+    assert summary["record_path"] == str((tmp_path / recovered[0].name).resolve())
     messages = list(read_ros2_messages(str(next((recovered[0] / "bag").glob("*.mcap")))))
     # Everything flushed survives; what was still buffered in the writer is lost.
     assert len(messages) == 3000 and summary["recovered_messages"] == 3000

@@ -420,6 +420,21 @@ def test_a_finished_throw_waits_for_the_plants_counters_up_to_its_end():
     assert monitor.records[0].labels[-1] == "status:after"
 
 
+def test_a_status_from_before_the_throw_heard_after_it_opened_is_its_baseline():
+    # Discovery may deliver the plant's status after the started event; a replay of an
+    # older status must not move the baseline back.
+    monitor = Monitor()
+    monitor.run_throw(START)
+    monitor.send(Role.DIAGNOSTICS, (START - 0.2, {"late_commands": 4}), START + 0.001, "s1")
+    monitor.send(Role.DIAGNOSTICS, (START - 0.7, {"late_commands": 1}), START + 0.002, "s0")
+    monitor.send(Role.DIAGNOSTICS, (END + 0.01, {"late_commands": 6}), END + 0.01, "s2")
+    monitor.event("finished", END + 0.01)
+    monitor.lifecycle.on_timer(END + 0.02)
+    monitor.lifecycle.on_timer(END + 0.12)
+    summary, = monitor.summaries()
+    assert summary["late_commands"] == 2 and summary["timing"] == "degraded"
+
+
 def test_a_finished_throw_closes_at_end_margin_when_the_plant_stops_reporting():
     monitor = Monitor(end_margin=0.5)
     monitor.send(Role.DIAGNOSTICS, (START - 0.5, {"late_commands": 0}), START - 0.5, "status")

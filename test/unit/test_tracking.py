@@ -215,6 +215,14 @@ def test_stopped_throw_is_incomplete_even_with_every_sample():
     assert "monitor shut down" in s["incomplete_reason"]
 
 
+def test_a_throw_that_timed_out_with_samples_missing_says_why_it_ended():
+    tracker = ThrowTracker(make_plan())
+    fill(tracker, skip=(3, 4))
+    tracker.close("timeout", "the clock stood still at 100.008 s for 5.0 s of wall time")
+    assert tracker.summary()["incomplete_reason"] == (
+        "2 of 5 samples missing (the clock stood still at 100.008 s for 5.0 s of wall time)")
+
+
 def test_every_sample_without_a_finished_event_is_incomplete():
     # A planner killed mid-throw: the plant went on (safe state) and every sample came.
     tracker = ThrowTracker(make_plan())
