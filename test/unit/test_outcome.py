@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -73,3 +75,8 @@ def test_an_incomplete_throw_is_an_error_and_unmeasured_figures_are_nan_or_empty
         if key in ("complete", "end_reason"):
             continue
         assert text == ("" if key in TEXT_FIGURES else "nan"), key
+
+
+def test_docs_list_every_figure():
+    text = (Path(__file__).resolve().parents[2] / "docs" / "interfaces.md").read_text()
+    assert [key for key in FIGURES if f"`{key}`" not in text] == []
