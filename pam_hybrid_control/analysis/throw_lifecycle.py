@@ -15,7 +15,9 @@ unless named ``_ns``; a received message's ``received_ns`` is on that clock too.
   (without plans and events of other throws) and the started event itself.
 - **Ignored started events.** Those of a throw already handled or open (transient-local
   replays, records salvaged at startup: :meth:`ThrowLifecycle.mark_done`) and those of a
-  throw that was over before the monitor heard of it.
+  throw that was over before the monitor heard of it. A clock at 0 is not set yet (a
+  ROS clock on sim time before its first ``/clock``): a started event heard then waits,
+  and is judged once the clock is set.
 - **Superseded.** A started event while a throw is open closes that one as aborted.
 - **Closing.** ``finished``: once the last plan step has a sample and, if the plant
   reports diagnostics, one stamped at or after the horizon is in (so that the counters
@@ -182,9 +184,14 @@ class _OpenThrow:
 @dataclass
 class _Pending:
     event: dict[str, Any]
-    since: float  # s
+    since: float | None  # s; None: heard before the clock was set
     item: Received
     later_events: list[str] = field(default_factory=list)  # e.g. finished before the plan
+
+
+def _clock_set(now: float) -> bool:
+    """False for a clock that reads 0: a ROS clock on sim time before its first /clock."""
+    return now > 0.0
 
 
 def _ended_before(event: dict[str, Any], now: float) -> bool:
@@ -428,16 +435,16 @@ class ThrowLifecycle:
                     now: float) -> None:
         if throw_id in self._done_ids or self.open_throw_id == throw_id:
             return  # a replay (transient local) of a throw already handled
-        if _ended_before(event, now):
+        if _clock_set(now) and _ended_before(event, now):
             # A replay for a monitor (re)started after that throw ended: nothing of it is
             # left to record (it would only make an empty duplicate record).
-            self._log.info(f"ignored the started event of throw {throw_id}: "
-                           "it ended before this monitor heard of it")
+            self._log.info(f"ignored the started event of throw {throw_id}: it ended "
+                           f"before this monitor heard of it (at {now:.3f} s)")
             self.mark_done(throw_id)
             return
         if self._throw is not None:
             self._close(END_ABORTED, f"superseded by throw {throw_id}")
-        self._pending = _Pending(event, now, item)
+        self._pending = _Pending(event, now if _clock_set(now) else None, item)
         self._try_open(now)
 
     def _matching_plan(self, role: Role, start: float, period: float) -> dict[str, Any] | None:
@@ -454,8 +461,10 @@ class ThrowLifecycle:
     def _try_open(self, now: float) -> None:
         """Open the pending throw once its plan is here (or give up after PLAN_WAIT)."""
         pending = self._pending
-        if pending is None:
+        if pending is None or not _clock_set(now):
             return
+        if pending.since is None:  # heard before the clock was set: waits from now on
+            pending.since = now
         event = pending.event
         throw_id = str(event.get("throw_id"))
         try:

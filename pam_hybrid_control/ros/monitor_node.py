@@ -42,7 +42,8 @@ from pathlib import Path
 from typing import Any
 
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.clock import Clock, ClockType
+from rclpy.clock import Clock, ClockChange, ClockType, JumpThreshold, TimeJump
+from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message, serialize_message
@@ -94,6 +95,9 @@ from pam_hybrid_msgs_py import (
 )
 
 TIMER_PERIOD = 0.05  # s of wall time: how often open throws are checked for their end
+# A jump of the ROS clock this large is logged (the first /clock under use_sim_time, a
+# restarted lockstep plant); a lockstep plant's clock otherwise moves one tick at a time.
+LOGGED_CLOCK_JUMP = 1.0  # s
 # Bound on the messages taken per topic at shutdown (a reader keeps at most 100).
 DRAIN_LIMIT = 1000
 NO_SUMMARY = "no throw recorded yet"
@@ -159,6 +163,11 @@ class MonitorNode(Node):
         # writer thread and close() may run on different threads.
         self._lock = threading.RLock()
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        jump_ns = int(LOGGED_CLOCK_JUMP * 1e9)
+        self._jump_handle = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=Duration(nanoseconds=jump_ns),
+                          min_backward=Duration(nanoseconds=-jump_ns)),
+            post_callback=self._on_clock_jump)
         data_group = MutuallyExclusiveCallbackGroup()
         self._last_summary: dict[str, Any] | None = None
         self._record_error_logged = False
@@ -215,6 +224,15 @@ class MonitorNode(Node):
 
     def _now(self) -> float:
         return self._now_ns() * 1e-9
+
+    def _on_clock_jump(self, jump: TimeJump) -> None:
+        if jump.clock_change == ClockChange.ROS_TIME_ACTIVATED:
+            self.get_logger().info("use_sim_time on: the monitor's clock follows /clock")
+        elif jump.clock_change == ClockChange.ROS_TIME_DEACTIVATED:
+            self.get_logger().info("use_sim_time off: the monitor's clock is system time")
+        else:
+            self.get_logger().info(f"the ROS clock jumped {jump.delta.nanoseconds * 1e-9:+.3f} s "
+                                   f"to {self._now():.3f} s")
 
     def _record_dir(self) -> Path:
         """The ``record_dir`` parameter as an absolute path (relative: to the working

@@ -39,6 +39,7 @@ from pam_hybrid_msgs_py import (
     to_time,
     trajectory_msg,
 )
+from pam_hybrid_testing.ros_harness import RosTestClient
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # mcap_ros2.reader
 
@@ -267,44 +268,64 @@ def test_a_throw_is_tracked_summarised_and_recorded(ros_client, node_process, tm
     assert f"monitor stopped; records in {root.resolve()}" in monitor.log_text()
 
 
-def test_on_sim_time_the_monitor_runs_on_the_clock_it_is_given(ros_client, node_process,
+@pytest.fixture
+def sim_client(rclpy_context):
+    """A client of its own: its transient-local plans and events (stamped on the played
+    clock, a day ahead) go with it, so no later test's monitor replays them."""
+    client = RosTestClient("pam_test_sim_client")
+    try:
+        yield client
+    finally:
+        client.destroy()
+
+
+def test_on_sim_time_the_monitor_runs_on_the_clock_it_is_given(sim_client, node_process,
                                                                tmp_path):
-    # A lockstep plant's clock, played by this test: far from the wall clock (a monitor on
-    # the wall clock would take this throw as long over and ignore it), and moving only
+    # A lockstep plant's clock, played by this test: a day ahead of the wall clock (so the
+    # transient-local replays of earlier tests' throws are long over on it), moving only
     # when the test moves it.
+    client = sim_client
     root = tmp_path / "runs"
     monitor = start_monitor(node_process, root, use_sim_time=True)
-    connect(ros_client, monitor)
-    ros_client.wait_for_subscribers(SIM_CLOCK)
-    sim = {"now": 1000.0}
+    connect(client, monitor)
+    client.wait_for_subscribers(SIM_CLOCK)
+    sim = {"now": round(client.node.get_clock().now().nanoseconds * 1e-9) + 86400.0}
 
     def tick(t: float) -> None:
         sim["now"] = t
-        ros_client.publish(SIM_CLOCK, Clock(clock=to_time(t)))
+        client.publish(SIM_CLOCK, Clock(clock=to_time(t)))
 
+    # The monitor logs the first /clock (its clock jumps from 0 to it): from then on it
+    # runs on this clock.
+    first = f"the ROS clock jumped +{sim['now']:.3f} s to {sim['now']:.3f} s"
+    client.wait_until(lambda: tick(sim["now"]) or first in monitor.log_text(), 60.0,
+                          "the first /clock", monitor)
     start = sim["now"] + 0.3
-    tick(start - 0.3)
-    ros_client.publish(DIAGNOSTICS, diagnostics(start - 0.3, saturations=0, late_commands=0))
-    start_throw(ros_client, "throw-s", start)
+    client.publish(DIAGNOSTICS, diagnostics(start - 0.3, saturations=0, late_commands=0))
+    start_throw(client, "throw-s", start)
+    # As a lockstep plant would, the clock reaches the throw's start only after its plan
+    # and started event are out; the test also waits for the monitor to take them.
+    client.wait_until(lambda: "throw throw-s (pressure" in monitor.log_text(), 60.0,
+                          "throw-s opened", monitor)
     for k in range(N + 1):
         tick(start + k * PERIOD)
-        play_plant(ros_client, start, range(k, k + 1))
-    wait_errors(ros_client, start, N + 1, monitor)
-    ros_client.publish(DIAGNOSTICS, diagnostics(start + (N + 1) * PERIOD, saturations=0,
+        play_plant(client, start, range(k, k + 1))
+    wait_errors(client, start, N + 1, monitor)
+    client.publish(DIAGNOSTICS, diagnostics(start + (N + 1) * PERIOD, saturations=0,
                                                 late_commands=0))
-    ros_client.publish(PLAN_EVENTS, event_msg({"event": "finished", "throw_id": "throw-s",
+    client.publish(PLAN_EVENTS, event_msg({"event": "finished", "throw_id": "throw-s",
                                                "end_time": start + N * PERIOD}))
 
     found: dict = {}
 
     def closed_on_sim_time() -> bool:
         tick(sim["now"] + 0.02)  # close_delay (0.5 s) passes on this clock only
-        response = ros_client.call(LAST_SUMMARY, process=monitor)
+        response = client.call(LAST_SUMMARY, process=monitor)
         if response.success and json.loads(response.message)["throw_id"] == "throw-s":
             found.update(json.loads(response.message))
         return bool(found)
 
-    ros_client.wait_until(closed_on_sim_time, 60.0, "the summary of throw-s", monitor)
+    client.wait_until(closed_on_sim_time, 60.0, "the summary of throw-s", monitor)
     assert found["complete"] is True and found["timing"] == "ok", found
     assert found["samples"] == N + 1
     assert found["mean_abs_error_theta_rad"] == pytest.approx(OFFSET, abs=1e-12)
@@ -317,13 +338,14 @@ def test_on_sim_time_the_monitor_runs_on_the_clock_it_is_given(ros_client, node_
     # The plant dies mid-throw: its clock stops. The throw is closed after the stall limit
     # of wall time (the monitor's one wall-clock wait), not left open for ever.
     start = sim["now"] + 0.3
-    tick(start - 0.1)
-    start_throw(ros_client, "throw-dead", start)
+    start_throw(client, "throw-dead", start)
+    client.wait_until(lambda: "throw throw-dead (pressure" in monitor.log_text(), 60.0,
+                          "throw-dead opened", monitor)
     for k in range(10):
         tick(start + k * PERIOD)
-        play_plant(ros_client, start, range(k, k + 1))
-    wait_errors(ros_client, start, 10, monitor)
-    summary = wait_summary(ros_client, "throw-dead", monitor)
+        play_plant(client, start, range(k, k + 1))
+    wait_errors(client, start, 10, monitor)
+    summary = wait_summary(client, "throw-dead", monitor)
     assert summary["end_reason"] == "timeout" and summary["samples"] == 10, summary
     assert "clock stood still" in summary["incomplete_reason"]
 

@@ -362,6 +362,28 @@ def test_a_throw_on_simulated_time_closes_on_that_clock_however_long_the_wall_ta
     assert summary["end_reason"] == "finished" and summary["complete"] is True
 
 
+def test_a_started_event_heard_before_the_clock_is_set_is_judged_once_it_is():
+    # A monitor on sim time reads 0 until the first /clock; transient-local replays come
+    # at once: an old throw's must not be opened (and closed as an empty record).
+    monitor = Monitor()
+    monitor.plan(0.0, throw="old", start=START - 50.0)
+    monitor.event("started", 0.0, throw="old", start=START - 50.0)
+    monitor.lifecycle.on_timer(0.0, wall=0.0)
+    assert monitor.lifecycle.pending_throw_id == "old" and not monitor.records
+    monitor.lifecycle.on_timer(START - 1.0, wall=0.05)  # the first /clock came
+    assert monitor.lifecycle.pending_throw_id is None and not monitor.records
+    assert any("ended 49.0 s ago" in text for text in monitor.log.of("info"))
+    # A throw still to come, heard before the clock, opens once the clock is set.
+    monitor = Monitor()
+    monitor.event("started", 0.0)
+    monitor.send(Role.PLAN_REFERENCE, reference(), 0.0, "reference:t1")
+    assert not monitor.records
+    monitor.lifecycle.on_timer(START - 0.5)
+    assert monitor.lifecycle.pending_throw_id == "t1"  # PLAN_WAIT counts from the clock
+    monitor.lifecycle.on_timer(START - 0.5 + PLAN_WAIT)
+    assert monitor.lifecycle.open_throw_id == "t1"
+
+
 def test_a_clock_standing_still_closes_the_throw_after_the_stall_limit_of_wall_time():
     monitor = Monitor()
     monitor.run_throw(START)  # the plant dies here: its clock stays at START + N periods
