@@ -444,6 +444,9 @@ class ThrowLifecycle:
             return
         if self._throw is not None:
             self._close(END_ABORTED, f"superseded by throw {throw_id}")
+        if not _clock_set(now):
+            self._log.info(f"throw {throw_id} heard before this monitor's clock was set "
+                           "(use_sim_time without /clock yet?): judged once it is")
         self._pending = _Pending(event, now if _clock_set(now) else None, item)
         self._try_open(now)
 

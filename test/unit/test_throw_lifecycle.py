@@ -370,6 +370,7 @@ def test_a_started_event_heard_before_the_clock_is_set_is_judged_once_it_is():
     monitor.event("started", 0.0, throw="old", start=START - 50.0)
     monitor.lifecycle.on_timer(0.0, wall=0.0)
     assert monitor.lifecycle.pending_throw_id == "old" and not monitor.records
+    assert any("before this monitor's clock was set" in t for t in monitor.log.of("info"))
     monitor.lifecycle.on_timer(START - 1.0, wall=0.05)  # the first /clock came
     assert monitor.lifecycle.pending_throw_id is None and not monitor.records
     assert any("ended 49.0 s ago" in text for text in monitor.log.of("info"))
