@@ -61,8 +61,9 @@ from pam_hybrid_control.analysis.tracking import Sample, ThrowPlan, counters_fro
 from pam_hybrid_control.analysis.tracking_files import tracking_files
 from pam_hybrid_control.config import params as P
 from pam_hybrid_control.recording.record import ThrowRecord, recover_partials
-from pam_hybrid_control.ros.parameters import declare_node_parameters, run_node
+from pam_hybrid_control.ros.parameters import declare_node_parameters
 from pam_hybrid_control.ros.queue import take_delivered
+from pam_hybrid_control.ros.runtime import run_node
 from pam_hybrid_msgs_py import (
     DIAGNOSTICS,
     JOINT_NAME,
