@@ -24,6 +24,8 @@ Execution modes (``execution.mode``):
   own gains on P_ref reach 1e4-1e5 MPa per rad across the dead-zone edge and
   make valve feedback bang the muscle between zero and tens of N m;
   ``feedback_valve: false`` leaves the valve feed-forward.
+
+What ends a running throw early is :mod:`pam_hybrid_control.execution.supervision`.
 """
 
 from __future__ import annotations
@@ -34,24 +36,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pam_hybrid_control.config import params as P
-
 SAFE_COMMAND = (0.0, 0.0)  # P_ref [MPa], tau_m [N m]
-EXECUTION_MODES = P.EXECUTION_MODES
 
 Step = Callable[[np.ndarray, np.ndarray], np.ndarray]  # x_k, u_k -> x_k+1 (the model)
 
 
 @dataclass(frozen=True)
 class ExecutionConfig:
-    """How a plan is executed (the ``execution.*`` parameters)."""
+    """How a plan is executed: the feedback law's ``execution.*`` parameters (no defaults
+    here: config/pam_hybrid.yaml is their one home)."""
 
-    mode: str = "feedforward"
-    ff_gain_pressure: float = 1.0
-    ff_gain_motor: float = 1.0
-    predict: bool = True  # delay-aware feedback
-    valve_feedback: bool = True  # feedback on P_ref too
-    max_measurement_age: float = 0.02  # s
+    mode: str  # one of config.params.EXECUTION_MODES
+    ff_gain_pressure: float  # [-]
+    ff_gain_motor: float  # [-]
+    predict: bool  # delay-aware feedback
+    valve_feedback: bool  # feedback on P_ref too
+    max_measurement_age: float  # s
 
     @classmethod
     def from_values(cls, values: dict) -> ExecutionConfig:
@@ -90,7 +90,7 @@ class Controller:
     u_max: np.ndarray
     step: Step
     period: float  # s
-    config: ExecutionConfig = ExecutionConfig()
+    config: ExecutionConfig
     stats: ExecutionStats = field(default_factory=ExecutionStats)
 
     def __post_init__(self) -> None:
@@ -194,50 +194,3 @@ class CommandStream:
             out.append(Command(k, self.stamp(k), float(p_ref), float(tau_m)))
             self.next_index += 1
         return out
-
-
-# -- what ends a running throw early --------------------------------------------------
-
-# Plant status keys (diagnostics) whose change mid-throw means the plant is not the one,
-# or not in the state, that the plan was started on. A command timeout counts too: the
-# plant vented and zeroed the motor for a while, so the rest of the plan no longer fits.
-_PLANT_CHANGES = {"instance": "the plant restarted (new instance {after})",
-                  "resets": "the plant was reset mid-throw",
-                  "clock_jumps": "the plant fell behind its clock and skipped time",
-                  "command_timeouts": "the plant timed out waiting for commands and went "
-                                      "to the safe state"}
-
-
-def plant_change(before: dict[str, str], after: dict[str, str]) -> str:
-    """Why the plant status ``after`` (diagnostics key/values) ends a throw started
-    with the plant at ``before``, or "" if it does not."""
-    for key, text in _PLANT_CHANGES.items():
-        if key in before and key in after and before[key] != after[key]:
-            return text.format(before=before[key], after=after[key])
-    return ""
-
-
-def lag_problem(stream: CommandStream, now: float, limit: float) -> str:
-    """Why ``stream`` must stop at ``now`` [s] instead of releasing
-    what is due: its next command's time is more than ``limit`` [s] past (the planner
-    fell behind: a paused process or an overloaded machine), so the plant would apply it
-    late, or ""."""
-    lag = stream.lag(now)
-    if lag > limit:
-        return (f"the planner fell {lag:.3f} s behind its command stream at step "
-                f"{stream.next_index} (execution.max_command_lag = {limit:g} s)")
-    return ""
-
-
-def deviation_problem(theta_plan: np.ndarray, step: int, theta: float, limit: float) -> str:
-    """Why a measured angle ``theta`` [rad] at plan step ``step`` ends the throw: farther
-    than ``limit`` [rad] from ``theta_plan`` (N+1,) (0: no limit), or not finite."""
-    if not math.isfinite(theta):
-        return f"measured angle is {theta!r}"
-    if limit <= 0 or not 0 <= step < len(theta_plan):
-        return ""
-    error = theta - float(theta_plan[step])
-    if abs(error) > limit:
-        return (f"measured angle {theta:+.3f} rad is {error:+.3f} rad off the plan at step "
-                f"{step} (execution.abort_deviation_theta = {limit:g} rad)")
-    return ""

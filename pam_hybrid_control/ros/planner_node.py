@@ -5,15 +5,18 @@ start state, plans with the current parameters (pure library:
 :func:`pam_hybrid_control.throw.cold_start.plan_throw`), publishes the plan, then
 streams time-stamped P_ref and tau_m commands from the plan's start time and
 ends with the safe command. The answer's message is one JSON object.
+
+Every decision lives in :mod:`pam_hybrid_control.execution` (no ROS): the request's
+rules, the plan cache and the start grid in ``request``, the measurement record in
+``measurement``, the running throw and its abort order in ``session`` and
+``supervision``. This module only translates messages, parameters and clocks into
+calls of those.
 """
 
 from __future__ import annotations
 
-import json
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
@@ -23,16 +26,20 @@ from rclpy.node import Node
 from rclpy.task import Future
 
 from pam_hybrid_control.config import params as P
-from pam_hybrid_control.execution.controller import (
-    SAFE_COMMAND,
-    CommandStream,
-    Controller,
-    ExecutionConfig,
-    deviation_problem,
-    lag_problem,
-    plant_change,
+from pam_hybrid_control.execution.controller import SAFE_COMMAND
+from pam_hybrid_control.execution.measurement import LatestMeasurement
+from pam_hybrid_control.execution.request import (
+    PlanCache,
+    PlannerActivity,
+    RequestRules,
+    accepted_answer,
+    plan_key,
+    refused_answer,
+    throw_id,
 )
-from pam_hybrid_control.model.arm import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT, rk4_step
+from pam_hybrid_control.execution.session import RunningThrow
+from pam_hybrid_control.execution.supervision import SupervisionLimits
+from pam_hybrid_control.model.arm import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT
 from pam_hybrid_control.ros.parameters import declare_node_parameters, run_node
 from pam_hybrid_control.ros.queue import take_delivered
 from pam_hybrid_control.throw.cold_start import Plan, plan_throw
@@ -49,6 +56,7 @@ from pam_hybrid_msgs_py import (
     PLAN_THROW,
     PLANNER_NODE,
     PRESSURE_COMMAND,
+    RESET,
     SERVICE_QOS,
     MessageError,
     event_msg,
@@ -63,28 +71,10 @@ from pam_hybrid_msgs_py import (
     trajectory_msg,
 )
 
-# How long a first request waits for the first joint state: services can be discovered
-# before the planner's subscription has matched the plant's publisher.
-DISCOVERY_TIMEOUT = 5.0  # s
 # Bound on the measurements taken per topic before a stream tick judges them.
 MEASUREMENT_DEPTH = 1000
-
-
-@dataclass
-class Measurement:
-    """The latest measured state and when it arrived (monotonic clock)."""
-
-    theta: float = float("nan")
-    theta_dot: float = float("nan")
-    pressure: float = float("nan")  # MPa
-    joint_stamp_ns: int = 0  # the plant's time of the latest joint state
-    pressure_stamp_ns: int = 0  # ... and of the latest pressure
-    joint_received: float = -np.inf
-    pressure_received: float = -np.inf
-
-    def stamped_since(self, since_ns: int) -> bool:
-        """Both the joint state and the pressure are stamped at or after ``since_ns``."""
-        return min(self.joint_stamp_ns, self.pressure_stamp_ns) >= since_ns
+# Progress of a long solve is logged at most this often [s].
+PROGRESS_INTERVAL = 2.0
 
 
 class PlannerNode(Node):
@@ -95,17 +85,14 @@ class PlannerNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(PLANNER_NODE, **kwargs)
         self.store = declare_node_parameters(self, P.PLANNER_NODE)
-        self._busy_lock = threading.Lock()
-        self._busy = ""  # "" | "planning" | "executing"
-        self._measured = Measurement()
-        self._fresh = threading.Event()  # set by every joint state and pressure
-        self._stream: CommandStream | None = None
-        self._controller: Controller | None = None
-        self._cache: tuple[str, Plan] | None = None  # (what it was planned for, the plan)
-        self._throw_id = ""
+        self._activity = PlannerActivity()
+        self._measured = LatestMeasurement()
+        self._cache = PlanCache()
+        self._throw: RunningThrow | None = None
         self._stream_timer = None
         self._plant_status: dict[str, str] | None = None  # the plant's latest diagnostics
-        self._plant_problem = ""  # a change of the plant that ends the running throw
+        # The plant's reset service in this node's namespace (the plant runs beside it).
+        self._reset_service = self.get_namespace().rstrip("/") + RESET.full_name
         # Planning takes seconds: it runs here, off the executor's thread, so that
         # measurements, parameters and refusals of a second request go on meanwhile.
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planning")
@@ -139,66 +126,43 @@ class PlannerNode(Node):
             _, theta, theta_dot = parse_joint_state(msg)
         except MessageError:
             return
-        m = self._measured
-        m.theta, m.theta_dot, m.joint_received = theta, theta_dot, time.monotonic()
-        m.joint_stamp_ns = ns_from_time(msg.header.stamp)
-        self._fresh.set()
+        self._measured.record_joint_state(theta, theta_dot, ns_from_time(msg.header.stamp),
+                                          time.monotonic())
 
     def _on_pressure(self, msg: Any) -> None:
         _, pressure = parse_pressure(msg)
-        m = self._measured
-        m.pressure, m.pressure_received = pressure, time.monotonic()
-        m.pressure_stamp_ns = ns_from_time(msg.header.stamp)
-        self._fresh.set()
+        self._measured.record_pressure(pressure, ns_from_time(msg.header.stamp),
+                                       time.monotonic())
 
     def _on_plant_status(self, msg: Any) -> None:
-        """A restart, reset, clock jump or command timeout of the plant stamped after the
-        throw's start ends the throw (on the next stream tick); earlier ones are the past."""
         status = parse_plant_status(msg)
         if status is None:
             return
         previous, self._plant_status = self._plant_status, status
-        stream = self._stream
-        if stream is not None and previous is not None and \
-                from_time(msg.header.stamp) >= stream.start - 1e-9:
-            self._plant_problem = self._plant_problem or plant_change(previous, status)
-
-    def _start_state_problem(self) -> str:
-        """Why the arm is not ready for a throw, or "" if it is."""
-        v, m, now = self.store.values, self._measured, time.monotonic()
-        timeout = v["execution.measurement_timeout"]
-        age = now - min(m.joint_received, m.pressure_received)
-        if age > timeout:
-            return (f"no fresh measurement of the arm ({JOINT_STATES.name}, {PAM_PRESSURE.name}) "
-                    f"for {age:.3g} s (allowed {timeout:g} s): is the plant running?")
-        errors = {"theta": (m.theta - v["start.theta"], v["execution.start_tolerance_theta"]),
-                  "theta_dot": (m.theta_dot - v["start.theta_dot"],
-                                v["execution.start_tolerance_theta_dot"]),
-                  "pressure": (m.pressure - v["start.pressure_mpa"],
-                               v["execution.start_tolerance_pressure_mpa"])}
-        for name, (error, tolerance) in errors.items():
-            if not abs(error) <= tolerance:
-                return (f"arm is not at the start state ({name} off by {error:+.4g}, allowed "
-                        f"{tolerance:g}); call /pam_plant/reset")
-        return ""
+        running = self._throw
+        if running is not None:
+            running.note_plant_status(previous, status, from_time(msg.header.stamp))
 
     # -- the service ----------------------------------------------------------
 
+    def _rules(self) -> RequestRules:
+        """The request rules of the parameters as they are now."""
+        return RequestRules.from_values(self.store.values,
+                                        f"{JOINT_STATES.name}, {PAM_PRESSURE.name}",
+                                        self._reset_service)
+
     async def _on_plan_throw(self, request: Any, response: Any) -> Any:
-        with self._busy_lock:
-            if self._busy:
-                response.success = False
-                response.message = f"busy: a throw is {self._busy}; try again when it ends"
-                return response
-            self._busy = "planning"
+        busy = self._activity.claim()
+        if busy:
+            response.success, response.message = False, busy
+            return response
         try:
             ok, message = await self._plan_and_start()
         except Exception as err:  # never leave the node busy on a bug
             self.get_logger().error(f"planning failed: {err!r}")
             ok, message = False, f"planning failed: {err}"
         if not ok:
-            with self._busy_lock:
-                self._busy = ""
+            self._activity.release()
         response.success, response.message = ok, message
         return response
 
@@ -210,98 +174,67 @@ class PlannerNode(Node):
         job.add_done_callback(done.set_result)
         return (await done).result()
 
-    async def _fresh_measurement(self) -> None:
+    async def _start_state_problem(self) -> str:
         """Wait (off the executor) for a joint state and a pressure stamped after this
         call, so that a reset just before the request is seen (a sample still in flight
-        is not)."""
+        is not); then why the arm is not ready for a throw, or ""."""
         since_ns = self.get_clock().now().nanoseconds
-        timeout = self.store.get("execution.measurement_timeout")
-        if not self._measured.stamped_since(1):  # not heard both yet
-            timeout = max(timeout, DISCOVERY_TIMEOUT)  # the plant may just be discovered
-        await self._in_worker(self._wait_for_stamp, since_ns, timeout)
-
-    def _wait_for_stamp(self, since_ns: int, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while not self._measured.stamped_since(since_ns):
-            self._fresh.clear()
-            remaining = deadline - time.monotonic()
-            if remaining <= 0 or not self._fresh.wait(remaining):
-                return False
-        return True
+        timeout = self._rules().measurement_wait(self._measured)
+        await self._in_worker(self._measured.wait_stamped_since, since_ns, timeout)
+        return self._rules().start_state_problem(self._measured, time.monotonic())
 
     async def _plan_and_start(self) -> tuple[bool, str]:
-        await self._fresh_measurement()
-        problem = self._start_state_problem()
+        problem = await self._start_state_problem()
         if problem:
             return False, problem
         params = self.store.as_params()
         mode = params.planner["task.mode"]
         self.get_logger().info(f"planning a {mode}-mode throw ...")
+        key = plan_key(params)
+        plan = self._cache.get(key)
+        cached = plan is not None
+        if plan is not None:
+            self.get_logger().info("parameters unchanged since the last plan: reusing it")
+        else:
+            plan = await self._in_worker(plan_throw, params, mode, self._progress_logger())
+        summary = plan.summary()
+        refusal = self._rules().refusal(summary)
+        if refusal:
+            self.get_logger().warning(f"plan refused, nothing streamed: {refusal}")
+            return False, refused_answer(refusal, summary)
+        self._cache.put(key, plan)
+        problem = await self._start_state_problem()  # the arm may have moved while we planned
+        if problem:
+            return False, problem
+        start = self._rules().start_time(self._measured.joint_stamp_ns,
+                                         self.get_clock().now().nanoseconds, plan.period)
+        running = RunningThrow.from_values(plan, start, throw_id(datetime.now(UTC), mode),
+                                           self.store.values, self._measured)
+        self._publish_plan(plan, start)
+        self._pub_events.publish(event_msg(running.started_event(summary)))
+        self._begin_stream(running)
+        self.get_logger().info(f"throw {running.throw_id}: J = {plan.solution.cost:.4f}, "
+                               f"{running.execution.mode}, streaming from t = {start:.3f}")
+        return True, accepted_answer(summary, running.throw_id, start, running.execution.mode,
+                                     cached)
+
+    def _progress_logger(self) -> Any:
+        """A progress callback of plan_throw that logs every PROGRESS_INTERVAL s."""
         last_log = [time.monotonic()]
 
         def progress(stage: str, iteration: int, cost: float) -> None:
-            if time.monotonic() - last_log[0] > 2.0:
+            if time.monotonic() - last_log[0] > PROGRESS_INTERVAL:
                 last_log[0] = time.monotonic()
                 self.get_logger().info(f"  {stage}: iteration {iteration}, J = {cost:.4f}")
 
-        key = _plan_key(params)
-        cached = self._cache is not None and self._cache[0] == key
-        if cached:
-            plan = self._cache[1]
-            self.get_logger().info("parameters unchanged since the last plan: reusing it")
-        else:
-            plan = await self._in_worker(plan_throw, params, mode, progress)
-        summary = plan.summary()
-        refusal = self._refusal(plan, summary)
-        if refusal:
-            self.get_logger().warning(f"plan refused, nothing streamed: {refusal}")
-            return False, json.dumps({"error": refusal, **_brief(summary)})
-        self._cache = (key, plan)
-        await self._fresh_measurement()
-        problem = self._start_state_problem()  # the arm may have moved while we planned
-        if problem:
-            return False, problem
-        start = self._start_time(plan.period)
-        throw_id = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")[:-4] + "Z_" + mode
-        execution = ExecutionConfig.from_values(self.store.values)
-        self._publish_plan(plan, start, throw_id, summary, execution.mode)
-        self._begin_stream(plan, start, throw_id, execution)
-        self.get_logger().info(f"throw {throw_id}: J = {plan.solution.cost:.4f}, "
-                               f"{execution.mode}, streaming from t = {start:.3f}")
-        return True, json.dumps({**_brief(summary), "throw_id": throw_id, "start_time": start,
-                                 "execution": execution.mode, "cached": cached})
-
-    def _start_time(self, period: float) -> float:
-        """The first command's time [s]: at least start_delay (and the lead time) from
-        now, on the plant's tick grid (its joint-state stamps), so that command k
-        applies exactly at a tick instead of up to one period late."""
-        delay = max(self.store.get("execution.start_delay"), self.store.get("execution.lead_time"))
-        period_ns = int(round(period * 1e9))
-        grid_ns = self._measured.joint_stamp_ns
-        earliest_ns = self.get_clock().now().nanoseconds + int(delay * 1e9)
-        ticks = max(0, -(-(earliest_ns - grid_ns) // period_ns))  # ceiling division
-        return (grid_ns + ticks * period_ns) * 1e-9
-
-    def _refusal(self, plan: Plan, summary: dict[str, Any]) -> str:
-        if not np.isfinite(plan.solution.cost) or plan.solution.status == "failed":
-            return f"solver failed: {plan.solution.reason}"
-        v = self.store.values
-        for when in ("via_error", "final_error"):
-            e = summary[when]
-            if abs(e["theta"]) > v["task.tolerance_theta"] or \
-                    abs(e["theta_dot"]) > v["task.tolerance_theta_dot"]:
-                return (f"the targets are out of reach: the best plan found misses the "
-                        f"{when.split('_')[0]} target by {e['theta']:+.4f} rad, "
-                        f"{e['theta_dot']:+.4f} rad/s (J = {plan.solution.cost:.3f})")
-        return ""
+        return progress
 
     # -- publishing and streaming ---------------------------------------------
 
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
-    def _publish_plan(self, plan: Plan, start: float, throw_id: str,
-                      summary: dict[str, Any], execution: str) -> None:
+    def _publish_plan(self, plan: Plan, start: float) -> None:
         dt, x = plan.period, plan.x
         tau_m = np.append(plan.u[:, TAU_MOTOR], SAFE_COMMAND[1])
         p_ref = np.append(plan.u[:, P_REF], SAFE_COMMAND[0])
@@ -311,88 +244,31 @@ class PlannerNode(Node):
         channels = np.column_stack([pa_from_mpa(x[:, PRESSURE]), pa_from_mpa(p_ref),
                                     plan.pam_torque()])
         self._pub_pam.publish(trajectory_msg(start, dt, PAM_CHANNELS, channels))
-        c = plan.spec.data.cost
-        self._pub_events.publish(event_msg({
-            "event": "started", "throw_id": throw_id, "mode": plan.mode,
-            "execution": execution, "start_time": start, "period": dt,
-            "horizon": plan.horizon, "via_index": c.via_index,
-            "targets": {"via": {"theta": c.via_theta, "theta_dot": c.via_theta_dot},
-                        "final": {"theta": c.final_theta, "theta_dot": c.final_theta_dot}},
-            "plan": _brief(summary),
-        }))
 
-    def _begin_stream(self, plan: Plan, start: float, throw_id: str,
-                      execution: ExecutionConfig) -> None:
-        data, v = plan.spec.data, self.store.values
-        gains = plan.gains
-        if v["execution.feedback_gains"] == "tracking":
-            gains = plan.tracking_gains(v["execution.tracking.w_theta"],
-                                        v["execution.tracking.w_theta_dot"],
-                                        v["execution.tracking.w_valve"],
-                                        v["execution.tracking.w_motor"])
-        controller = Controller(
-            x_plan=plan.x, u_plan=plan.u, gains=gains, u_min=plan.spec.u_min,
-            u_max=plan.spec.u_max, period=plan.period, config=execution,
-            step=lambda x, u: rk4_step(x, u, data.dt, data.arm, data.force))
-        with self._busy_lock:
-            self._plant_problem = ""
-            self._controller = controller
-            self._stream = CommandStream(plan.horizon, start, plan.period,
-                                         self.store.get("execution.lead_time"),
-                                         lambda k: controller.command(k, self._measured_step()))
-            self._throw_id = throw_id
-            self._busy = "executing"
-        self._stream_timer = self.create_timer(plan.period, self._on_stream_tick)
-
-    def _measured_step(self) -> tuple[int, np.ndarray] | None:
-        """The latest measured state and its step index in the running throw."""
-        m, stream = self._measured, self._stream
-        if stream is None or m.joint_stamp_ns == 0:
-            return None
-        j = int(round((m.joint_stamp_ns * 1e-9 - stream.start) / stream.period))
-        return j, np.array([m.theta, m.theta_dot, m.pressure])
+    def _begin_stream(self, running: RunningThrow) -> None:
+        self._throw = running
+        self._activity.executing()
+        self._stream_timer = self.create_timer(running.plan.period, self._on_stream_tick)
 
     def _on_stream_tick(self) -> None:
-        stream = self._stream
-        if stream is None:
+        running = self._throw
+        if running is None:
             return
         # Judge (and feed back) what has arrived, not what the executor got to yet.
         for sub in self._measurement_subs:
             take_delivered(sub, MEASUREMENT_DEPTH)
-        now = self._now()
-        problem = self._execution_problem(stream, now)
-        if problem:
-            self._end_stream("aborted", problem)
-            return
-        for command in stream.due(now):
+        tick = running.tick(self._now(), time.monotonic(),
+                            SupervisionLimits.from_values(self.store.values))
+        for command in tick.commands:
             self._send(command.stamp, command.p_ref, command.tau_m)
-        if stream.done:
-            self._end_stream("finished", "")
-
-    def _execution_problem(self, stream: CommandStream, now: float) -> str:
-        """Why the running throw must stop now, or "": the measurements stopped, the plant
-        restarted, was reset, skipped time or timed out, this planner fell behind its
-        stream, or the arm left the plan."""
-        silent = time.monotonic() - self._measured.joint_received
-        if silent > self.store.get("execution.measurement_timeout") and now > stream.start:
-            return f"no joint state for {silent:.3f} s (plant lost?)"
-        if self._plant_problem:
-            return self._plant_problem
-        late = lag_problem(stream, now, self.store.get("execution.max_command_lag"))
-        if late:
-            return late
-        measured, controller = self._measured_step(), self._controller
-        if measured is None or controller is None:
-            return ""
-        step, x = measured
-        return deviation_problem(controller.x_plan[:, THETA], step, float(x[THETA]),
-                                 self.store.get("execution.abort_deviation_theta"))
+        if tick.end:
+            self._end_stream(running, tick.end, tick.reason)
 
     def _send(self, stamp: float, p_ref: float, tau_m: float) -> None:
         self._pub_pressure.publish(pressure_msg(stamp, p_ref))
         self._pub_motor.publish(motor_command_msg(stamp, tau_m))
 
-    def _end_stream(self, event: str, reason: str) -> None:
+    def _end_stream(self, running: RunningThrow, event: str, reason: str) -> None:
         if self._stream_timer is not None:
             self._stream_timer.cancel()
             self.destroy_timer(self._stream_timer)
@@ -400,40 +276,19 @@ class PlannerNode(Node):
         now = self._now()
         if event == "aborted":
             self._send(now, *SAFE_COMMAND)
-            self.get_logger().error(f"throw {self._throw_id} aborted: {reason}")
+            self.get_logger().error(f"throw {running.throw_id} aborted: {reason}")
         else:
-            self.get_logger().info(f"throw {self._throw_id} finished")
-        body = {"event": event, "throw_id": self._throw_id, "end_time": now}
-        if self._controller is not None:
-            body["execution_stats"] = self._controller.stats.as_dict()
-        if reason:
-            body["reason"] = reason
-        self._pub_events.publish(event_msg(body))
-        with self._busy_lock:
-            self._stream = None
-            self._controller = None
-            self._busy = ""
+            self.get_logger().info(f"throw {running.throw_id} finished")
+        self._pub_events.publish(event_msg(running.end_event(event, now, reason)))
+        self._throw = None
+        self._activity.release()
 
     def close(self) -> None:
         """On shutdown mid-throw: vent and zero the torque, and say so."""
-        if self._stream is not None:
-            self._end_stream("aborted", "planner shutting down")
+        running = self._throw
+        if running is not None:
+            self._end_stream(running, "aborted", "planner shutting down")
         self._worker.shutdown(wait=False, cancel_futures=True)
-
-
-def _plan_key(params: P.Params) -> str:
-    """What a plan depends on: the model, the start, the task, the cost and the solver
-    (not how it is executed)."""
-    relevant = {k: v for k, v in params.planner.items() if not k.startswith("execution.")}
-    return json.dumps([params.model, relevant], sort_keys=True)
-
-
-def _brief(summary: dict[str, Any]) -> dict[str, Any]:
-    keys = ("mode", "status", "converged", "iterations", "solve_time_s", "cost", "sum_P_MPa",
-            "sum_abs_tau_m_Nm", "max_tau_p_Nm", "via_error", "final_error")
-    out = {k: summary[k] for k in keys}
-    out["strategy"] = summary["strategy"]["chosen"]
-    return out
 
 
 def main(args: list[str] | None = None) -> None:

@@ -15,7 +15,6 @@ from mcap_ros2.reader import read_ros2_messages
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParameters
 
-from pam_hybrid_control.ros.planner_node import Measurement
 from pam_hybrid_msgs_py import (
     DIAGNOSTICS,
     JOINT_STATES,
@@ -209,10 +208,3 @@ def test_planner_killed_mid_throw_makes_the_plant_safe(ready, nodes):
     ready.spin_for(0.2)
     assert ready.newest(PAM_PRESSURE).fluid_pressure <= first + 1.0
 
-
-def test_a_throw_request_waits_for_both_measurements_after_a_reset():
-    # A reset just before the request: the joint state may arrive before the pressure of
-    # the same tick; judging the start state on the older pressure refused the throw.
-    measured = Measurement(joint_stamp_ns=2_000, pressure_stamp_ns=1_000)
-    assert not measured.stamped_since(1_500)
-    assert measured.stamped_since(1_000)

@@ -1,16 +1,16 @@
 """Executing a plan: the command stream's timing and the feedback law."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
+from pam_hybrid_control.config.params import load_params
 from pam_hybrid_control.execution.controller import (
     SAFE_COMMAND,
     CommandStream,
     Controller,
     ExecutionConfig,
-    deviation_problem,
-    lag_problem,
-    plant_change,
 )
 
 N = 4
@@ -27,9 +27,25 @@ def shift(x, u):
     return x + np.array([u[1], u[0], 0.0])
 
 
+# Every field given here: the tests must not depend on the YAML's choices.
+FEEDFORWARD = ExecutionConfig(mode="feedforward", ff_gain_pressure=1.0, ff_gain_motor=1.0,
+                              predict=True, valve_feedback=True, max_measurement_age=0.02)
+
+
 def controller(**config):
     return Controller(X_PLAN, U_PLAN, GAINS, U_MIN, U_MAX, shift, 0.004,
-                      ExecutionConfig(**config))
+                      replace(FEEDFORWARD, **config))
+
+
+def test_execution_config_comes_from_the_parameters_only():
+    values = dict(load_params().planner, **{
+        "execution.mode": "feedforward_scaled", "execution.ff_gain_pressure": 1.3,
+        "execution.ff_gain_motor": 1.4, "execution.feedback_prediction": False,
+        "execution.feedback_valve": False, "execution.max_measurement_age": 0.03})
+    assert ExecutionConfig.from_values(values) == ExecutionConfig(
+        "feedforward_scaled", 1.3, 1.4, False, False, 0.03)
+    with pytest.raises(TypeError):
+        ExecutionConfig()  # no defaults of its own: config/pam_hybrid.yaml is their home
 
 
 def test_feedforward_and_scaled():
@@ -98,35 +114,3 @@ def test_stream_releases_each_command_a_lead_ahead_then_the_safe_command():
 def test_stream_never_releases_a_non_finite_command():
     stream = CommandStream(2, 0.0, 0.004, 0.0, source=lambda k: (float("nan"), 1.0))
     assert all((c.p_ref, c.tau_m) == SAFE_COMMAND for c in stream.due(1.0))
-
-
-def test_a_restart_reset_clock_jump_or_timeout_of_the_plant_ends_a_throw():
-    before = {"instance": "12-100", "resets": "3", "clock_jumps": "0", "saturations": "0",
-              "command_timeouts": "2"}
-    assert plant_change(before, dict(before, saturations="5")) == ""  # not a change of plant
-    assert "restarted" in plant_change(before, dict(before, instance="13-200"))
-    assert "reset" in plant_change(before, dict(before, resets="4"))
-    assert "skipped time" in plant_change(before, dict(before, clock_jumps="1"))
-    assert "safe state" in plant_change(before, dict(before, command_timeouts="3"))
-    assert plant_change({}, before) == ""  # an older plant without these keys: no judgement
-
-
-def test_the_arm_leaving_the_plan_ends_a_throw():
-    theta_plan = X_PLAN[:, 0]
-    assert deviation_problem(theta_plan, 2, 0.03 + 0.099, 0.1) == ""
-    assert "off the plan at step 2" in deviation_problem(theta_plan, 2, 0.03 + 0.101, 0.1)
-    assert deviation_problem(theta_plan, 2, 5.0, 0.0) == ""  # 0: no limit
-    assert deviation_problem(theta_plan, -1, 5.0, 0.1) == ""  # before the start
-    assert deviation_problem(theta_plan, N + 1, 5.0, 0.1) == ""  # after the end
-    assert "nan" in deviation_problem(theta_plan, 2, float("nan"), 0.1)
-
-
-def test_a_planner_that_falls_behind_its_stream_stops_instead_of_sending_late_commands():
-    stream = CommandStream(10, 1.0, 0.004, 0.004, source=lambda k: (0.1, 0.0))
-    assert lag_problem(stream, 0.9, 0.1) == ""  # before the start: nothing due yet
-    assert stream.lag(1.0) == 0.0
-    assert lag_problem(stream, 1.09, 0.1) == ""  # under 0.1 s late: tolerated
-    assert "0.150 s behind" in lag_problem(stream, 1.15, 0.1)
-    stream.due(1.15)  # once released, lateness counts from the next command
-    assert lag_problem(stream, 1.16, 0.1) == ""
-    assert "step 0" in lag_problem(CommandStream(10, 1.0, 0.004, 0.0, lambda k: (0, 0)), 2.0, 0.1)

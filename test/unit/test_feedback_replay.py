@@ -2,6 +2,8 @@
 mismatch it must at least halve the feed-forward tracking error in both cost
 modes, and with the nominal plant it must not make a good plan worse."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -28,7 +30,8 @@ def mean_error(plan, preset, execution, extra_delay=0):
         v["execution.tracking.w_theta"], v["execution.tracking.w_theta_dot"],
         v["execution.tracking.w_valve"], v["execution.tracking.w_motor"])
     data = plan.spec.data
-    config = ExecutionConfig(**{k: val for k, val in execution.items() if k != "gains"})
+    config = replace(ExecutionConfig.from_values(v),
+                     **{k: val for k, val in execution.items() if k != "gains"})
     controller = Controller(plan.x, plan.u, gains, plan.spec.u_min, plan.spec.u_max,
                             lambda x, u: rk4_step(x, u, data.dt, data.arm, data.force),
                             plan.period, config)
