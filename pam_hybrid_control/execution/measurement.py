@@ -73,15 +73,21 @@ class LatestMeasurement:
             return None
         return int(round((self.joint_stamp_ns * 1e-9 - start) / period))
 
+    def wake(self) -> None:
+        """End a :meth:`wait_stamped_since` now (it looks at its ``cancel`` event again)."""
+        self._arrived.set()
+
     def wait_stamped_since(self, since_ns: int, timeout: float,
+                           cancel: threading.Event | None = None,
                            clock: Callable[[], float] = time.monotonic) -> bool:
-        """Block until :meth:`stamped_since` ``since_ns`` holds (True) or ``timeout`` [s] on
-        ``clock`` has passed (False)."""
+        """Block until :meth:`stamped_since` ``since_ns`` holds (True), or ``timeout`` [s] on
+        ``clock`` has passed, or ``cancel`` is set and :meth:`wake` called (False)."""
         deadline = clock() + timeout
         while True:
-            self._arrived.clear()  # before the check: an arrival after it wakes the wait
+            self._arrived.clear()  # before the checks: an arrival after them wakes the wait
             if self.stamped_since(since_ns):
                 return True
             remaining = deadline - clock()
-            if remaining <= 0 or not self._arrived.wait(remaining):
+            if (cancel is not None and cancel.is_set()) or remaining <= 0 or \
+                    not self._arrived.wait(remaining):
                 return False

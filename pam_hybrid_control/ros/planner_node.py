@@ -15,7 +15,9 @@ calls of those.
 
 from __future__ import annotations
 
+import threading
 import time
+from concurrent.futures import Future as Job
 from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 from typing import Any
@@ -75,6 +77,10 @@ from pam_hybrid_msgs_py import (
 MEASUREMENT_DEPTH = 1000
 # Progress of a long solve is logged at most this often [s].
 PROGRESS_INTERVAL = 2.0
+# How long close() lets a pending request be answered before the node goes [s]: the
+# solve stops within one iteration once cancelled (milliseconds).
+ANSWER_TIMEOUT = 0.5
+SHUTDOWN_REASON = "planner shutting down"
 
 
 class PlannerNode(Node):
@@ -93,6 +99,11 @@ class PlannerNode(Node):
         self._plant_status: dict[str, str] | None = None  # the plant's latest diagnostics
         # The plant's reset service in this node's namespace (the plant runs beside it).
         self._reset_service = self.get_namespace().rstrip("/") + RESET.full_name
+        # Set by close(): the running solve and a wait for measurements stop at once.
+        self._stopping = threading.Event()
+        self._answered: Future | None = None  # done once the pending request is answered
+        self._handback_lock = threading.Lock()
+        self._closed = False  # no executor to hand the worker's results back to
         # Planning takes seconds: it runs here, off the executor's thread, so that
         # measurements, parameters and refusals of a second request go on meanwhile.
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planning")
@@ -156,6 +167,7 @@ class PlannerNode(Node):
         if busy:
             response.success, response.message = False, busy
             return response
+        answered = self._answered = Future(executor=self.executor)
         try:
             ok, message = await self._plan_and_start()
         except Exception as err:  # never leave the node busy on a bug
@@ -164,14 +176,23 @@ class PlannerNode(Node):
         if not ok:
             self._activity.release()
         response.success, response.message = ok, message
+        answered.set_result(ok)  # the executor sends the response as this returns
         return response
 
-    async def _in_worker(self, function: Any, *args: Any) -> Any:
-        """Run ``function(*args)`` in the planning thread; the executor goes on."""
+    async def _in_worker(self, function: Any, *args: Any, **kwargs: Any) -> Any:
+        """Run ``function(*args, **kwargs)`` in the planning thread; the executor goes on."""
         done = Future(executor=self.executor)
         done.add_done_callback(lambda _: None)  # completing it then wakes the executor
-        job = self._worker.submit(function, *args)
-        job.add_done_callback(done.set_result)
+
+        def hand_back(job: Job) -> None:
+            with self._handback_lock:
+                if self._closed:  # the executor is gone: completing would raise in rclpy
+                    self.get_logger().info(f"{SHUTDOWN_REASON}: a result of the planning "
+                                           f"thread is dropped ({function.__name__})")
+                    return
+                done.set_result(job)
+
+        self._worker.submit(function, *args, **kwargs).add_done_callback(hand_back)
         return (await done).result()
 
     async def _start_state_problem(self) -> str:
@@ -180,7 +201,10 @@ class PlannerNode(Node):
         is not); then why the arm is not ready for a throw, or ""."""
         since_ns = self.get_clock().now().nanoseconds
         timeout = self._rules().measurement_wait(self._measured)
-        await self._in_worker(self._measured.wait_stamped_since, since_ns, timeout)
+        await self._in_worker(self._measured.wait_stamped_since, since_ns, timeout,
+                              cancel=self._stopping)
+        if self._stopping.is_set():
+            return SHUTDOWN_REASON
         return self._rules().start_state_problem(self._measured, time.monotonic())
 
     async def _plan_and_start(self) -> tuple[bool, str]:
@@ -198,6 +222,9 @@ class PlannerNode(Node):
         else:
             plan = await self._in_worker(plan_throw, params, mode, self._progress_logger())
         summary = plan.summary()
+        if self._stopping.is_set():
+            return False, refused_answer(f"{SHUTDOWN_REASON}: planning stopped "
+                                         f"({summary['reason']})", summary)
         refusal = self._rules().refusal(summary)
         if refusal:
             self.get_logger().warning(f"plan refused, nothing streamed: {refusal}")
@@ -284,11 +311,32 @@ class PlannerNode(Node):
         self._activity.release()
 
     def close(self) -> None:
-        """On shutdown mid-throw: vent and zero the torque, and say so."""
+        """On shutdown: stop a running solve at once and answer its request (while the
+        executor still spins this node); mid-throw, vent and zero the torque, and say so."""
+        executor = self.executor
+        answerable = executor is not None and self in executor.get_nodes()
+        if not answerable:
+            self._close_handback()  # before the cancel: the solve then ends unheard
+        self._stopping.set()
+        self._measured.wake()
+        answered = self._answered
+        if answered is not None and not answered.done():
+            if answerable:
+                executor.spin_until_future_complete(answered, timeout_sec=ANSWER_TIMEOUT)
+            if not answered.done():
+                why = (f"its planning did not stop within {ANSWER_TIMEOUT:g} s" if answerable
+                       else "the executor stopped before the node was closed")
+                self.get_logger().warning(f"{SHUTDOWN_REASON}: the pending {PLAN_THROW.name} "
+                                          f"call is not answered ({why})")
+        self._close_handback()
         running = self._throw
         if running is not None:
-            self._end_stream(running, "aborted", "planner shutting down")
+            self._end_stream(running, "aborted", SHUTDOWN_REASON)
         self._worker.shutdown(wait=False, cancel_futures=True)
+
+    def _close_handback(self) -> None:
+        with self._handback_lock:
+            self._closed = True
 
 
 def main(args: list[str] | None = None) -> None:

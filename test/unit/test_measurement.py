@@ -60,3 +60,15 @@ def test_the_wait_gives_up_at_its_deadline_on_the_clock_it_is_given():
     m = LatestMeasurement()
     clock = iter([0.0, 1.5])  # the deadline (1 s) has passed when the wait would begin
     assert not m.wait_stamped_since(1, timeout=1.0, clock=lambda: next(clock))
+
+
+def test_a_cancelled_wait_ends_at_once_without_the_samples():
+    m, cancel = LatestMeasurement(), threading.Event()
+    result: list[bool] = []
+    waiter = threading.Thread(target=lambda: result.append(
+        m.wait_stamped_since(1, timeout=3600.0, cancel=cancel)))
+    waiter.start()
+    cancel.set()
+    m.wake()
+    waiter.join()
+    assert result == [False]
