@@ -1,19 +1,19 @@
 """A running throw: what each stream tick sends, when it aborts, and its events.
 
-The plan is made by hand (the rest state held, constant commands): what is tested here
-is the streaming and the supervision, not the solver."""
+The plan's trajectory is set by hand (the rest state held, known commands): what is
+tested here is the streaming and the supervision, not the solver."""
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from pam_hybrid_control.config.params import load_params
+from pam_hybrid_control.config.params import apply_overrides, load_params
 from pam_hybrid_control.execution.controller import SAFE_COMMAND
 from pam_hybrid_control.execution.measurement import LatestMeasurement
 from pam_hybrid_control.execution.session import RunningThrow, feedback_gains
 from pam_hybrid_control.execution.supervision import SupervisionLimits
-from pam_hybrid_control.solver.ilqg import Solution
-from pam_hybrid_control.throw.cold_start import Plan
-from pam_hybrid_control.throw.problem import throw_spec
+from pam_hybrid_control.throw.cold_start import plan_throw
 
 PARAMS = load_params()
 VALUES = {**PARAMS.model, **PARAMS.planner, "execution.mode": "feedforward",
@@ -26,13 +26,14 @@ NOW = 50.0  # s, monotonic
 
 @pytest.fixture(scope="module")
 def plan():
-    spec = throw_spec(PARAMS, "pressure")
-    n = spec.horizon
-    x = np.tile(spec.x0, (n + 1, 1))
+    """A real plan's structure (one solver iteration) with a trajectory set by hand."""
+    n = round(PARAMS.planner["task.horizon"] / PARAMS.model["model.control_period"])
+    base = plan_throw(apply_overrides(PARAMS, {"solver.max_iterations": 1}), "pressure",
+                      warm_start=np.zeros((n, 2)))
+    x = np.tile(base.x[0], (n + 1, 1))  # the rest state held
     u = np.column_stack([np.linspace(0.1, 0.5, n), np.full(n, 0.25)])
-    gains = np.full((n, 2, 3), 0.5)
-    solution = Solution(x, u, np.zeros_like(u), gains, 8.0, [8.0], 3, "converged", "by hand")
-    return Plan("pressure", spec, solution, [], "by_hand", 3, 0.1)
+    return replace(base, solution=replace(base.solution, x=x, u=u,
+                                          gains=np.full((n, 2, 3), 0.5)))
 
 
 def running(plan, measured=None, **values):
