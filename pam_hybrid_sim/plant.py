@@ -20,6 +20,16 @@ stamps; whoever reconstructs what the plant applied uses the same rule). A sampl
 stamped ``t`` reports the state at ``t`` and the inputs held from ``t`` on, so
 it lines up with the plan's ``(x_k, u_k)``.
 
+Late commands. A command that arrives after the tick it was due at has been
+simulated (the node takes it at a later tick) is counted in ``late_commands``, with
+the worst lateness since the last reset in :attr:`Plant.max_command_lateness_ns`.
+
+Lockstep (:class:`Lockstep`). In ``clock.mode: lockstep`` the plant owns time: it
+advances a tick only when the commands of that tick are in (inside the newest plan's
+window), else at ``clock.real_time_factor`` times the wall pace; a stream that stops
+for ``clock.wait_timeout`` of wall time sends it to the safe state. The decision takes
+the wall time and the arrivals as arguments, so it is tested without ROS.
+
 Units: rad, rad/s, N m, MPa (model units; the node converts to Pa on the wire).
 """
 
@@ -32,8 +42,9 @@ from dataclasses import dataclass, fields
 from typing import Any, NamedTuple
 
 import numpy as np
+from numba import njit
 
-from pam_hybrid_control.config.params import PLANNER_SCHEMA, ParameterError, Params
+from pam_hybrid_control.config.params import CLOCK_MODES, MAX_HORIZON, ParameterError, Params
 from pam_hybrid_control.model.arm import (
     FORCE_AFFINE,
     FORCE_CLAMPED,
@@ -41,26 +52,32 @@ from pam_hybrid_control.model.arm import (
     THETA,
     THETA_DOT,
     ArmModel,
+    ForceLaw,
     arm_model_from_params,
     pam_torque,
     plant_force_law,
 )
 from pam_hybrid_control.model.integrators import rk4_step
-from pam_hybrid_msgs_py.wire import command_due, mpa_from_pa
+from pam_hybrid_msgs_py.wire import STAMP_TOLERANCE_NS, command_due, mpa_from_pa
 
 __all__ = ["PlantConfig", "Mismatch", "Sample", "Counters", "Plant", "MAX_COMMAND_LEAD_NS",
-           "CLOCK_JUMP_LAG_NS", "plant_arm", "check_start_state"]
+           "CLOCK_JUMP_LAG_NS", "plant_arm", "check_start_state", "CLOCK_MODES", "LOCKSTEP",
+           "WALL", "TICK", "WAIT", "TIME_OUT", "Step", "Window", "Lockstep", "PACE_CATCH_UP_NS"]
 
 NS_PER_S = 1_000_000_000
 # A command stamped further ahead than this is refused: silence is measured from the
 # newest stamp (a plan may be sent ahead as a whole), so one command stamped years
 # ahead, by a sender with a wrong clock, would otherwise disable the command timeout.
 # No plan is longer than the longest horizon the schema allows.
-MAX_COMMAND_LEAD_NS = int(PLANNER_SCHEMA["task.horizon"].high * NS_PER_S)
+MAX_COMMAND_LEAD_NS = int(MAX_HORIZON * NS_PER_S)
 # A plant this far behind its clock (the process stalled) skips the lost time instead of
 # catching it up tick by tick: a burst of catch-up ticks would apply the commands late.
 CLOCK_JUMP_LAG_NS = NS_PER_S
 P_REF_CHANNEL, TAU_CHANNEL = 0, 1
+LOCKSTEP, WALL = CLOCK_MODES  # clock.mode: the plant owns time / follows the wall clock
+# Lockstep, idle: a plant this far (wall time) behind its real-time-factor pace resumes the
+# pace from now instead of catching up in a burst (nothing waits for idle ticks).
+PACE_CATCH_UP_NS = 100_000_000
 
 
 @dataclass(frozen=True)
@@ -78,10 +95,21 @@ class PlantConfig:
     pressure_noise_pa: float  # Pa, std of the measurement noise on P
     seed: int  # noise RNG seed
     start: tuple[float, float, float]  # x0 = (rad, rad/s, MPa)
+    clock_mode: str = WALL  # lockstep | wall (see Lockstep)
+    real_time_factor: float = 1.0  # lockstep, idle: plant s per wall s (0: as fast as possible)
+    wait_timeout: float = 1.0  # s of wall time: lockstep, a tick's commands missing -> safe
 
     @property
     def period_ns(self) -> int:
         return int(round(self.period * NS_PER_S))
+
+    @property
+    def command_timeout_ns(self) -> int:
+        return int(round(self.command_timeout * NS_PER_S))
+
+    @property
+    def wait_timeout_ns(self) -> int:
+        return int(round(self.wait_timeout * NS_PER_S))
 
     @classmethod
     def from_sections(cls, shared: dict[str, Any], plant: dict[str, Any]) -> PlantConfig:
@@ -99,6 +127,9 @@ class PlantConfig:
             seed=int(plant["seed"]),
             start=(float(shared["start.theta"]), float(shared["start.theta_dot"]),
                    float(shared["start.pressure_mpa"])),
+            clock_mode=str(plant["clock.mode"]),
+            real_time_factor=float(plant["clock.real_time_factor"]),
+            wait_timeout=float(plant["clock.wait_timeout"]),
         )
 
 
@@ -176,13 +207,12 @@ class Counters:
     ticks: int = 0  # control periods simulated
     clock_jumps: int = 0  # times the plant fell too far behind and skipped time (lost ticks)
     resets: int = 0  # calls of reset() after construction
+    late_commands: int = 0  # commands taken after the tick they were due at was simulated
+    rejected_plans: int = 0  # plans (windows) refused: malformed or stamped too far ahead
     safe_state: bool = False  # holding P_ref = 0, tau_m = 0 after a timeout
 
     def as_dict(self) -> dict[str, Any]:
-        return dict(saturations=self.saturations, rejected_commands=self.rejected_commands,
-                    command_timeouts=self.command_timeouts, ticks=self.ticks,
-                    clock_jumps=self.clock_jumps, resets=self.resets,
-                    safe_state=self.safe_state)
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 class Plant:
@@ -198,6 +228,7 @@ class Plant:
         self.last_rejection = ""  # why the last refused command was refused
         self._events: list[str] = []
         self._arm = arm
+        self._law = plant_force_law(arm)
         self._config = config
         self._anchor_ns = int(now_ns)
         self._ticks_since_anchor = 0
@@ -262,6 +293,18 @@ class Plant:
         return self._last_activity_ns
 
     @property
+    def newest_stamps_ns(self) -> tuple[int | None, int | None]:
+        """(P_ref, tau_m): the newest stamp [ns] of a command accepted on each channel since
+        the last reset, or None (what :class:`Lockstep` judges arrivals by)."""
+        return self._newest_ns[P_REF_CHANNEL], self._newest_ns[TAU_CHANNEL]
+
+    @property
+    def max_command_lateness_ns(self) -> int:
+        """Worst lateness of a late command since the last reset [ns]: the tick it was
+        taken at minus its stamp (0: none late)."""
+        return self._max_lateness_ns
+
+    @property
     def safe_since_ns(self) -> int | None:
         """Plant time [ns] of the tick at which the current safe state began, or None."""
         return self._safe_since_ns if self.counters.safe_state else None
@@ -290,12 +333,14 @@ class Plant:
         self._seq = 0
         self._held = [0.0, 0.0]
         self._held_stamp = [-math.inf, -math.inf]
+        self._newest_ns: list[int | None] = [None, None]
+        self._max_lateness_ns = 0
         self._active = False
         self._last_activity_ns = self.time_ns
         self._safe_since_ns = self.time_ns
         self.counters.safe_state = False
         self.counters.resets += 1
-        self._rng = np.random.default_rng(self._config.seed)
+        self.reseed()
         self._sample = self._make_sample()
         return self._sample
 
@@ -323,6 +368,7 @@ class Plant:
         old = self._config
         time_ns = self.time_ns
         self._arm, self._config = arm, config
+        self._law = plant_force_law(arm)
         if config.period_ns != old.period_ns:
             self._anchor_ns = time_ns if now_ns is None else int(now_ns)
             self._ticks_since_anchor = 0
@@ -355,6 +401,16 @@ class Plant:
         self.counters.rejected_commands += 1
         self.last_rejection = reason
 
+    def reseed(self) -> None:
+        """Restart the measurement noise from ``seed`` (as a reset does), keeping the state:
+        a lockstep throw's noise then does not depend on how many idle ticks preceded it."""
+        self._rng = np.random.default_rng(self._config.seed)
+
+    def reject_plan(self, reason: str) -> None:
+        """Count a plan (a lockstep window) that was refused, and why."""
+        self.counters.rejected_plans += 1
+        self.last_rejection = reason
+
     def _command(self, channel: int, stamp_ns: int | None, value: float,
                  low: float, high: float) -> bool:
         try:
@@ -382,6 +438,8 @@ class Plant:
             value = min(max(value, low), high)
         heapq.heappush(self._queues[channel], (stamp_ns, self._seq, value))
         self._seq += 1
+        newest = self._newest_ns[channel]
+        self._newest_ns[channel] = stamp_ns if newest is None else max(newest, stamp_ns)
         # Silence is measured from the last moment a command covers: its arrival,
         # or its stamp if it was sent ahead.
         self._last_activity_ns = max(self._last_activity_ns, self.time_ns, stamp_ns)
@@ -393,16 +451,34 @@ class Plant:
         return True
 
     def _select(self) -> None:
-        """Hold, per channel, the newest command whose (delayed) stamp has come."""
+        """Hold, per channel, the newest command whose (delayed) stamp has come; count the
+        commands that were due at an earlier tick (they arrived after it was simulated)."""
         tick_ns = self.time_ns - self._config.extra_delay_ticks * self._period_ns
         for channel, queue in enumerate(self._queues):
             while queue and command_due(queue[0][0], tick_ns):
                 stamp_ns, _, value = heapq.heappop(queue)
+                if command_due(stamp_ns, tick_ns - self._period_ns):
+                    # Late, applied now or superseded: either way not in force at its tick.
+                    self.counters.late_commands += 1
+                    self._max_lateness_ns = max(self._max_lateness_ns, tick_ns - stamp_ns)
                 if stamp_ns >= self._held_stamp[channel]:
                     self._held[channel] = value
                     self._held_stamp[channel] = stamp_ns
 
     # ------------------------------------------------------------------ physics
+
+    def settle(self) -> Sample:
+        """The current sample with the inputs held from its time on, taking the commands
+        that came since the last tick (state and measurement unchanged). A lockstep plant
+        publishes this just before the tick, once the tick's commands are in, so that the
+        sample is the same however late they came."""
+        self._select()
+        p_ref, tau_m = self._held
+        sample = self._sample
+        if (sample.p_ref, sample.tau_m) != (p_ref, tau_m):
+            self._sample = sample._replace(p_ref=float(p_ref), tau_m=float(tau_m),
+                                           effort=float(tau_m + sample.tau_p))
+        return self._sample
 
     def tick(self) -> Sample:
         """Advance the physics by exactly one control period and return the new sample."""
@@ -410,20 +486,14 @@ class Plant:
         self._select()  # late arrivals stamped for the current time still count
         p_ref = min(max(self._held[P_REF_CHANNEL], 0.0), cfg.p_ref_max)
         tau_m = min(max(self._held[TAU_CHANNEL], -cfg.tau_max), cfg.tau_max)
-        u = np.array([p_ref, tau_m])
-        h = cfg.period / cfg.substeps
-        law = plant_force_law(self._arm)
-        x = self._x
-        for _ in range(cfg.substeps):
-            # The model's RK4 step (the valve lag's t_c taken afresh at each substep, the
-            # exact force law); the hard stops act between substeps, within the period.
-            x = self._stops(rk4_step(x, u, h, self._arm, law))
-        self._x = x
+        self._x, tau_p = plant_period(self._x, np.array([p_ref, tau_m]), cfg.period / cfg.substeps,
+                                      cfg.substeps, cfg.theta_lower, cfg.theta_upper, self._arm,
+                                      self._law)
         self._ticks_since_anchor += 1
         self.counters.ticks += 1
         self._select()
         self._check_timeout()
-        self._sample = self._make_sample()
+        self._sample = self._make_sample(tau_p)
         return self._sample
 
     def advance_to(self, now_ns: int, max_ticks: int | None = None,
@@ -440,22 +510,28 @@ class Plant:
             samples.append(self.tick())
         return samples
 
-    def _stops(self, x: np.ndarray) -> np.ndarray:
-        cfg = self._config
-        if x[THETA] <= cfg.theta_lower:
-            x[THETA] = cfg.theta_lower
-            x[THETA_DOT] = max(x[THETA_DOT], 0.0)
-        elif x[THETA] >= cfg.theta_upper:
-            x[THETA] = cfg.theta_upper
-            x[THETA_DOT] = min(x[THETA_DOT], 0.0)
-        return x
-
     def _check_timeout(self) -> None:
         if not self._active:
             return
         silence = self.time_ns - self._last_activity_ns
-        if silence < int(round(self._config.command_timeout * NS_PER_S)):
+        if silence < self._config.command_timeout_ns:
             return
+        self._end_stream(f"no command for {silence / NS_PER_S:.3f} s during a throw (timeout "
+                         f"{self._config.command_timeout:g} s)")
+
+    def time_out(self, waited_ns: int) -> bool:
+        """Lockstep: the commands for the current tick have not come for ``waited_ns`` of
+        wall time. End the stream as a plant-time timeout does: the safe state from this
+        tick on (counted), unless the inputs held are the safe command already (an orderly
+        end, e.g. a stream that ended with it). Returns True if the safe state began."""
+        before = self.counters.command_timeouts
+        self._select()  # what came for earlier ticks (late) says whether the stream ended safe
+        self._end_stream(f"no command for the tick at t = {self.time:.3f} s after waiting "
+                         f"{waited_ns / NS_PER_S:.3f} s of wall time (lockstep, wait timeout "
+                         f"{self._config.wait_timeout:g} s)")
+        return self.counters.command_timeouts > before
+
+    def _end_stream(self, why: str) -> None:
         self._active = False
         self._queues = ([], [])
         if self._held == [0.0, 0.0]:
@@ -465,13 +541,13 @@ class Plant:
         self._safe_since_ns = self.time_ns
         self.counters.command_timeouts += 1
         self.counters.safe_state = True
-        self._events.append(
-            f"no command for {silence / NS_PER_S:.3f} s during a throw (timeout "
-            f"{self._config.command_timeout:g} s): safe state, P_ref = 0 (vent), tau_m = 0")
+        self._events.append(f"{why}: safe state, P_ref = 0 (vent), tau_m = 0")
 
-    def _make_sample(self) -> Sample:
+    def _make_sample(self, tau_p: float | None = None) -> Sample:
+        """The sample of the current state; ``tau_p`` [N m] there if known already."""
         x = self._x
-        tau_p = pam_torque(x[PRESSURE], x[THETA], self._arm, plant_force_law(self._arm))[0]
+        if tau_p is None:
+            tau_p = pam_torque(x[PRESSURE], x[THETA], self._arm, self._law)[0]
         noise = self._config.pressure_noise_pa
         measured = x[PRESSURE] + (mpa_from_pa(self._rng.normal(0.0, noise)) if noise > 0 else 0.0)
         p_ref, tau_m = self._held
@@ -483,6 +559,188 @@ class Plant:
     def sample(self) -> Sample:
         """The latest sample (after the last tick or reset)."""
         return self._sample
+
+
+# --------------------------------------------------------------------- lockstep
+
+TICK, WAIT, TIME_OUT = "tick", "wait", "time_out"
+
+
+class Step(NamedTuple):
+    """What a lockstep plant does next: ``action`` TICK (simulate the tick now), WAIT
+    (decide again at wall time ``wake_ns``, or at an arrival) or TIME_OUT (the commands
+    of this tick did not come in time: :meth:`Plant.time_out`, then decide again)."""
+
+    action: str
+    wake_ns: int | None = None  # WAIT: wall time [ns] at which the decision may change
+    for_commands: bool = False  # WAIT: the plant waits for the commands of a throw
+    waited_ns: int = 0  # TIME_OUT: how long [ns, wall] the plant waited for them
+
+
+class Window(NamedTuple):
+    """Command times [ns] in which a throw's commands are expected: the newest plan's start
+    (``plan/reference`` header stamp) and its last point (start + time_from_start)."""
+
+    start_ns: int
+    end_ns: int
+
+    def holds(self, command_ns: int) -> bool:
+        """``command_ns`` lies in the window (the stamp rounding tolerance either side)."""
+        return self.start_ns - STAMP_TOLERANCE_NS <= command_ns <= self.end_ns + STAMP_TOLERANCE_NS
+
+    def problem(self, time_ns: int) -> str:
+        """Why a lockstep plant at plant time ``time_ns`` refuses this window, or "": it
+        ends before it starts, or starts further ahead than any command may be stamped
+        (a sender on another clock would otherwise hold the plant's clock for nothing)."""
+        if self.end_ns < self.start_ns:
+            return f"plan ends {(self.start_ns - self.end_ns) / NS_PER_S:.3g} s before it starts"
+        if self.start_ns - time_ns > MAX_COMMAND_LEAD_NS:
+            return (f"plan starts {(self.start_ns - time_ns) / NS_PER_S:.3g} s ahead of the "
+                    f"plant's time (at most {MAX_COMMAND_LEAD_NS / NS_PER_S:g} s)")
+        return ""
+
+
+class Lockstep:
+    """When a lockstep plant simulates its next tick, the one starting at its time t_k
+    (and publishes the sample at t_k, then /clock = t_k, just before it).
+
+    Let c_k = t_k - extra_delay_ticks * period, the stamp of the commands the tick applies.
+
+    (a) c_k outside the window (no throw streaming): at ``real_time_factor`` times the wall
+        pace (the tick ending at t_k+1 is due ``period / factor`` of wall time after the
+        previous one); factor 0: at once.
+    (b) c_k inside the window: once both channels hold a command stamped for c_k or later
+        (within the held-command rule's tolerance) -- so a throw's result does not depend
+        on how fast its sender runs.
+    (c) inside, but those commands have not come for ``wait_timeout`` of wall time:
+        TIME_OUT (the safe state), then the pace of (a) until the window ends or a newer
+        command arrives. A stream that stops never stops the clock.
+
+    The measurement noise restarts from its seed at the window's first sample, so that a
+    throw's samples do not depend on the idle ticks before it either.
+
+    Pure: the wall time [ns, monotonic] and the newest stamps come in as arguments.
+    """
+
+    def __init__(self, config: PlantConfig) -> None:
+        self._window: Window | None = None
+        self._abandoned: tuple[int | None, int | None] | None = None  # stamps at a time-out
+        self._waiting: tuple[int, int] | None = None  # (t_k, wall ns the wait began)
+        self._pace: tuple[int, int] | None = None  # (wall ns, plant ns) the pace runs from
+        self.configure(config)
+
+    def configure(self, config: PlantConfig) -> None:
+        """New period, timeout, delay or factor (the pace restarts from the next decision)."""
+        self._period_ns = config.period_ns
+        self._timeout_ns = config.wait_timeout_ns
+        self._delay_ns = config.extra_delay_ticks * config.period_ns
+        self._factor = config.real_time_factor
+        self._pace = None
+
+    @property
+    def window(self) -> Window | None:
+        return self._window
+
+    def expect(self, window: Window) -> None:
+        """A new plan: its commands are expected in ``window`` (replaces the last one)."""
+        self._window, self._abandoned, self._waiting = window, None, None
+
+    def clear(self) -> None:
+        """No throw expected any more (a reset)."""
+        self._window, self._abandoned, self._waiting = None, None, None
+
+    def next_step(self, tick_ns: int, newest: tuple[int | None, int | None],
+                  wall_ns: int) -> Step:
+        """The decision for the tick starting at plant time ``tick_ns``, given the newest
+        command stamps received per channel (None: none) and the wall time ``wall_ns``."""
+        command_ns = tick_ns - self._delay_ns
+        if self._window is not None and self._window.holds(command_ns):
+            if self._abandoned is not None and newest != self._abandoned:
+                self._abandoned = None  # commands resumed: lockstep again
+            if self._abandoned is None:
+                return self._in_window(tick_ns, command_ns, newest, wall_ns)
+        self._waiting = None
+        return self._paced(tick_ns, wall_ns)
+
+    def _in_window(self, tick_ns: int, command_ns: int, newest: tuple[int | None, int | None],
+                   wall_ns: int) -> Step:
+        self._pace = None
+        # Arrived: a stamp this tick takes that the previous tick would not have.
+        if all(s is not None and not command_due(s, command_ns - self._period_ns)
+               for s in newest):
+            self._waiting = None
+            return Step(TICK)
+        if self._waiting is None or self._waiting[0] != tick_ns:
+            self._waiting = (tick_ns, wall_ns)
+        deadline = self._waiting[1] + self._timeout_ns
+        if wall_ns < deadline:
+            return Step(WAIT, deadline, for_commands=True)
+        waited = wall_ns - self._waiting[1]
+        self._waiting, self._abandoned = None, newest
+        return Step(TIME_OUT, waited_ns=waited)
+
+    def _enters_window(self, tick_ns: int) -> bool:
+        """The tick starting at ``tick_ns`` ends at the window's first command time."""
+        command_ns = tick_ns - self._delay_ns
+        return (self._window is not None and not self._window.holds(command_ns)
+                and self._window.holds(command_ns + self._period_ns))
+
+    def _paced(self, tick_ns: int, wall_ns: int) -> Step:
+        if self._factor <= 0.0:
+            return Step(TICK)
+        if self._pace is None:
+            self._pace = (wall_ns, tick_ns)  # from lockstep or a wait: one period from now
+        due_ns = self._pace[0] + int((tick_ns + self._period_ns - self._pace[1]) / self._factor)
+        if wall_ns - due_ns > PACE_CATCH_UP_NS:  # stalled: resume the pace, no burst
+            self._pace = (wall_ns - int(self._period_ns / self._factor), tick_ns)
+            return Step(TICK)
+        return Step(TICK) if wall_ns >= due_ns else Step(WAIT, due_ns)
+
+    def advance(self, plant: Plant, wall_ns: Callable[[], int], max_ticks: int,
+                before_step: Callable[[], None] | None = None,
+                on_sample: Callable[[Sample], None] | None = None) -> tuple[list[Sample], Step]:
+        """Simulate the ticks this rule allows now, at most ``max_ticks``; returns the
+        samples at their starts and the step that stopped it (TICK: more is due at once).
+        Each tick's sample, with the inputs it holds (:meth:`Plant.settle`), goes to
+        ``on_sample(sample)`` (the node publishes it, then /clock) just before the tick is
+        simulated. A TIME_OUT is applied to ``plant`` on the way. ``before_step()`` runs
+        before each decision (the node takes the commands already delivered);
+        ``wall_ns()`` reads the wall clock."""
+        samples: list[Sample] = []
+        while len(samples) < max_ticks:
+            if before_step is not None:
+                before_step()
+            step = self.next_step(plant.time_ns, plant.newest_stamps_ns, wall_ns())
+            if step.action == WAIT:
+                return samples, step
+            if step.action == TIME_OUT:
+                plant.time_out(step.waited_ns)
+                continue
+            samples.append(plant.settle())
+            if on_sample is not None:
+                on_sample(samples[-1])
+            if self._enters_window(plant.time_ns):
+                plant.reseed()  # the window's first sample (this tick's end) starts the noise
+            plant.tick()
+        return samples, Step(TICK)
+
+
+@njit(cache=True)
+def plant_period(x: np.ndarray, u: np.ndarray, h: float, substeps: int, theta_lower: float,
+                 theta_upper: float, arm: ArmModel, law: ForceLaw) -> tuple[np.ndarray, float]:
+    """One control period with the inputs ``u`` (2,) held: the model's RK4 step of ``h`` [s]
+    per substep (the valve lag's t_c taken afresh at each, the exact force law) and the
+    hard stops [rad] between substeps. Returns the new state (3,) and tau_p [N m] there.
+    One compiled call per tick: calling the model per substep cost most of a tick."""
+    for _ in range(substeps):
+        x = rk4_step(x, u, h, arm, law)
+        if x[THETA] <= theta_lower:
+            x[THETA] = theta_lower
+            x[THETA_DOT] = max(x[THETA_DOT], 0.0)
+        elif x[THETA] >= theta_upper:
+            x[THETA] = theta_upper
+            x[THETA_DOT] = min(x[THETA_DOT], 0.0)
+    return x, pam_torque(x[PRESSURE], x[THETA], arm, law)[0]
 
 
 def _to_ns(stamp: float | None, stamp_ns: int | None) -> int | None:

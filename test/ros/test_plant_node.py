@@ -2,28 +2,34 @@
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import math
 import os
 import resource
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from builtin_interfaces.msg import Time
 
 from pam_hybrid_control.config import params as P
 from pam_hybrid_msgs_py import (
+    CLOCK,
     DIAGNOSTICS,
     JOINT_NAME,
     JOINT_STATES,
     MOTOR_COMMAND,
     PAM_PRESSURE,
+    PLAN_REFERENCE,
     PLANT_NODE,
     PRESSURE_COMMAND,
     RESET,
     motor_command_msg,
     ns_from_time,
     pressure_msg,
+    time_from_ns,
+    trajectory_msg,
 )
 from pam_hybrid_testing.ros_harness import START_TIMEOUT, NodeProcess, RosTestClient
 
@@ -33,10 +39,7 @@ TIMEOUT_NS = int(round(DEFAULTS.plant["command_timeout"] * 1e9))
 
 
 ns = ns_from_time
-
-
-def time_msg(stamp_ns: int) -> Time:
-    return Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
+time_msg = time_from_ns
 
 
 def diag_values(msg) -> dict[str, str]:
@@ -59,7 +62,12 @@ def send(client: RosTestClient, stamp_ns: int, p_ref_mpa: float | None = None,
 
 @pytest.fixture(scope="module")
 def plant(ros_client: RosTestClient, node_log_dir: Path) -> Iterator[NodeProcess]:
-    proc = NodeProcess("pam_hybrid_sim.plant_node", node_log_dir, name="plant").start()
+    # Wall mode: these tests are about its real-time timing (locked to the wall clock,
+    # silence measured in plant time). No params file, so that -p wins: a params file's
+    # values for the node beat -p's (ROS: node-specific over wildcard); the defaults come
+    # from the packaged YAML all the same.
+    proc = NodeProcess("pam_hybrid_sim.plant_node", node_log_dir, name="plant",
+                       params_file=None, params={"clock.mode": "wall"}).start()
     try:
         for topic in (JOINT_STATES, PAM_PRESSURE, DIAGNOSTICS):
             ros_client.subscribe(topic)
@@ -131,24 +139,6 @@ def test_publishes_every_period_with_exact_stamps(at_rest: NodeProcess,
     assert all(ns(m.header.stamp) % DT_NS == stamps[0] % DT_NS for m in pressures)
 
 
-def test_command_stamped_ahead_takes_effect_at_its_tick(at_rest: NodeProcess,
-                                                        ros_client: RosTestClient) -> None:
-    latest = ns(ros_client.newest(JOINT_STATES, process=at_rest).header.stamp)
-    apply_at = latest + 125 * DT_NS  # 0.5 s ahead: well before the plant gets there
-    store = ros_client.subscribe(PAM_PRESSURE)
-    mark = store.total
-    send(ros_client, apply_at, p_ref_mpa=0.5)
-    ros_client.wait_for_messages(PAM_PRESSURE, 1, process=at_rest,
-                                 predicate=lambda m: ns(m.header.stamp) >= apply_at + 5 * DT_NS)
-    samples = [(ns(m.header.stamp), m.fluid_pressure) for m in store.since(mark)]
-    before = [p for t, p in samples if t <= apply_at]
-    after = [(t, p) for t, p in samples if t > apply_at]
-    assert before and all(p == 0.0 for p in before)
-    # Held from its stamp on: the pressure rises from the very next sample.
-    assert after[0][0] == apply_at + DT_NS and after[0][1] > 0.0
-    assert all(b[1] > a[1] for a, b in zip(after, after[1:], strict=False))
-
-
 def test_non_finite_and_malformed_commands_are_rejected(at_rest: NodeProcess,
                                                         ros_client: RosTestClient) -> None:
     before = int(fresh_diagnostics(ros_client, at_rest)["rejected_commands"])
@@ -186,49 +176,6 @@ def test_bad_parameter_is_rejected_with_its_name(at_rest: NodeProcess,
         "mismatch.force_scale": 0.9}
     [result] = ros_client.set_parameters(PLANT_NODE, {"mismatch.force_scale": 1.0})
     assert result.successful, result.reason
-
-
-def test_the_identified_model_parameters_reach_the_plants_physics(
-        at_rest: NodeProcess, ros_client: RosTestClient) -> None:
-    # model.coulomb_friction is a model parameter (shared with the planner): set on the
-    # running plant, it must rebuild the plant's arm. 0.3 N m of motor torque lifts the
-    # free arm by tens of mrad in 0.4 s; 0.5 N m of static friction all but holds it.
-    def highest_angle() -> float:
-        joints = ros_client.subscribe(JOINT_STATES)
-        mark = joints.total
-        last, _ = stream(ros_client, at_rest, 100, 0.0, 0.3, lead=50)
-        send(ros_client, last + DT_NS, p_ref_mpa=0.0, tau_m=0.0)
-        ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest,
-                                     predicate=lambda m: ns(m.header.stamp) > last)
-        return max(m.position[0] for m in joints.since(mark))
-
-    free = highest_angle()
-    reset_to_rest(ros_client, at_rest)
-    [result] = ros_client.set_parameters(PLANT_NODE, {"model.coulomb_friction": 0.5})
-    assert result.successful, result.reason
-    try:
-        held = highest_angle()
-    finally:
-        [result] = ros_client.set_parameters(PLANT_NODE, {"model.coulomb_friction": 0.0})
-        assert result.successful, result.reason
-    assert free > 0.03 and held < 0.2 * free, (free, held)
-
-
-def test_reset_returns_to_the_start_state(at_rest: NodeProcess,
-                                          ros_client: RosTestClient) -> None:
-    # Drive the arm away with a closed-loop stream, then end it with the safe command.
-    last, _ = stream(ros_client, at_rest, 50, 0.2, 1.5)
-    send(ros_client, last + DT_NS, p_ref_mpa=0.0, tau_m=0.0)
-    ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest,
-                                 predicate=lambda m: m.position[0] > 0.01)
-    response = ros_client.call(RESET, process=at_rest)
-    assert response.success and "reset" in response.message
-    ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest,
-                                 predicate=lambda m: m.position[0] == 0.0)
-    joints = ros_client.wait_for_messages(JOINT_STATES, 25, process=at_rest)
-    pressures = ros_client.wait_for_messages(PAM_PRESSURE, 5, process=at_rest)
-    assert all((m.position[0], m.velocity[0], m.effort[0]) == (0.0, 0.0, 0.0) for m in joints)
-    assert all(m.fluid_pressure == 0.0 for m in pressures)
 
 
 def test_stream_stopping_mid_throw_makes_the_plant_safe(at_rest: NodeProcess,
@@ -284,8 +231,12 @@ def _locked_kb(proc: NodeProcess) -> int:
                     if line.startswith("VmLck:")))
 
 
-def test_the_plant_locks_its_memory_and_unlocks_on_request(
+def test_the_plant_locks_its_memory_on_request_only(
         plant: NodeProcess, ros_client: RosTestClient) -> None:
+    assert DEFAULTS.plant["lock_memory"] is False
+    assert _locked_kb(plant) == 0  # the default: nothing locked
+    [result] = ros_client.set_parameters(PLANT_NODE, {"lock_memory": True})
+    assert result.successful and plant.running
     soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
     if os.geteuid() == 0 or soft == resource.RLIM_INFINITY:
         assert _locked_kb(plant) > 50_000  # every mapped page, libraries included
@@ -295,11 +246,313 @@ def test_the_plant_locks_its_memory_and_unlocks_on_request(
     [result] = ros_client.set_parameters(PLANT_NODE, {"lock_memory": False})
     assert result.successful, result.reason
     assert _locked_kb(plant) == 0
-    [result] = ros_client.set_parameters(PLANT_NODE, {"lock_memory": True})
-    assert result.successful and plant.running
 
 
 def test_sigterm_stops_the_node_cleanly(plant: NodeProcess) -> None:
     assert plant.stop() == 0
     log = plant.log_text()
     assert "Traceback" not in log and "never retrieved" not in log
+
+
+# ------------------------------------------------------------------------------- lockstep
+# A second plant, in lockstep, under its own namespace (its topics never meet the wall-mode
+# plant's; /clock is absolute, and only this one publishes it).
+
+LOCKSTEP_NS = "/lockstep"
+# Wall time the lockstep plant waits for a tick's commands (its default).
+WAIT_TIMEOUT = DEFAULTS.plant["clock.wait_timeout"]
+LS_JOINT_STATES, LS_PRESSURE, LS_DIAGNOSTICS, LS_PRESSURE_COMMAND, LS_MOTOR_COMMAND, LS_PLAN = (
+    dataclasses.replace(topic, name=f"{LOCKSTEP_NS}/{topic.name}")
+    for topic in (JOINT_STATES, PAM_PRESSURE, DIAGNOSTICS, PRESSURE_COMMAND, MOTOR_COMMAND,
+                  PLAN_REFERENCE))
+LS_RESET = (RESET.type, f"{LOCKSTEP_NS}{RESET.full_name}")
+LS_NODE = f"{LOCKSTEP_NS.strip('/')}/{PLANT_NODE}"
+
+
+class LatestClock:
+    """The newest /clock this client heard, on a reader as shallow as ROS's time source
+    (the harness's recorder reader may hold seconds of backlog when this client lags)."""
+
+    def __init__(self, client: RosTestClient) -> None:
+        self.client, self.ns, self.count = client, 0, 0
+        client.node.create_subscription(CLOCK.type, CLOCK.name, self._on_clock, CLOCK.qos)
+
+    def _on_clock(self, msg) -> None:
+        self.ns, self.count = ns(msg.clock), self.count + 1
+
+    def now(self, plant: NodeProcess) -> int:
+        """The plant's time [ns] from a /clock heard after this call."""
+        heard = self.count
+        self.client.wait_until(lambda: self.count > heard, 30, "a /clock", plant)
+        return self.ns
+
+    def wait(self, plant: NodeProcess, at_least_ns: int) -> None:
+        self.client.wait_until(lambda: self.ns >= at_least_ns, 30, "the plant's time", plant)
+
+
+@pytest.fixture(scope="module")
+def clock(ros_client: RosTestClient) -> LatestClock:
+    return LatestClock(ros_client)
+
+
+@pytest.fixture(scope="module")
+def lockstep(ros_client: RosTestClient, node_log_dir: Path) -> Iterator[NodeProcess]:
+    started_ns = time.time_ns()
+    proc = NodeProcess("pam_hybrid_sim.plant_node", node_log_dir, name="plant_lockstep",
+                       params_file=None,  # so that -p wins (see the wall-mode fixture)
+                       params={"clock.mode": "lockstep", "clock.real_time_factor": 1.0},
+                       ros_args=["-r", f"__ns:={LOCKSTEP_NS}"]).start()
+    proc.started_ns = started_ns  # type: ignore[attr-defined]
+    try:
+        for topic in (CLOCK, LS_JOINT_STATES, LS_PRESSURE, LS_DIAGNOSTICS):
+            ros_client.subscribe(topic)
+        ros_client.wait_for_service(LS_RESET, START_TIMEOUT, process=proc)
+        ros_client.wait_for_messages(CLOCK, 1, START_TIMEOUT, process=proc)
+        for topic in (LS_PRESSURE_COMMAND, LS_MOTOR_COMMAND, LS_PLAN):
+            ros_client.wait_for_subscribers(topic)
+        yield proc
+    finally:
+        if proc.running:
+            proc.stop()
+
+
+def ls_diagnostics(client: RosTestClient, plant: NodeProcess, since_ns: int,
+                   predicate=lambda values: True) -> dict[str, str]:
+    """The lockstep plant's counters, stamped at or after plant time ``since_ns``."""
+    [msg] = client.wait_for_messages(
+        LS_DIAGNOSTICS, 1, timeout=30, process=plant,
+        predicate=lambda m: ns(m.header.stamp) >= since_ns and predicate(diag_values(m)))
+    return diag_values(msg)
+
+
+def ls_send(client: RosTestClient, stamp_ns: int, p_ref_mpa: float, tau_m: float) -> None:
+    msg = pressure_msg(0.0, p_ref_mpa)
+    msg.header.stamp = time_msg(stamp_ns)
+    client.publish(LS_PRESSURE_COMMAND, msg)
+    msg = motor_command_msg(0.0, tau_m)
+    msg.header.stamp = time_msg(stamp_ns)
+    client.publish(LS_MOTOR_COMMAND, msg)
+
+
+@contextlib.contextmanager
+def ls_parameters(client: RosTestClient, values: dict) -> Iterator[None]:
+    """The lockstep plant with ``values`` set for the block, then back to the defaults."""
+    [result] = client.set_parameters(LS_NODE, values)
+    assert result.successful, result.reason
+    try:
+        yield
+    finally:
+        [result] = client.set_parameters(LS_NODE, {k: DEFAULTS.plant.get(k, DEFAULTS.model.get(k))
+                                                   for k in values})
+        assert result.successful, result.reason
+
+
+def ls_throw_ahead(client: RosTestClient, clock: LatestClock, plant: NodeProcess,
+                   commands: list[tuple[float, float]],
+                   ticks_ahead: int = 25) -> tuple[list, dict[str, str], dict[str, str]]:
+    """A throw of ``commands`` [(P_ref MPa, tau_m N m)] on the lockstep plant, then the safe
+    command, all sent as soon as the plan is in (so nothing waits on this client). Returns
+    the joint states from its start to its end and the counters before and after."""
+    start, before = ls_plan(client, clock, plant, ticks_ahead, len(commands))
+    for k, (p_ref, tau_m) in enumerate([*commands, (0.0, 0.0)]):
+        ls_send(client, start + k * DT_NS, p_ref, tau_m)
+    end = start + len(commands) * DT_NS
+    client.wait_for_messages(LS_JOINT_STATES, 1, process=plant,
+                             predicate=lambda m: ns(m.header.stamp) > end)
+    joints = [m for m in client.messages(LS_JOINT_STATES) if start <= ns(m.header.stamp) <= end]
+    return joints, before, ls_diagnostics(client, plant, end)
+
+
+def ls_plan(client: RosTestClient, clock: LatestClock, plant: NodeProcess, ticks_ahead: int,
+            n: int) -> tuple[int, dict[str, str]]:
+    """Reset the lockstep plant and announce a throw of ``n`` commands (then the safe
+    command) starting ``ticks_ahead`` ticks from now; returns its start [ns] and the
+    counters once the plant has the plan."""
+    assert client.call(LS_RESET, process=plant).success
+    start = clock.now(plant) + ticks_ahead * DT_NS
+    plan = trajectory_msg(0.0, DT_NS * 1e-9, [JOINT_NAME], [[0.0]] * (n + 1))
+    plan.header.stamp = time_msg(start)
+    client.publish(LS_PLAN, plan)
+    values = ls_diagnostics(client, plant, 0, lambda v: int(v["window_start_ns"]) == start)
+    assert int(values["window_end_ns"]) == start + n * DT_NS
+    return start, values
+
+
+def test_lockstep_plant_publishes_its_time_on_clock(lockstep: NodeProcess,
+                                                    ros_client: RosTestClient) -> None:
+    clocks = [ns(m.clock) for m in ros_client.wait_for_messages(CLOCK, 100, timeout=60,
+                                                                process=lockstep)]
+    steps = [b - a for a, b in zip(clocks, clocks[1:], strict=False)]
+    # Exactly one period per tick (best effort: a sample this client lost is a gap of
+    # whole periods, never a fraction).
+    assert all(s > 0 and s % DT_NS == 0 for s in steps), sorted(set(steps))[:10]
+    assert sum(s == DT_NS for s in steps) >= 0.9 * len(steps)
+    # Its time began at the wall time of its start-up, and idles no faster than the wall.
+    assert lockstep.started_ns <= clocks[0] <= clocks[-1] <= time.time_ns()
+    # /clock t follows the samples stamped t (they are sent first, on a reliable stream).
+    joints = ros_client.wait_for_messages(LS_JOINT_STATES, 1, process=lockstep,
+                                          predicate=lambda m: ns(m.header.stamp) >= clocks[-1])
+    stamps = {ns(m.header.stamp) for m in ros_client.messages(LS_JOINT_STATES)}
+    assert set(clocks) <= stamps and joints
+    values = ls_diagnostics(ros_client, lockstep, clocks[-1])
+    assert values["clock_mode"] == "lockstep" and values["real_time_factor"] == "1.0"
+
+
+def test_lockstep_plant_waits_for_the_command_stream(
+        lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
+    n = 60
+    # A wait timeout longer than this client can be starved: the test is the waiting.
+    with ls_parameters(ros_client, {"clock.wait_timeout": 60.0}):
+        start, before = ls_plan(ros_client, clock, lockstep, 50, n)
+        # It idles up to the start, then holds its clock for the first command: the last
+        # sample it publishes is the one before the window.
+        clock.wait(lockstep, start - DT_NS)
+        ros_client.spin_for(0.5)  # a slow sender: observe that nothing moves
+        assert clock.now(lockstep) == start - DT_NS
+        assert max(ns(m.header.stamp) for m in ros_client.messages(LS_JOINT_STATES)) < start
+        # Stream as the planner does: command k released on /clock start + (k - 1) dt.
+        torque = [0.01 * (k % 30) for k in range(n)] + [0.0]  # the last: the safe command
+        for k in range(n + 1):
+            clock.wait(lockstep, start + (k - 1) * DT_NS)
+            ls_send(ros_client, start + k * DT_NS, 0.0, torque[k])
+    end = start + n * DT_NS
+    ros_client.wait_for_messages(LS_JOINT_STATES, 1, process=lockstep,
+                                 predicate=lambda m: ns(m.header.stamp) > end)
+    throw = {ns(m.header.stamp): m for m in ros_client.messages(LS_JOINT_STATES)
+             if start <= ns(m.header.stamp) <= end}
+    # Every tick of the window, each holding the torque stamped for it (no muscle torque
+    # at P = 0, so the effort is tau_m exactly): none applied late, none waited out.
+    assert sorted(throw) == [start + k * DT_NS for k in range(n + 1)]
+    assert [throw[start + k * DT_NS].effort[0] for k in range(n + 1)] == torque
+    after = ls_diagnostics(ros_client, lockstep, end)
+    assert after["late_commands"] == before["late_commands"]
+    assert after["command_timeouts"] == before["command_timeouts"]
+    assert after["safe_state"] == "false" and after["max_command_lateness_ns"] == "0"
+
+
+def test_lockstep_stream_that_stops_goes_safe_after_the_wall_timeout_and_time_goes_on(
+        lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
+    start, before = ls_plan(ros_client, clock, lockstep, 25, 200)
+    said = lockstep.log_text().count("wall time (lockstep")
+    sent = 20  # all at once: the plant runs through them without waiting on this client
+    for k in range(sent):
+        last_sent = time.monotonic()  # before the plant can have the last one
+        ls_send(ros_client, start + k * DT_NS, 0.3, 0.5)
+    stopped_at = start + sent * DT_NS  # the tick whose commands never come
+    values = ls_diagnostics(ros_client, lockstep, stopped_at, lambda v: v["safe_state"] == "true")
+    # The plant waited wait_timeout of wall time (it cannot have begun before our last
+    # command came), then went safe at that very tick, counted once.
+    assert time.monotonic() - last_sent >= WAIT_TIMEOUT
+    assert int(values["safe_since_ns"]) == stopped_at
+    assert int(values["command_timeouts"]) == int(before["command_timeouts"]) + 1
+    assert float(values["held_p_ref_pa"]) == 0.0 and float(values["held_tau_m_nm"]) == 0.0
+    # And its clock moves on (inside the window still) at the idle pace: vented, no torque.
+    ros_client.wait_for_messages(LS_JOINT_STATES, 1, timeout=30, process=lockstep,
+                                 predicate=lambda m: ns(m.header.stamp) >= stopped_at + 25 * DT_NS)
+    after = [m for m in ros_client.messages(LS_JOINT_STATES)
+             if stopped_at <= ns(m.header.stamp) <= stopped_at + 25 * DT_NS]
+    assert len(after) == 26 and all(m.effort[0] == 0.0 for m in after)
+    assert lockstep.log_text().count("wall time (lockstep") == said + 1
+
+
+def test_lockstep_plant_at_factor_zero_still_serves_and_keeps_its_mode(
+        lockstep: NodeProcess, ros_client: RosTestClient) -> None:
+    [result] = ros_client.set_parameters(LS_NODE, {"clock.real_time_factor": 0.0})
+    assert result.successful, result.reason
+    try:
+        # As fast as it can, in batches: services are still answered, and its clock still
+        # steps one period per tick.
+        response = ros_client.call(LS_RESET, process=lockstep)
+        assert response.success
+        joints = ros_client.wait_for_messages(LS_JOINT_STATES, 250, timeout=60,
+                                              process=lockstep)
+        stamps = [ns(m.header.stamp) for m in joints]
+        steps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+        # (A gap can only be samples this client's reader queue dropped: it may not keep
+        # up with a plant at factor 0.)
+        assert all(s > 0 and s % DT_NS == 0 for s in steps), sorted(set(steps))[:10]
+        values = ls_diagnostics(ros_client, lockstep, stamps[-1])
+        assert values["real_time_factor"] == "0.0"
+        # The clock's owner cannot be switched while running (time would jump).
+        [result] = ros_client.set_parameters(LS_NODE, {"clock.mode": "wall"})
+        assert not result.successful and "'clock.mode'" in result.reason
+    finally:
+        [result] = ros_client.set_parameters(LS_NODE, {"clock.real_time_factor": 1.0})
+        assert result.successful, result.reason
+
+
+def test_the_identified_model_parameters_reach_the_plants_physics(
+        lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
+    # model.coulomb_friction is a model parameter (shared with the planner): set on the
+    # running plant, it must rebuild the plant's arm. 0.3 N m of motor torque lifts the
+    # free arm by tens of mrad in 0.4 s; 0.5 N m of static friction all but holds it.
+    # (Lockstep: the physics under test, not this client's timing.)
+    def highest_angle() -> float:
+        joints, before, after = ls_throw_ahead(ros_client, clock, lockstep, [(0.0, 0.3)] * 100)
+        assert after["late_commands"] == before["late_commands"]
+        return max(m.position[0] for m in joints)
+
+    free = highest_angle()
+    with ls_parameters(ros_client, {"model.coulomb_friction": 0.5}):
+        held = highest_angle()
+    assert free > 0.03 and held < 0.2 * free, (free, held)
+    assert highest_angle() == free  # the same throw again, to the last bit
+
+
+def test_reset_returns_to_the_start_state(
+        lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
+    # Drive the arm away, the stream ending with the safe command; then reset.
+    joints, _, _ = ls_throw_ahead(ros_client, clock, lockstep, [(0.2, 1.5)] * 50)
+    assert joints[-1].position[0] > 0.01
+    response = ros_client.call(LS_RESET, process=lockstep)
+    assert response.success and "reset" in response.message
+    ros_client.wait_for_messages(LS_JOINT_STATES, 1, process=lockstep,
+                                 predicate=lambda m: m.position[0] == 0.0)
+    joints = ros_client.wait_for_messages(LS_JOINT_STATES, 25, process=lockstep)
+    pressures = ros_client.wait_for_messages(LS_PRESSURE, 5, process=lockstep)
+    assert all((m.position[0], m.velocity[0], m.effort[0]) == (0.0, 0.0, 0.0) for m in joints)
+    assert all(m.fluid_pressure == 0.0 for m in pressures)
+
+
+def test_command_stamped_ahead_takes_effect_at_its_tick(
+        lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
+    # P_ref 0.5 from the 50th tick on, every command sent well before its tick.
+    joints, before, after = ls_throw_ahead(ros_client, clock, lockstep,
+                                           [(0.0, 0.0)] * 50 + [(0.5, 0.0)] * 20)
+    start = ns(joints[0].header.stamp)
+    ros_client.wait_for_messages(LS_PRESSURE, 1, process=lockstep,
+                                 predicate=lambda m: ns(m.header.stamp) >= start + 70 * DT_NS)
+    pressures = {ns(m.header.stamp): m.fluid_pressure for m in ros_client.messages(LS_PRESSURE)
+                 if start <= ns(m.header.stamp) <= start + 70 * DT_NS}
+    series = [pressures[start + k * DT_NS] for k in range(71)]
+    # Held from its stamp on: no pressure up to the 50th tick, rising from the very next.
+    assert all(p == 0.0 for p in series[:51])
+    assert all(b > a for a, b in zip(series[50:], series[51:], strict=False))
+    assert after["late_commands"] == before["late_commands"]
+
+
+def test_lockstep_plant_confirms_a_plan_at_once_and_a_reset_clears_it(
+        lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
+    start = clock.now(lockstep) + 2500 * DT_NS  # 10 s ahead: the plant is nowhere near it
+    plan = trajectory_msg(0.0, DT_NS * 1e-9, [JOINT_NAME], [[0.0]] * 11)
+    plan.header.stamp = time_msg(start)
+    ros_client.publish(LS_PLAN, plan)
+    # Published on arrival, stamped with the plant's time then: a planner sees that its
+    # plan came before its start.
+    [confirmed] = ros_client.wait_for_messages(
+        LS_DIAGNOSTICS, 1, process=lockstep,
+        predicate=lambda m: int(diag_values(m)["window_start_ns"]) == start)
+    assert ns(confirmed.header.stamp) < start
+    assert int(diag_values(confirmed)["window_end_ns"]) == start + 10 * DT_NS
+    assert ros_client.call(LS_RESET, process=lockstep).success
+    values = ls_diagnostics(ros_client, lockstep, 0, lambda v: v["window_start_ns"] == "0")
+    assert values["window_end_ns"] == "0"
+    # A plan that cannot be a window is refused and counted.
+    before = int(values["rejected_plans"])
+    empty = trajectory_msg(0.0, DT_NS * 1e-9, [JOINT_NAME], [])
+    empty.header.stamp = time_msg(start)
+    ros_client.publish(LS_PLAN, empty)
+    values = ls_diagnostics(ros_client, lockstep, 0,
+                            lambda v: int(v["rejected_plans"]) == before + 1)
+    assert values["window_start_ns"] == "0"
+    assert "rejected a plan: malformed plan: plan without points" in lockstep.log_text()
