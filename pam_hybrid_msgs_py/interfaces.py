@@ -171,14 +171,16 @@ def recorder_qos(topic: Topic) -> QoSProfile:
     return qos
 
 
+NS_PER_S = 1_000_000_000
+
+
 class MessageError(ValueError):
     """A message that is badly formed for its topic (wrong joint, empty field)."""
 
 
 def to_time(seconds: float) -> Time:
     """Seconds of ROS time -> builtin_interfaces/Time."""
-    nanoseconds = int(round(seconds * 1e9))
-    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+    return time_from_ns(int(round(seconds * 1e9)))
 
 
 def from_time(stamp: Time) -> float:
@@ -188,12 +190,12 @@ def from_time(stamp: Time) -> float:
 
 def ns_from_time(stamp: Time) -> int:
     """builtin_interfaces/Time -> integer nanoseconds (exact)."""
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
+    return stamp.sec * NS_PER_S + stamp.nanosec
 
 
 def time_from_ns(stamp_ns: int) -> Time:
     """Integer nanoseconds -> builtin_interfaces/Time (exact, no float rounding)."""
-    return Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
+    return Time(sec=stamp_ns // NS_PER_S, nanosec=stamp_ns % NS_PER_S)
 
 
 def clock_msg(stamp_ns: int) -> Clock:
@@ -202,17 +204,19 @@ def clock_msg(stamp_ns: int) -> Clock:
 
 
 def to_duration(seconds: float) -> Duration:
+    """Seconds -> builtin_interfaces/Duration."""
     nanoseconds = int(round(seconds * 1e9))
-    return Duration(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+    return Duration(sec=nanoseconds // NS_PER_S, nanosec=nanoseconds % NS_PER_S)
 
 
 def from_duration(duration: Duration) -> float:
+    """builtin_interfaces/Duration -> seconds."""
     return duration.sec + duration.nanosec * 1e-9
 
 
 def ns_from_duration(duration: Duration) -> int:
     """builtin_interfaces/Duration -> integer nanoseconds (exact)."""
-    return duration.sec * 1_000_000_000 + duration.nanosec
+    return duration.sec * NS_PER_S + duration.nanosec
 
 
 def pressure_msg(stamp: float, pressure_mpa: float) -> FluidPressure:
