@@ -3,7 +3,9 @@
 Pure Python (no ROS): the monitor node hands over every message it receives as a
 :class:`Received` (role, CDR bytes for the record, content parsed on demand) with the
 time of its clock, and gets the results through the callbacks given to
-:class:`ThrowLifecycle`. Times are s of the monitor's clock unless named ``_ns``.
+:class:`ThrowLifecycle`. Times are s of the monitor's ROS clock (the simulated clock of
+a lockstep plant when the monitor runs with ``use_sim_time``, else the system clock)
+unless named ``_ns``; a received message's ``received_ns`` is on that clock too.
 
 - **Opening.** A ``started`` event on plan/events opens a throw once the plan/reference
   of the same start (:func:`~pam_hybrid_control.analysis.tracking.same_step`) is here, and
@@ -13,12 +15,20 @@ time of its clock, and gets the results through the callbacks given to
   (without plans and events of other throws) and the started event itself.
 - **Ignored started events.** Those of a throw already handled or open (transient-local
   replays, records salvaged at startup: :meth:`ThrowLifecycle.mark_done`) and those of a
-  throw that was over before the monitor heard of it.
+  throw that was over before the monitor heard of it. A clock at 0 is not set yet (a
+  ROS clock on sim time before its first ``/clock``): a started event heard then waits,
+  and is judged once the clock is set.
 - **Superseded.** A started event while a throw is open closes that one as aborted.
-- **Closing.** ``finished``: once the last plan step has a sample (or ``end_margin`` after
-  the horizon) plus ``close_delay``. ``aborted``: once the joint states up to the abort's
-  ``end_time`` are in, or ``close_delay`` after the event. ``timeout``: ``end_margin``
-  after the horizon without ``finished``. ``stopped``: :meth:`ThrowLifecycle.shutdown`.
+- **Closing.** ``finished``: once the last plan step has a sample and, if the plant
+  reports diagnostics, one stamped at or after the horizon is in (so that the counters
+  cover the whole throw: the plant publishes late commands at most every 50 ms and at
+  2 Hz), or ``end_margin`` after the horizon; then ``close_delay``. ``aborted``: once
+  the joint states up to the abort's ``end_time`` are in, or ``close_delay`` after the
+  event. ``timeout``: ``end_margin`` after the horizon without ``finished``, and when
+  the clock stands still for :data:`CLOCK_STALL_LIMIT` s of wall time during a throw
+  (the simulated clock stops with its plant, and every wait above would then last for
+  ever): the lifecycle's only wait on the wall clock. ``stopped``:
+  :meth:`ThrowLifecycle.shutdown`.
 - **Errors.** A message its parser rejects is counted in ``malformed_messages``; an
   exception of our own code while tracking is logged with its traceback and counted in
   ``internal_errors``; both counts go into each summary.
@@ -50,7 +60,8 @@ from pam_hybrid_control.recording.record import ThrowRecord
 from pam_hybrid_msgs_py.wire import PAM_CHANNELS, mpa_from_pa
 
 __all__ = ["Role", "Received", "MalformedMessage", "UndecodableMessage", "ClosedThrow",
-           "ThrowLifecycle", "PLAN_WAIT", "FLUSH_PERIOD", "WARNING_INTERVAL"]
+           "ThrowLifecycle", "PLAN_WAIT", "FLUSH_PERIOD", "WARNING_INTERVAL",
+           "CLOCK_STALL_LIMIT"]
 
 # A started event whose plan has not arrived after this long is tracked without the
 # pressure side of the plan (if the reference is there) or dropped.
@@ -61,6 +72,11 @@ FLUSH_PERIOD = 0.5  # s
 # A warning repeated at the streams' rate (malformed messages, internal errors) is
 # logged at most this often; every occurrence is counted.
 WARNING_INTERVAL = 5.0  # s
+# A throw is closed when the monitor's clock has not moved for this long in wall time: a
+# simulated clock stops when its plant dies (a lockstep plant waits on a silent planner
+# for command_timeout only, then goes on at its pace). Long enough that a plant process
+# starved by a busy machine is not taken for a dead one.
+CLOCK_STALL_LIMIT = 5.0  # s of wall time
 # Throw ids remembered as done, so that their replayed started events are ignored.
 DONE_MEMORY = 100
 
@@ -105,8 +121,8 @@ class Received:
     rad/s, effort N m or NaN); PAM_PRESSURE and PRESSURE_COMMAND (stamp s, MPa);
     MOTOR_COMMAND (stamp s, N m); PLAN_REFERENCE and PLAN_PAM the
     ``pam_hybrid_msgs_py.parse_trajectory`` dict (pressures in Pa); PLAN_EVENTS the
-    event dict; DIAGNOSTICS the plant counters
-    (:func:`~pam_hybrid_control.analysis.tracking.counters_from_status`) or None. It
+    event dict; DIAGNOSTICS (stamp s of plant time, the plant counters of
+    :func:`~pam_hybrid_control.analysis.tracking.counters_from_status`) or None. It
     raises :class:`MalformedMessage` (or :class:`UndecodableMessage`) for a bad message
     and is called at most once successfully (most stream messages between throws only
     pass through the pre-roll and are never parsed).
@@ -161,14 +177,21 @@ class _OpenThrow:
     flushed_at: float = -math.inf  # s
     abort: _Abort | None = None  # the planner's abort, its last samples still to come
     newest_joint_stamp: float = -math.inf  # s, plant time of the newest joint state taken
+    newest_status_stamp: float = -math.inf  # s, plant time of the newest diagnostics taken
+    baseline_stamp: float = -math.inf  # s, plant time of the status the counters start at
 
 
 @dataclass
 class _Pending:
     event: dict[str, Any]
-    since: float  # s
+    since: float | None  # s; None: heard before the clock was set
     item: Received
     later_events: list[str] = field(default_factory=list)  # e.g. finished before the plan
+
+
+def _clock_set(now: float) -> bool:
+    """False for a clock that reads 0: a ROS clock on sim time before its first /clock."""
+    return now > 0.0
 
 
 def _ended_before(event: dict[str, Any], now: float) -> bool:
@@ -213,9 +236,11 @@ class ThrowLifecycle:
         self._pending: _Pending | None = None
         self._pre_roll: deque[Received] = deque()
         self._latest_plan: dict[Role, tuple[Received, dict[str, Any]]] = {}
-        self._latest_counters: dict[str, int] | None = None
+        # The newest plant status (stamp s, counters); None: the plant reported none yet.
+        self._latest_status: tuple[float, dict[str, float]] | None = None
         self._done_ids: deque[str] = deque(maxlen=DONE_MEMORY)
         self._warned_at: dict[str, float] = {}
+        self._clock_moved: tuple[float, float] | None = None  # (clock s, wall s) it last moved
         self.malformed_messages = 0
         self.internal_errors = 0
 
@@ -259,8 +284,14 @@ class ThrowLifecycle:
         if self._pending is not None and item.role in _PLANS:
             self._try_open(now)
 
-    def on_timer(self, now: float) -> None:
-        """Open a pending throw whose plan came or close one that ended; flush the record."""
+    def on_timer(self, now: float, wall: float | None = None) -> None:
+        """Open a pending throw whose plan came or close one that ended; flush the record.
+
+        ``wall`` [s] is a steady wall clock (any origin): with it, a throw is closed when
+        ``now`` stood still for :data:`CLOCK_STALL_LIMIT` s of it. None: ``now`` is a wall
+        clock itself (no simulated time), nothing to watch."""
+        if wall is not None:
+            self._watch_clock(now, wall)
         if self._pending is not None:
             self._try_open(now)
         self._check_end(now)
@@ -283,6 +314,16 @@ class ThrowLifecycle:
                              level=self._log.error)
 
     # ---------------------------------------------------------------- helpers
+    def _watch_clock(self, now: float, wall: float) -> None:
+        """Close the open throw if the clock has not moved for CLOCK_STALL_LIMIT of wall."""
+        if self._clock_moved is None or now != self._clock_moved[0]:
+            self._clock_moved = (now, wall)
+            return
+        still = wall - self._clock_moved[1]
+        if self._throw is not None and still >= CLOCK_STALL_LIMIT:
+            self._close(END_TIMEOUT, f"the clock stood still at {now:.3f} s for {still:.1f} s "
+                        "of wall time (its plant stopped?)")
+
     def _warn_throttled(self, key: str, text: str, now: float,
                         level: Callable[[str], object] | None = None) -> None:
         last = self._warned_at.get(key)
@@ -300,7 +341,8 @@ class ThrowLifecycle:
             return
         if item.role is Role.DIAGNOSTICS:
             if content is not None:
-                self._latest_counters = content
+                if self._latest_status is None or content[0] >= self._latest_status[0]:
+                    self._latest_status = content
         else:
             self._latest_plan[item.role] = (item, content)
 
@@ -341,7 +383,14 @@ class ThrowLifecycle:
         elif role is Role.MOTOR_COMMAND:
             tracker.add_motor_command(*item.content)
         elif role is Role.DIAGNOSTICS and item.content is not None:
-            tracker.add_counters(item.content)
+            stamp, counters = item.content
+            if stamp < tracker.plan.start_time:
+                if stamp > throw.baseline_stamp:  # from before the throw, heard late
+                    throw.baseline_stamp = stamp
+                    tracker.set_baseline_counters(counters)
+            else:
+                throw.newest_status_stamp = max(throw.newest_status_stamp, stamp)
+                tracker.add_counters(counters)
 
     def _on_event(self, item: Received, now: float) -> None:
         try:
@@ -386,16 +435,19 @@ class ThrowLifecycle:
                     now: float) -> None:
         if throw_id in self._done_ids or self.open_throw_id == throw_id:
             return  # a replay (transient local) of a throw already handled
-        if _ended_before(event, now):
+        if _clock_set(now) and _ended_before(event, now):
             # A replay for a monitor (re)started after that throw ended: nothing of it is
             # left to record (it would only make an empty duplicate record).
-            self._log.info(f"ignored the started event of throw {throw_id}: "
-                           "it ended before this monitor heard of it")
+            self._log.info(f"ignored the started event of throw {throw_id}: it ended "
+                           f"before this monitor heard of it (at {now:.3f} s)")
             self.mark_done(throw_id)
             return
         if self._throw is not None:
             self._close(END_ABORTED, f"superseded by throw {throw_id}")
-        self._pending = _Pending(event, now, item)
+        if not _clock_set(now):
+            self._log.info(f"throw {throw_id} heard before this monitor's clock was set "
+                           "(use_sim_time without /clock yet?): judged once it is")
+        self._pending = _Pending(event, now if _clock_set(now) else None, item)
         self._try_open(now)
 
     def _matching_plan(self, role: Role, start: float, period: float) -> dict[str, Any] | None:
@@ -412,8 +464,10 @@ class ThrowLifecycle:
     def _try_open(self, now: float) -> None:
         """Open the pending throw once its plan is here (or give up after PLAN_WAIT)."""
         pending = self._pending
-        if pending is None:
+        if pending is None or not _clock_set(now):
             return
+        if pending.since is None:  # heard before the clock was set: waits from now on
+            pending.since = now
         event = pending.event
         throw_id = str(event.get("throw_id"))
         try:
@@ -447,9 +501,11 @@ class ThrowLifecycle:
 
     def _open(self, plan: ThrowPlan, pending: _Pending, now: float) -> None:
         tracker = ThrowTracker(plan, tau_motor_max=self._setting("model.tau_motor_max"))
-        tracker.set_baseline_counters(self._latest_counters)
+        if self._latest_status is not None:
+            tracker.set_baseline_counters(self._latest_status[1])
         record = self._open_record(plan, pending.event)
-        self._throw = _OpenThrow(tracker, record)
+        self._throw = _OpenThrow(tracker, record, baseline_stamp=(
+            self._latest_status[0] if self._latest_status is not None else -math.inf))
         # The plan messages first (they may predate the pre-roll), then the buffer
         # in arrival order, then the started event itself. Buffered plans and events
         # of other throws (e.g. transient-local replays of old ones) stay out.
@@ -496,7 +552,11 @@ class ThrowLifecycle:
                     now >= throw.abort.heard_at + close_delay:
                 self._close(END_ABORTED)
         elif throw.finished:
-            if throw.closable_at is None and (throw.tracker.has_step(plan.horizon) or late):
+            # The plant's counters up to the end too, from a plant that reports them.
+            counted = self._latest_status is None or \
+                throw.newest_status_stamp >= plan.end_time
+            if throw.closable_at is None and (
+                    (throw.tracker.has_step(plan.horizon) and counted) or late):
                 throw.closable_at = now
             if throw.closable_at is not None and now >= throw.closable_at + close_delay:
                 self._close(END_FINISHED)

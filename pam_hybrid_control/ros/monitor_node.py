@@ -10,12 +10,20 @@ ROS:
 - publishes ``tracking/error`` for every joint state aligned with the plan;
 - finalises each closed throw's record (:mod:`pam_hybrid_control.recording.record`, with
   the files of :mod:`pam_hybrid_control.analysis.tracking_files`) in a worker thread so
-  that streams keep flowing, then serves its summary (with ``record_path``) on
-  ``~/last_summary``;
+  that streams keep flowing, then serves its summary (with ``record_dir`` and
+  ``record_path``, absolute) on ``~/last_summary`` and publishes its outcome figures
+  (:mod:`pam_hybrid_control.analysis.outcome`) as key/values on ``tracking/summary``;
 - on SIGTERM/SIGINT mid-throw the throw is closed as ``stopped`` and its record
   finalised (``complete: false``, bag closed and readable) before the process exits; at
   startup, records left ``.partial`` by a killed monitor are salvaged (see
   :func:`pam_hybrid_control.recording.record.recover_partials`).
+
+Time: every time the monitor uses (``close_delay``, ``end_margin``, ``pre_roll``, the
+lifecycle's clock, the log times in the bag, the stamp of what it publishes) is the
+node's ROS clock, so with ``use_sim_time: true`` it follows a lockstep plant's
+``/clock``. Its timer runs on the steady clock, so that a stopped simulated clock (a dead
+plant) is noticed: the lifecycle's one wall-clock wait
+(:data:`~pam_hybrid_control.analysis.throw_lifecycle.CLOCK_STALL_LIMIT`).
 
 A record that cannot be written (unwritable folder, full disk) is logged once and
 dropped; tracking and summaries go on, the summary then carries ``record_path: null``
@@ -29,15 +37,18 @@ import json
 import math
 import queue
 import threading
-import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockChange, ClockType, JumpThreshold, TimeJump
+from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message, serialize_message
 
+from pam_hybrid_control.analysis.outcome import outcome
 from pam_hybrid_control.analysis.throw_lifecycle import (
     ClosedThrow,
     MalformedMessage,
@@ -68,8 +79,10 @@ from pam_hybrid_msgs_py import (
     SERVICE_QOS,
     TOPICS,
     TRACKING_ERROR,
+    TRACKING_SUMMARY,
     MessageError,
     Topic,
+    from_time,
     joint_state_msg,
     parse_event,
     parse_joint_state,
@@ -78,13 +91,18 @@ from pam_hybrid_msgs_py import (
     parse_pressure,
     parse_trajectory,
     recorder_qos,
+    status_array_msg,
     to_json,
 )
 
-TIMER_PERIOD = 0.05  # s: how often open throws are checked for their end
+TIMER_PERIOD = 0.05  # s of wall time: how often open throws are checked for their end
+# A jump of the ROS clock this large is logged (the first /clock under use_sim_time, a
+# restarted lockstep plant); a lockstep plant's clock otherwise moves one tick at a time.
+LOGGED_CLOCK_JUMP = 1.0  # s
 # Bound on the messages taken per topic at shutdown (a reader keeps at most 100).
 DRAIN_LIMIT = 1000
 NO_SUMMARY = "no throw recorded yet"
+WRITER_JOIN_TIMEOUT = 60.0  # s of wall time: how long shutdown waits for the last records
 
 
 def _joint_state(msg: Any) -> tuple[float, float, float, float]:
@@ -94,8 +112,9 @@ def _joint_state(msg: Any) -> tuple[float, float, float, float]:
     return stamp, theta, theta_dot, effort
 
 
-def _plant_counters(msg: Any) -> dict[str, int] | None:
-    return counters_from_status(parse_plant_status(msg))
+def _plant_counters(msg: Any) -> tuple[float, dict[str, float]] | None:
+    counters = counters_from_status(parse_plant_status(msg))
+    return None if counters is None else (from_time(msg.header.stamp), counters)
 
 
 # Each subscribed topic: its role in the lifecycle and the parser of its content.
@@ -144,6 +163,12 @@ class MonitorNode(Node):
         # One lock for the lifecycle and the summary: data callbacks, timer, service,
         # writer thread and close() may run on different threads.
         self._lock = threading.RLock()
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        jump_ns = int(LOGGED_CLOCK_JUMP * 1e9)
+        self._jump_handle = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=Duration(nanoseconds=jump_ns),
+                          min_backward=Duration(nanoseconds=-jump_ns)),
+            post_callback=self._on_clock_jump)
         data_group = MutuallyExclusiveCallbackGroup()
         self._last_summary: dict[str, Any] | None = None
         self._record_error_logged = False
@@ -151,13 +176,15 @@ class MonitorNode(Node):
         self._error_pub = self.create_publisher(TRACKING_ERROR.type, TRACKING_ERROR.name,
                                                 TRACKING_ERROR.qos)
         self._error_topic = self.resolve_topic_name(TRACKING_ERROR.name)
+        self._summary_pub = self.create_publisher(TRACKING_SUMMARY.type, TRACKING_SUMMARY.name,
+                                                  TRACKING_SUMMARY.qos)
         self._lifecycle = ThrowLifecycle(self._store.get, self._open_record,
                                          self._publish_error, self._jobs.put, self.get_logger())
         self._worker = threading.Thread(target=self._finalise_loop, name="record-writer",
                                         daemon=True)
         self._worker.start()
 
-        record_dir = self._store.get("record_dir")
+        record_dir = self._record_dir()
         for path in recover_partials(record_dir, self.get_logger().warning):
             self.get_logger().warning(f"salvaged an interrupted record: {path}")
             try:  # done: its replayed (transient-local) started event must not reopen it
@@ -181,18 +208,37 @@ class MonitorNode(Node):
                 # No QoS-event handlers: each is one more entity in every wait of the
                 # executor, which wakes ~500 times a second for the plant's streams.
                 event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False)))
-        self.create_timer(TIMER_PERIOD, self._on_timer, callback_group=data_group)
+        self.create_timer(TIMER_PERIOD, self._on_timer, callback_group=data_group,
+                          clock=self._steady)
         self.create_service(LAST_SUMMARY.type, LAST_SUMMARY.name, self._on_last_summary,
                             qos_profile=SERVICE_QOS,
                             callback_group=MutuallyExclusiveCallbackGroup())
         self.get_logger().info(
-            f"monitor up: records in '{record_dir}', end margin "
+            f"monitor up: records in {record_dir}, end margin "
             f"{self._store.get('end_margin'):g} s, pre-roll {self._store.get('pre_roll'):g} s")
 
     # ------------------------------------------------------------------ helpers
 
+    def _now_ns(self) -> int:
+        """The node's ROS clock [ns]: simulated time under ``use_sim_time``."""
+        return self.get_clock().now().nanoseconds
+
     def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
+        return self._now_ns() * 1e-9
+
+    def _on_clock_jump(self, jump: TimeJump) -> None:
+        if jump.clock_change == ClockChange.ROS_TIME_ACTIVATED:
+            self.get_logger().info("use_sim_time on: the monitor's clock follows /clock")
+        elif jump.clock_change == ClockChange.ROS_TIME_DEACTIVATED:
+            self.get_logger().info("use_sim_time off: the monitor's clock is system time")
+        else:
+            self.get_logger().info(f"the ROS clock jumped {jump.delta.nanoseconds * 1e-9:+.3f} s "
+                                   f"to {self._now():.3f} s")
+
+    def _record_dir(self) -> Path:
+        """The ``record_dir`` parameter as an absolute path (relative: to the working
+        folder of the monitor process)."""
+        return Path(self._store.get("record_dir")).resolve()
 
     def _log_record_error(self, text: str) -> None:
         # Logged once while the folder stays unwritable; again after a success.
@@ -205,7 +251,7 @@ class MonitorNode(Node):
             self.get_logger().debug(text)
 
     def _open_record(self, plan: ThrowPlan, started: dict[str, Any]) -> ThrowRecord:
-        record = ThrowRecord(self._store.get("record_dir"), plan.mode, started=started,
+        record = ThrowRecord(self._record_dir(), plan.mode, started=started,
                              log=self._log_record_error)
         for topic in TOPICS:
             record.add_topic(self.resolve_topic_name(topic.name), topic.type_name,
@@ -216,14 +262,17 @@ class MonitorNode(Node):
         error = joint_state_msg(sample.stamp, sample.error_theta, sample.error_theta_dot, 0.0)
         error.effort = []
         self._error_pub.publish(error)
-        return self._error_topic, serialize_message(error), time.time_ns()
+        return self._error_topic, serialize_message(error), self._now_ns()
 
     # --------------------------------------------------------------- callbacks
 
     def _on_message(self, topic: Topic, role: Role, parse: Callable[[Any], Any], name: str,
                     data: bytes, info: dict[str, Any]) -> None:
-        received = int(info.get("received_timestamp") or time.time_ns())
-        published = int(info.get("source_timestamp") or received)
+        # Log time: the ROS clock at the take (pre_roll counts on it). Publish time: the
+        # DDS source stamp, which is system time, so only when the ROS clock is too.
+        received = self._now_ns()
+        published = received if self.get_clock().ros_time_is_active else \
+            int(info.get("source_timestamp") or received)
         data = bytes(data)
         item = Received(role, name, data, received, published,
                         functools.partial(_content, topic.type, parse, data))
@@ -232,7 +281,7 @@ class MonitorNode(Node):
 
     def _on_timer(self) -> None:
         with self._lock:
-            self._lifecycle.on_timer(self._now())
+            self._lifecycle.on_timer(self._now(), self._steady.now().nanoseconds * 1e-9)
 
     def _finalise_loop(self) -> None:
         while True:
@@ -248,8 +297,9 @@ class MonitorNode(Node):
                 self._jobs.task_done()
 
     def _finalise(self, closed: ClosedThrow) -> None:
-        summary, files = tracking_files(closed.summary, closed.rows)
         record = closed.record
+        summary, files = tracking_files(dict(closed.summary, record_dir=str(record.record_dir)),
+                                        closed.rows)
         path = record.finalise(summary, files)
         if path is not None:
             summary = dict(record.written_summary or summary)
@@ -260,6 +310,13 @@ class MonitorNode(Node):
             if path is not None:
                 self._record_error_logged = False  # a later failure is news again
             self._last_summary = summary
+        self._publish_outcome(summary)
+
+    def _publish_outcome(self, summary: dict[str, Any]) -> None:
+        figures = outcome(summary)
+        self._summary_pub.publish(status_array_msg(
+            MONITOR_NODE, figures.level, figures.message, figures.values,
+            summary.get("start_time") or 0.0, hardware_id=str(summary.get("throw_id"))))
 
     def _on_last_summary(self, request: Any, response: Any) -> Any:
         with self._lock:
@@ -283,7 +340,13 @@ class MonitorNode(Node):
         with self._lock:
             self._lifecycle.shutdown()
         self._jobs.put(None)
-        self._worker.join(timeout=60.0)
+        self._worker.join(timeout=WRITER_JOIN_TIMEOUT)
+        if self._worker.is_alive():
+            self.get_logger().warning(
+                f"monitor stopped with a record still being written (not done in "
+                f"{WRITER_JOIN_TIMEOUT:g} s); records in {self._record_dir()}")
+        else:
+            self.get_logger().info(f"monitor stopped; records in {self._record_dir()}")
 
     @property
     def last_summary(self) -> dict[str, Any] | None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import pytest
 
 from pam_hybrid_control.analysis.throw_lifecycle import (
+    CLOCK_STALL_LIMIT,
     FLUSH_PERIOD,
     PLAN_WAIT,
     MalformedMessage,
@@ -344,6 +345,130 @@ def test_shutdown_stops_the_open_throw_and_a_pending_abort_keeps_its_reason():
     assert monitor.summaries()[1]["aborted_reason"] == "operator"
     monitor.lifecycle.shutdown()  # nothing open: nothing happens
     assert len(monitor.closed) == 2
+
+
+def test_a_throw_on_simulated_time_closes_on_that_clock_however_long_the_wall_takes():
+    # A lockstep plant's clock may run far from the wall clock, slower or faster: the
+    # close_delay and end_margin count on the clock given as `now`, never on `wall`.
+    monitor = Monitor()
+    monitor.run_throw(START)
+    monitor.event("finished", END)
+    wall = 5000.0
+    for i in range(40):  # the simulated clock creeps: 40 wall steps of 1 s, 2 ms each
+        monitor.lifecycle.on_timer(END + 0.002 * i, wall=wall + i)
+    assert not monitor.closed  # 0.078 s of simulated time: close_delay not over
+    monitor.lifecycle.on_timer(END + 0.1, wall=wall + 40)
+    summary, = monitor.summaries()
+    assert summary["end_reason"] == "finished" and summary["complete"] is True
+
+
+def test_a_started_event_heard_before_the_clock_is_set_is_judged_once_it_is():
+    # A monitor on sim time reads 0 until the first /clock; transient-local replays come
+    # at once: an old throw's must not be opened (and closed as an empty record).
+    monitor = Monitor()
+    monitor.plan(0.0, throw="old", start=START - 50.0)
+    monitor.event("started", 0.0, throw="old", start=START - 50.0)
+    monitor.lifecycle.on_timer(0.0, wall=0.0)
+    assert monitor.lifecycle.pending_throw_id == "old" and not monitor.records
+    assert any("before this monitor's clock was set" in t for t in monitor.log.of("info"))
+    monitor.lifecycle.on_timer(START - 1.0, wall=0.05)  # the first /clock came
+    assert monitor.lifecycle.pending_throw_id is None and not monitor.records
+    assert any("ended 49.0 s ago" in text for text in monitor.log.of("info"))
+    # A throw still to come, heard before the clock, opens once the clock is set.
+    monitor = Monitor()
+    monitor.event("started", 0.0)
+    monitor.send(Role.PLAN_REFERENCE, reference(), 0.0, "reference:t1")
+    assert not monitor.records
+    monitor.lifecycle.on_timer(START - 0.5)
+    assert monitor.lifecycle.pending_throw_id == "t1"  # PLAN_WAIT counts from the clock
+    monitor.lifecycle.on_timer(START - 0.5 + PLAN_WAIT)
+    assert monitor.lifecycle.open_throw_id == "t1"
+
+
+def test_a_clock_standing_still_closes_the_throw_after_the_stall_limit_of_wall_time():
+    monitor = Monitor()
+    monitor.run_throw(START)  # the plant dies here: its clock stays at START + N periods
+    wall = 5000.0
+    monitor.lifecycle.on_timer(END, wall=wall)
+    monitor.lifecycle.on_timer(END, wall=wall + 0.99 * CLOCK_STALL_LIMIT)
+    assert not monitor.closed
+    monitor.lifecycle.on_timer(END, wall=wall + CLOCK_STALL_LIMIT)
+    summary, = monitor.summaries()
+    assert summary["end_reason"] == "timeout" and summary["complete"] is False
+    assert "clock stood still" in summary["incomplete_reason"]
+
+
+def test_an_abort_on_a_clock_that_stopped_closes_with_the_planners_reason():
+    monitor = Monitor()
+    monitor.run_throw(START)
+    monitor.event("aborted", END, reason="no joint state for 0.2 s", end_time=END + 1.0)
+    monitor.lifecycle.on_timer(END, wall=0.0)
+    monitor.lifecycle.on_timer(END, wall=CLOCK_STALL_LIMIT)
+    summary, = monitor.summaries()
+    assert summary["end_reason"] == "aborted"
+    assert summary["aborted_reason"] == "no joint state for 0.2 s"
+
+
+def test_a_still_clock_closes_nothing_while_idle_or_when_it_is_the_wall_clock():
+    monitor = Monitor()
+    monitor.lifecycle.on_timer(START - 1.0, wall=0.0)  # idle: nothing to close
+    monitor.lifecycle.on_timer(START - 1.0, wall=2 * CLOCK_STALL_LIMIT)
+    monitor.run_throw(START)
+    monitor.lifecycle.on_timer(START + 0.01, wall=2 * CLOCK_STALL_LIMIT + 1.0)  # it moved
+    monitor.lifecycle.on_timer(START + 0.01, wall=3 * CLOCK_STALL_LIMIT)  # still < limit
+    assert not monitor.closed
+    monitor.lifecycle.on_timer(START + 0.01)  # no wall clock given: nothing watched
+    assert not monitor.closed
+
+
+def test_a_finished_throw_waits_for_the_plants_counters_up_to_its_end():
+    # The plant publishes counter changes at most every 50 ms (and at 2 Hz): the late
+    # commands of the last ticks come in a status stamped after the horizon.
+    monitor = Monitor()
+    counters = {"late_commands": 5, "clock_jumps": 0, "command_timeouts": 0}
+    monitor.send(Role.DIAGNOSTICS, (START - 0.5, counters), START - 0.5, "status:before")
+    monitor.run_throw(START)
+    monitor.send(Role.DIAGNOSTICS, (END - PERIOD, dict(counters, late_commands=6)), END,
+                 "status:mid")
+    monitor.event("finished", END)
+    monitor.lifecycle.on_timer(END + 0.3)
+    assert not monitor.closed  # every sample is in, the counters up to the end are not
+    monitor.send(Role.DIAGNOSTICS, (END + 0.01, dict(counters, late_commands=8)), END + 0.4,
+                 "status:after")
+    monitor.lifecycle.on_timer(END + 0.45)  # close_delay starts
+    monitor.lifecycle.on_timer(END + 0.55)
+    summary, = monitor.summaries()
+    assert summary["complete"] is True and summary["late_commands"] == 3
+    assert summary["timing"] == "degraded" and summary["timing_issues"] == {"late_commands": 3}
+    assert monitor.records[0].labels[-1] == "status:after"
+
+
+def test_a_status_from_before_the_throw_heard_after_it_opened_is_its_baseline():
+    # Discovery may deliver the plant's status after the started event; a replay of an
+    # older status must not move the baseline back.
+    monitor = Monitor()
+    monitor.run_throw(START)
+    monitor.send(Role.DIAGNOSTICS, (START - 0.2, {"late_commands": 4}), START + 0.001, "s1")
+    monitor.send(Role.DIAGNOSTICS, (START - 0.7, {"late_commands": 1}), START + 0.002, "s0")
+    monitor.send(Role.DIAGNOSTICS, (END + 0.01, {"late_commands": 6}), END + 0.01, "s2")
+    monitor.event("finished", END + 0.01)
+    monitor.lifecycle.on_timer(END + 0.02)
+    monitor.lifecycle.on_timer(END + 0.12)
+    summary, = monitor.summaries()
+    assert summary["late_commands"] == 2 and summary["timing"] == "degraded"
+
+
+def test_a_finished_throw_closes_at_end_margin_when_the_plant_stops_reporting():
+    monitor = Monitor(end_margin=0.5)
+    monitor.send(Role.DIAGNOSTICS, (START - 0.5, {"late_commands": 0}), START - 0.5, "status")
+    monitor.run_throw(START)
+    monitor.event("finished", END)
+    monitor.lifecycle.on_timer(END + 0.5)
+    monitor.lifecycle.on_timer(END + 0.51)  # late: close_delay starts
+    monitor.lifecycle.on_timer(END + 0.61)
+    summary, = monitor.summaries()
+    assert summary["end_reason"] == "finished" and summary["samples"] == N + 1
+    assert summary["timing"] == "unknown"  # no status during the throw
 
 
 def test_the_open_record_is_flushed_every_flush_period():
