@@ -59,15 +59,24 @@ def _num(value: Any, fmt: str, scale: float = 1.0) -> str:
     return format(value if scale == 1.0 else value * scale, fmt)
 
 
+def timing_text(summary: dict[str, Any]) -> str:
+    """``timing ok`` | ``timing unknown`` | ``timing degraded (late_commands 3, ...)``:
+    whether the throw ran on time, with the counts that say why not."""
+    issues = summary.get("timing_issues") or {}
+    counts = ", ".join(f"{name} {count}" for name, count in issues.items())
+    return f"timing {summary.get('timing') or 'unknown'}" + (f" ({counts})" if counts else "")
+
+
 def format_throw(result: ThrowResult) -> str:
     """A throw's plan and tracking as readable lines (n/a for what was not measured,
-    e.g. every figure of a throw that ended before its first sample)."""
+    e.g. every figure of a throw that ended before its first sample). The first line
+    says whether the throw is complete and ran on time."""
     plan, s = result.plan, result.summary
     via, fin = s.get("via_error") or {}, s.get("final_error") or {}
     record = s.get("record_path") or f"not written ({s.get('record_error') or 'no record'})"
     return "\n".join([
         f"throw {s.get('throw_id')}: {s.get('mode')} mode, {s.get('execution')}, "
-        f"{'complete' if s.get('complete') else 'INCOMPLETE'}",
+        f"{'complete' if s.get('complete') else 'INCOMPLETE'}, {timing_text(s)}",
         f"  plan: J = {_num(plan.get('cost'), '.4f')} ({plan.get('strategy')}), solved in "
         f"{_num(plan.get('solve_time_s'), '.1f')} s",
         f"  tracking: mean |e_theta| = {_num(s.get('mean_abs_error_theta_rad'), '.3f', 1e3)} "
@@ -200,9 +209,13 @@ def format_demo_table(results: dict[str, ThrowResult]) -> str:
         ("final error theta [rad]", error("final_error", "theta")),
         ("final error theta_dot [rad/s]", error("final_error", "theta_dot")),
         ("complete", lambda r: str(r.summary.get("complete"))),
+        ("timing", lambda r: str(r.summary.get("timing") or "unknown")),
     ]
     modes = list(results)
     lines = [f"{'':32}" + "".join(f"{m:>14}" for m in modes)]
     lines += [f"{label:32}" + "".join(f"{get(results[m]):>14}" for m in modes)
               for label, get in rows]
+    # The counts do not fit a column: one line per throw that did not run on time.
+    lines += [f"{mode}: {timing_text(r.summary)}" for mode, r in results.items()
+              if r.summary.get("timing_issues")]
     return "\n".join(lines)

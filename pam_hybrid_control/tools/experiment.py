@@ -582,9 +582,9 @@ class ExperimentFolder:
 
 def write_results(folder: ExperimentFolder, config: ExperimentConfig,
                   trials: Sequence[dict[str, Any]], rows: Sequence[dict[str, Any]],
-                  error: str | None = None) -> None:
+                  error: str | None = None, wall_time_s: float | None = None) -> None:
     """table.csv, table.md, trials.csv, experiment.json and tracking.png (if any
-    record can be read) into ``folder``."""
+    record can be read) into ``folder``; ``wall_time_s``: how long the run took."""
     folder.write("table.csv", table_csv(rows))
     md = table_markdown(rows)
     if error:
@@ -592,7 +592,8 @@ def write_results(folder: ExperimentFolder, config: ExperimentConfig,
     folder.write("table.md", md)
     folder.write("trials.csv", table_csv(trials, TRIAL_COLUMNS))
     folder.write("experiment.json", to_json({
-        "config": asdict(config), "error": error, "rows": list(rows), "trials": list(trials),
+        "config": asdict(config), "error": error, "wall_time_s": wall_time_s,
+        "rows": list(rows), "trials": list(trials),
         "paper_mean_abs_error_theta_rad": PAPER_MEAN_ERROR_RAD,
         "paper_ff_gains": PAPER_FF_GAINS}, indent=1) + "\n")
     series = figure_series(trials, folder.path)
@@ -694,6 +695,7 @@ def run_experiment(config: ExperimentConfig, as_json: bool = False) -> int:
     )
 
     config.validate()
+    started = time.monotonic()
     env = share_ros_environment()
     # Our own SIGTERM handling (not rclpy's, which would only invalidate the context
     # under a waiting call): the nodes are stopped and the folder written either way.
@@ -725,18 +727,20 @@ def run_experiment(config: ExperimentConfig, as_json: bool = False) -> int:
             signal.signal(signal.SIGTERM, previous)
     trials = runner.trials if runner is not None else []
     rows = aggregate(trials)
-    write_results(folder, config, trials, rows, error)
+    wall_time_s = time.monotonic() - started  # nodes' start and stop included
+    write_results(folder, config, trials, rows, error, wall_time_s=wall_time_s)
     final = folder.finalise()
     if error:
         print(f"pam-hybrid experiment: error: {error} (what was measured is in {final})",
               file=sys.stderr)
+    ending = f"experiment record: {final}\nexperiment wall time: {wall_time_s:.1f} s"
     if as_json:
         print(json_rows(rows))
-        _progress(f"experiment record: {final}")
+        _progress(ending)
     else:
         if rows:
             print(table_text(rows))
-        print(f"\nexperiment record: {final}")
+        print(f"\n{ending}")
     if error:
         return 1
     incomplete = [t for t in trials if not t["complete"]]

@@ -204,7 +204,7 @@ def test_folder_appears_complete_with_tables_and_figure(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == [folder.path.name]
     assert folder.path.name.startswith(".") and not folder.path.name.endswith(".partial")
     X.write_results(folder, X.ExperimentConfig(trials=2, seed=5), trials,
-                    X.aggregate(trials))
+                    X.aggregate(trials), wall_time_s=12.5)
     assert not folder.final.exists()  # nothing under the final name before finalise
     final = folder.finalise()
     assert sorted(p.name for p in tmp_path.iterdir()) == [final.name]
@@ -212,6 +212,7 @@ def test_folder_appears_complete_with_tables_and_figure(tmp_path):
             "throws"} <= {p.name for p in final.iterdir()}
     data = json.loads((final / "experiment.json").read_text())
     assert data["config"]["trials"] == 2 and len(data["rows"]) == 3 and len(data["trials"]) == 5
+    assert data["wall_time_s"] == 12.5
     png = (final / "tracking.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 40000
     with pytest.raises(FileExistsError):
@@ -292,3 +293,7 @@ def test_feedback_halves_the_hardware_like_error_through_the_nodes(tmp_path):
     trials = list(csv.DictReader(open(folder / "trials.csv")))
     assert trials[1]["cached_plan"] == "True"  # planned once, for the first throw
     assert "[2/2] pressure mode, hardware_like, feedback" in result.stderr
+    (wall_line,) = [line for line in result.stderr.splitlines()
+                    if line.startswith("experiment wall time: ")]
+    wall_time_s = json.loads((folder / "experiment.json").read_text())["wall_time_s"]
+    assert wall_line == f"experiment wall time: {wall_time_s:.1f} s" and wall_time_s > 0

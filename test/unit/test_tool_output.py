@@ -32,11 +32,19 @@ def empty_throw() -> ThrowResult:
     return ThrowResult(PLAN_ANSWER, dict(t.summary(), record_path=None, record_error="disk full"))
 
 
-def full_throw() -> ThrowResult:
+QUIET_PLANT = {"late_commands": 0, "clock_jumps": 0, "command_timeouts": 0}
+
+
+def full_throw(plant_at_end: dict | None = None, stale: int = 0) -> ThrowResult:
+    """Every sample measured and finished; the plant's counters at the start are
+    :data:`QUIET_PLANT`, at the end ``plant_at_end`` (default: unchanged)."""
     t = tracker()
+    t.set_baseline_counters(QUIET_PLANT)
     for k in range(HORIZON + 1):
         t.add_joint_state(10.0 + 0.004 * k, 0.1 * k + 0.002, 1.0, 0.0)
         t.add_pressure(10.0 + 0.004 * k, 0.3)
+    t.add_counters(plant_at_end or QUIET_PLANT)
+    t.execution_stats = {"stale_measurements": stale}
     t.close("finished")
     return ThrowResult(PLAN_ANSWER, dict(t.summary(), record_path="/runs/rec"))
 
@@ -44,7 +52,8 @@ def full_throw() -> ThrowResult:
 def test_an_empty_throw_prints_n_a_for_every_figure_it_has_not():
     text = format_throw(empty_throw())
     lines = text.splitlines()
-    assert lines[0] == "throw t1: pressure mode, feedforward, INCOMPLETE"
+    # No plant counters reached the tracker: whether it ran on time is not known.
+    assert lines[0] == "throw t1: pressure mode, feedforward, INCOMPLETE, timing unknown"
     assert "mean |e_theta| = n/a mrad, max n/a mrad over 0 samples" in lines[2]
     assert "via error (measured - target): theta n/a rad, theta_dot n/a rad/s" in lines[3]
     assert "sum P = n/a MPa" in lines[5] and "saturations n/a" in lines[5]
@@ -54,7 +63,7 @@ def test_an_empty_throw_prints_n_a_for_every_figure_it_has_not():
 
 def test_a_full_throw_prints_its_figures():
     lines = format_throw(full_throw()).splitlines()
-    assert lines[0] == "throw t1: pressure mode, feedforward, complete"
+    assert lines[0] == "throw t1: pressure mode, feedforward, complete, timing ok"
     assert lines[1] == "  plan: J = 8.2300 (terminal_burst_0.18), solved in 5.1 s"
     assert "mean |e_theta| = 2.000 mrad, max 2.000 mrad over 5 samples" in lines[2]
     assert "theta +0.0020 rad" in lines[3]
@@ -63,7 +72,23 @@ def test_a_full_throw_prints_its_figures():
     table = format_demo_table({"pressure": full_throw()}).splitlines()
     row = {line[:32].strip(): line[32:].strip() for line in table[1:]}
     assert row["mean |e_theta| [mrad]"] == "2.000" and row["planned sum P [MPa]"] == "25.20"
-    assert row["complete"] == "True"
+    assert row["complete"] == "True" and row["timing"] == "ok"
+    assert table[-1].startswith("timing ")  # no line under the table for a throw on time
+
+
+def test_a_degraded_throw_says_so_with_its_counts_in_one_line():
+    late = full_throw(dict(QUIET_PLANT, late_commands=3, clock_jumps=1), stale=2)
+    header = format_throw(late).splitlines()[0]
+    assert header == ("throw t1: pressure mode, feedforward, INCOMPLETE, timing degraded "
+                      "(late_commands 3, clock_jumps 1, stale_measurements 2)")
+    # Late commands alone leave the throw complete: complete, yet not on time.
+    header = format_throw(full_throw(dict(QUIET_PLANT, late_commands=5))).splitlines()[0]
+    assert header.endswith(", complete, timing degraded (late_commands 5)")
+    table = format_demo_table({"pressure": full_throw(), "torque": late}).splitlines()
+    row = {line[:32].strip(): line[32:].split() for line in table[1:]}
+    assert row["timing"] == ["ok", "degraded"]
+    assert table[-1] == ("torque: timing degraded (late_commands 3, clock_jumps 1, "
+                         "stale_measurements 2)")
 
 
 @pytest.mark.parametrize("argv,ours,ros", [
