@@ -26,6 +26,8 @@ CLIENT_NODE = "pam_hybrid_client"
 START_ATTEMPTS = 3  # reset + plan_throw tries when the planner refuses the start state
 POLL_INTERVAL = 0.2  # s, between two looks at the monitor's summary while a throw runs
 CALL_TIMEOUT = 30.0  # s, for the quick services (reset, last_summary, parameters)
+CANCEL_TIMEOUT = 5.0  # s, to find the planner's cancel service and hear its answer
+PROGRESS_EVENT = "progress"  # the planner's progress while it plans, on plan/events
 
 
 class RosArgumentError(ValueError):
@@ -110,12 +112,26 @@ def _no_check() -> None:
     pass
 
 
+def _cancel_service() -> Any:
+    """The planner's ``~/cancel`` (std_srvs/Trigger) as pam_hybrid_msgs_py names it or,
+    until it does, under the name and type beside ``plan_throw``."""
+    import pam_hybrid_msgs_py
+
+    try:
+        return pam_hybrid_msgs_py.CANCEL
+    except AttributeError:
+        from pam_hybrid_msgs_py import PLAN_THROW, Service
+
+        return Service("~/cancel", PLAN_THROW.type, PLAN_THROW.node)
+
+
 class ThrowClient:
     """An rclpy node that talks to the planner, plant and monitor.
 
     ``alive`` is called while waiting and raises (RuntimeError) when a node the
     caller started has died, so that a wait ends at once instead of at its timeout.
-    rclpy must be initialised (:func:`init_ros`).
+    ``on_progress``, if set, is called with each progress event of the planner (its
+    JSON object) while the client spins. rclpy must be initialised (:func:`init_ros`).
     """
 
     def __init__(self, alive: Callable[[], None] = _no_check) -> None:
@@ -136,6 +152,8 @@ class ThrowClient:
         self.plan_throw = self._client(PLAN_THROW)
         self.reset = self._client(RESET)
         self.last_summary = self._client(LAST_SUMMARY)
+        self.cancel = self._client(_cancel_service())
+        self.on_progress: Callable[[dict[str, Any]], None] | None = None
         self._parameter_clients: dict[str, Any] = {}
         self._parameter_service = parameter_service
         self.set_planner_params = self._parameters_client(PLANNER_NODE)
@@ -174,6 +192,10 @@ class ThrowClient:
             self.malformed_events += 1
             self.node.get_logger().warning(f"ignored a malformed plan event: {err}",
                                            throttle_duration_sec=5.0)
+            return
+        if event["event"] == PROGRESS_EVENT:  # many per throw, often before its id is known
+            if self.on_progress is not None:
+                self.on_progress(event)
             return
         self.events.setdefault(str(event["throw_id"]), {})[str(event["event"])] = event
 
@@ -310,6 +332,14 @@ class ThrowClient:
         # The finished event precedes the monitor's close; take a last look.
         self._rclpy.spin_once(self.node, timeout_sec=0.05)
         return ThrowResult(plan, summary, self.events.get(throw_id, {}).get("finished"))
+
+    def cancel_throw(self, timeout: float = CANCEL_TIMEOUT) -> tuple[bool, str] | None:
+        """Ask the planner to cancel the throw in progress: its (success, message), or
+        None if its cancel service is not there within ``timeout`` s (raises
+        TimeoutError if it does not answer)."""
+        if not self.cancel.wait_for_service(timeout_sec=timeout):
+            return None
+        return self.trigger(self.cancel, timeout)
 
     def close(self) -> None:
         self.node.destroy_node()

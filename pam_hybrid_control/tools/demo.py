@@ -16,7 +16,7 @@ import subprocess
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from pam_hybrid_control.tools.client import ThrowClient, ThrowResult, init_ros
 
@@ -35,21 +35,105 @@ def ros_environment(domain: int | None = None) -> dict[str, str]:
     return env
 
 
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a command stopped by Ctrl-C
+
+
 def request_throw(mode: str | None, timeout: float, ros_args: Sequence[str] = ()) -> int:
     """``pam-hybrid throw``: one throw through the running nodes; prints the summary.
     ``ros_args`` (after ``--ros-args``) say where the nodes are (``-r __ns:=/arm1``)."""
-    init_ros(ros_args)
+    # Ctrl-C is ours (a KeyboardInterrupt), not rclpy's: its handler would shut the
+    # context down before the planner could be told to cancel.
+    init_ros(ros_args, signal_handlers=False)
     client = ThrowClient()
+    try:
+        return run_throw(client, mode, timeout)
+    finally:
+        client.close()
+
+
+def run_throw(client: Any, mode: str | None, timeout: float, progress: TextIO | None = None
+              ) -> int:
+    """One throw through ``client`` (a :class:`ThrowClient`): the planner's progress on
+    ``progress`` (default stderr), the summary on stdout; 0, 1 on an error, or
+    :data:`EXIT_INTERRUPTED` after Ctrl-C, having asked the planner to cancel."""
+    line = ProgressLine(sys.stderr if progress is None else progress)
+    client.on_progress = line.show
     try:
         client.wait_for_nodes(30.0)
         result = client.throw(mode, timeout)
     except (TimeoutError, RuntimeError) as err:
+        line.end()
         print(f"pam-hybrid: error: {err}", file=sys.stderr)
         return 1
-    finally:
-        client.close()
+    except KeyboardInterrupt:
+        line.end()
+        print(f"pam-hybrid: interrupted; {cancel_outcome(client)}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    line.end()
     print(format_throw(result))
     return 0
+
+
+def cancel_outcome(client: Any) -> str:
+    """Ask the planner to cancel; what came of it, as the end of one line."""
+    name = client.service_name(client.cancel)
+    try:
+        answer = client.cancel_throw()
+    except (TimeoutError, RuntimeError) as err:
+        return f"the planner could not be told to cancel ({err})"
+    if answer is None:
+        return f"the planner could not be told to cancel (no service {name})"
+    ok, message = answer
+    if ok:
+        return f"the planner cancelled the throw ({message or name})"
+    return f"the planner did not cancel: {message or 'refused'}"
+
+
+def _field(value: Any, fmt: str) -> str | None:
+    """``value`` formatted, or None if it is missing or not a number (``fmt`` numeric)."""
+    if value is None or value == "" or isinstance(value, bool):
+        return None
+    if fmt and not isinstance(value, int | float):
+        return None
+    try:
+        return format(value, fmt)
+    except ValueError:  # e.g. an iteration count sent as 12.0
+        return None
+
+
+def format_progress(event: dict[str, Any]) -> str:
+    """A planner progress event as one line: ``planning: stage S, start F, iteration I,
+    J = 8.2300, 3.4 s``, leaving out what the event does not carry."""
+    parts = [(label + " " if label else "") + text + unit for label, key, fmt, unit in (
+        ("stage", "stage", "", ""), ("start", "start", "", ""),
+        ("iteration", "iteration", "d", ""), ("J =", "cost", ".4f", ""),
+        ("", "elapsed_s", ".1f", " s"))
+        if (text := _field(event.get(key), fmt)) is not None]
+    return "planning: " + (", ".join(parts) or "...")
+
+
+class ProgressLine:
+    """Progress on one line of ``stream``: rewritten in place on a terminal, one line
+    per update elsewhere (a log file keeps every update)."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self.stream, self.terminal, self.open = stream, stream.isatty(), False
+
+    def show(self, event: dict[str, Any]) -> None:
+        text = format_progress(event)
+        if self.terminal:
+            self.stream.write("\r" + text + "\x1b[K")  # back to the start, clear the rest
+            self.open = True
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def end(self) -> None:
+        """Close the line, so that what follows starts on a line of its own."""
+        if self.open:
+            self.stream.write("\n")
+            self.stream.flush()
+            self.open = False
 
 
 def _num(value: Any, fmt: str, scale: float = 1.0) -> str:

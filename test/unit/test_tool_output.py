@@ -1,5 +1,9 @@
-"""The node tools without nodes: their text output for full and empty throws, and how
-the command line's ROS arguments are split and checked."""
+"""The node tools without nodes: their text output for full and empty throws, how
+the command line's ROS arguments are split and checked, and ``pam-hybrid throw``'s
+progress line and Ctrl-C (with a stand-in for the ROS client)."""
+
+import io
+import os
 
 import numpy as np
 import pytest
@@ -7,7 +11,13 @@ import pytest
 from pam_hybrid_control.analysis.tracking import ThrowPlan, ThrowTracker
 from pam_hybrid_control.tools.cli import main, split_ros_args
 from pam_hybrid_control.tools.client import RosArgumentError, ThrowResult, namespace_arguments
-from pam_hybrid_control.tools.demo import format_demo_table, format_throw
+from pam_hybrid_control.tools.demo import (
+    ProgressLine,
+    format_demo_table,
+    format_progress,
+    format_throw,
+    run_throw,
+)
 
 HORIZON = 4
 PLAN_ANSWER = {"throw_id": "t1", "cost": 8.23, "strategy": "terminal_burst_0.18",
@@ -121,3 +131,117 @@ def test_bad_ros_arguments_are_one_line_and_exit_2(args, needle, capfd):
     err = capfd.readouterr().err  # file descriptor 2: rcl's own lines would show here
     lines = err.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0], err
+
+
+# ------------------------------------------------------- pam-hybrid throw: progress, Ctrl-C
+
+PROGRESS = {"event": "progress", "throw_id": "", "stage": "solve", "start": "terminal_burst",
+            "iteration": 12, "cost": 8.23004, "elapsed_s": 3.42}
+
+
+def read_terminal(master: int) -> str:
+    """All that was written to a pseudo-terminal whose other end is closed."""
+    chunks = []
+    try:
+        while chunk := os.read(master, 4096):
+            chunks.append(chunk)
+    except OSError:  # EIO: everything has been read (Linux)
+        pass
+    os.close(master)
+    return b"".join(chunks).decode()
+
+
+@pytest.mark.parametrize("event,line", [
+    (PROGRESS, "planning: stage solve, start terminal_burst, iteration 12, J = 8.2300, 3.4 s"),
+    ({"event": "progress", "throw_id": "", "iteration": 3, "cost": 41.5},
+     "planning: iteration 3, J = 41.5000"),
+    # What the line cannot show is left out, not shown wrong or raised on.
+    ({"event": "progress", "throw_id": "t1", "iteration": 4.0, "cost": "high",
+      "elapsed_s": True, "stage": ""}, "planning: ..."),
+])
+def test_a_progress_event_is_one_line_of_what_it_carries(event, line):
+    assert format_progress(event) == line
+
+
+def test_progress_rewrites_one_line_on_a_terminal_and_appends_elsewhere():
+    log = io.StringIO()
+    line = ProgressLine(log)
+    line.show(PROGRESS)
+    line.show(dict(PROGRESS, iteration=13))
+    line.end()
+    assert log.getvalue().splitlines() == [format_progress(PROGRESS),
+                                           format_progress(dict(PROGRESS, iteration=13))]
+    master, replica = os.openpty()
+    with os.fdopen(replica, "w") as terminal:
+        line = ProgressLine(terminal)
+        line.show(PROGRESS)
+        line.show(dict(PROGRESS, iteration=13))
+        line.end()
+        line.end()  # closed once only
+    shown = read_terminal(master)
+    assert shown == (f"\r{format_progress(PROGRESS)}\x1b[K"
+                     f"\r{format_progress(dict(PROGRESS, iteration=13))}\x1b[K\r\n")
+
+
+class FakeThrowClient:
+    """What run_throw uses of a ThrowClient: the planner reports progress, then the
+    throw either ends (``result``) or Ctrl-C lands while it runs; ``cancel_answer`` is
+    what the planner's cancel service says (None: no such service, an exception:
+    raised)."""
+
+    cancel = "cancel client"
+
+    def __init__(self, result=None, cancel_answer=None):
+        self.result, self.cancel_answer = result, cancel_answer
+        self.on_progress = None
+        self.cancels = 0
+
+    def service_name(self, client):
+        assert client == self.cancel
+        return "/arm1/pam_planner/cancel"
+
+    def wait_for_nodes(self, timeout):
+        pass
+
+    def throw(self, mode, timeout):
+        self.on_progress(PROGRESS)
+        if self.result is None:
+            raise KeyboardInterrupt
+        return self.result
+
+    def cancel_throw(self):
+        self.cancels += 1
+        if isinstance(self.cancel_answer, Exception):
+            raise self.cancel_answer
+        return self.cancel_answer
+
+
+def test_a_throw_shows_its_progress_and_then_its_summary(capsys):
+    progress = io.StringIO()
+    client = FakeThrowClient(result=full_throw())
+    assert run_throw(client, "pressure", 10.0, progress) == 0
+    assert progress.getvalue() == format_progress(PROGRESS) + "\n"
+    out = capsys.readouterr()
+    assert out.out == format_throw(full_throw()) + "\n" and out.err == ""
+    assert client.cancels == 0
+
+
+@pytest.mark.parametrize("answer,told", [
+    ((True, "cancelled while planning"),
+     "the planner cancelled the throw (cancelled while planning)"),
+    ((False, "no throw to cancel"), "the planner did not cancel: no throw to cancel"),
+    (None, "the planner could not be told to cancel (no service /arm1/pam_planner/cancel)"),
+    (TimeoutError("no answer from /arm1/pam_planner/cancel within 5 s"),
+     "the planner could not be told to cancel (no answer from /arm1/pam_planner/cancel "
+     "within 5 s)"),
+])
+def test_ctrl_c_asks_the_planner_to_cancel_and_exits_130_in_one_line(answer, told, capsys):
+    master, replica = os.openpty()
+    with os.fdopen(replica, "w") as terminal:
+        client = FakeThrowClient(cancel_answer=answer)
+        assert run_throw(client, None, 10.0, terminal) == 130
+    shown = read_terminal(master)
+    assert client.cancels == 1
+    assert shown.endswith("\x1b[K\r\n")  # the progress line is closed before the message
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"pam-hybrid: interrupted; {told}"]
