@@ -2,16 +2,27 @@
 started under ``-r __ns:=/arm1`` are driven through a whole throw by the tool given
 the same namespace (``--namespace`` or ``--ros-args -r __ns:=``)."""
 
+import copy
 import json
 import re
+import signal
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 import yaml
+from rclpy.qos import DurabilityPolicy
 
-from pam_hybrid_msgs_py import LAST_SUMMARY, MONITOR_NODE, PLAN_THROW, PLANNER_NODE, RESET
+from pam_hybrid_msgs_py import (
+    LAST_SUMMARY,
+    MONITOR_NODE,
+    PLAN_EVENTS,
+    PLAN_THROW,
+    PLANNER_NODE,
+    RESET,
+)
 from pam_hybrid_testing.ros_harness import NodeProcess, ros_env
 
 NAMESPACE = "/arm1"
@@ -65,12 +76,16 @@ def thrown_record(result: subprocess.CompletedProcess, records: Path) -> dict:
     its output reports a complete pressure-mode throw."""
     assert result.returncode == 0, result.stderr[-3000:]
     first, *_ = result.stdout.splitlines()
-    assert re.fullmatch(r"throw \S+: pressure mode, feedforward, complete", first), first
+    header = re.fullmatch(r"throw \S+: pressure mode, feedforward, complete, (timing \w+).*",
+                          first)
+    assert header, first
     (record_line,) = [line for line in result.stdout.splitlines()
                       if line.startswith("  record: ")]
     record = Path(record_line.removeprefix("  record: "))
     assert record.parent == records.resolve()  # the namespaced monitor's own folder
-    return json.loads((record / "summary.json").read_text())
+    summary = json.loads((record / "summary.json").read_text())
+    assert header.group(1) == f"timing {summary['timing']}"  # the record's own verdict
+    return summary
 
 
 def test_throw_with_namespace_reaches_the_namespaced_nodes(namespaced_nodes):
@@ -86,3 +101,38 @@ def test_throw_with_ros_args_namespace_reaches_the_namespaced_nodes(namespaced_n
     summary = thrown_record(pam_hybrid("throw", "--timeout", "300", "--ros-args",
                                        "-r", f"__ns:={NAMESPACE}"), records)
     assert summary["complete"]
+
+
+def test_ctrl_c_mid_throw_exits_130_and_tells_the_planner_if_it_serves_cancel(
+        namespaced_nodes, ros_client):
+    """SIGINT while the throw streams: the tool leaves its real ROS wait, asks the
+    namespaced planner's cancel service (or says it could not) in one line, exits 130."""
+    procs, _ = namespaced_nodes
+    # Volatile: not the kept events of earlier throws, whose "started" would come at once.
+    qos = copy.copy(PLAN_EVENTS.qos)
+    qos.durability = DurabilityPolicy.VOLATILE
+    events = replace(PLAN_EVENTS, name=f"{NAMESPACE}/{PLAN_EVENTS.name}", qos=qos)
+    ros_client.subscribe(events)
+    ros_client.wait_for_publishers(events)
+    throw = subprocess.Popen(
+        [sys.executable, "-m", "pam_hybrid_control.tools.cli", "throw", "--namespace",
+         NAMESPACE.lstrip("/"), "--timeout", "300"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ros_env())
+    try:
+        ros_client.wait_for_messages(
+            events, timeout=300.0, process=procs["planner"],
+            predicate=lambda msg: json.loads(msg.data).get("event") == "started")
+        throw.send_signal(signal.SIGINT)
+        out, err = throw.communicate(timeout=60)
+    finally:
+        if throw.poll() is None:
+            throw.kill()
+            throw.communicate()
+    cancel = f"{NAMESPACE}/{PLANNER_NODE}/cancel"
+    served = cancel in dict(ros_client.node.get_service_names_and_types())
+    told = ("the planner cancelled the throw" if served
+            else f"the planner could not be told to cancel (no service {cancel})")
+    assert throw.returncode == 130, err[-3000:]
+    lines = [line for line in err.splitlines() if not line.startswith("planning: ")]
+    assert len(lines) == 1 and lines[0].startswith(f"pam-hybrid: interrupted; {told}"), err
+    assert out == ""
