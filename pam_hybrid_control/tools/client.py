@@ -131,7 +131,8 @@ class ThrowClient:
     ``alive`` is called while waiting and raises (RuntimeError) when a node the
     caller started has died, so that a wait ends at once instead of at its timeout.
     ``on_progress``, if set, is called with each progress event of the planner (its
-    JSON object) while the client spins. rclpy must be initialised (:func:`init_ros`).
+    JSON object) heard while a plan_throw call waits. rclpy must be initialised
+    (:func:`init_ros`).
     """
 
     def __init__(self, alive: Callable[[], None] = _no_check) -> None:
@@ -154,6 +155,7 @@ class ThrowClient:
         self.last_summary = self._client(LAST_SUMMARY)
         self.cancel = self._client(_cancel_service())
         self.on_progress: Callable[[dict[str, Any]], None] | None = None
+        self._planning = False  # a plan_throw call waits for its answer
         self._parameter_clients: dict[str, Any] = {}
         self._parameter_service = parameter_service
         self.set_planner_params = self._parameters_client(PLANNER_NODE)
@@ -194,7 +196,9 @@ class ThrowClient:
                                            throttle_duration_sec=5.0)
             return
         if event["event"] == PROGRESS_EVENT:  # many per throw, often before its id is known
-            if self.on_progress is not None:
+            # Only while our request plans: the topic keeps its last events for late
+            # joiners, and a past plan's progress is not this one's.
+            if self.on_progress is not None and self._planning:
                 self.on_progress(event)
             return
         self.events.setdefault(str(event["throw_id"]), {})[str(event["event"])] = event
@@ -307,7 +311,11 @@ class ThrowClient:
             self.set_parameters(PLANNER_NODE, {"task.mode": mode})
         for attempt in range(START_ATTEMPTS):
             self.reset_arm()
-            ok, message = self.trigger(self.plan_throw, timeout)
+            self._planning = True
+            try:
+                ok, message = self.trigger(self.plan_throw, timeout)
+            finally:
+                self._planning = False
             # A start-state refusal right after a reset is a race with samples in
             # flight, not a verdict on the arm: reset and ask again.
             if ok or "start state" not in message or attempt == START_ATTEMPTS - 1:
