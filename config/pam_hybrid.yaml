@@ -72,9 +72,9 @@ pam_planner:
       w_range: 1.0e+5              # movable-range penalty, per rad^2 s
     solver:                        # box-constrained iLQG and its cold start (docs/planner.md)
       smoothing_force: 1.0         # N, eps_F: softplus width of the planned force clamp [assumed]
-      max_iterations: 1000         # iLQG iterations per solve
+      max_iterations: 2000         # iLQG iterations per solve (a torque-mode final takes ~1000)
       tolerance: 1.0e-7            # relative cost change that ends a final solve
-      stage_tolerance: 1.0e-7      # relative cost change that ends an intermediate solve
+      stage_tolerance: 1.0e-4      # relative cost change that ends a continuation stage (the last is solved to `tolerance`)
       ranking_tolerance: 1.0e-4    # relative cost change that ends a burst-ranking solve
       gradient_tolerance: 1.0e-5   # ends a solve when the feed-forward step is this small
       starts:                      # cold-start families, all solved, cheapest plan kept

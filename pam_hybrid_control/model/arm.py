@@ -125,13 +125,13 @@ def planner_force_law(arm: ArmModel, width: float) -> ForceLaw:
 # Muscle
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def contraction(theta: float, arm: ArmModel) -> float:
     """Contraction rate alpha [-] at joint angle theta [rad] (eq. 5)."""
     return arm.pulley_radius * (theta - arm.theta_natural) / arm.pam_length
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def affine_force(pressure: float, theta: float, arm: ArmModel):
     """Eq. (2): F_lin [N] and its partials dF/dP [N/MPa], dF/dtheta [N/rad].
 
@@ -158,7 +158,7 @@ def affine_force(pressure: float, theta: float, arm: ArmModel):
     return force, d_pressure, d_theta
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def muscle_force(pressure: float, theta: float, arm: ArmModel, law: ForceLaw):
     """PAM force F [N] under ``law`` with partials dF/dP, dF/dtheta.
 
@@ -180,12 +180,13 @@ def muscle_force(pressure: float, theta: float, arm: ArmModel, law: ForceLaw):
     elif z < -700.0:
         force, slope = 0.0, 0.0
     else:
-        force = law.width * math.log1p(math.exp(z))
-        slope = 1.0 / (1.0 + math.exp(-z))
+        e = math.exp(z)  # one exponential for the value and the slope
+        force = law.width * math.log1p(e)
+        slope = e / (1.0 + e)
     return force, slope * d_p, slope * d_th
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pam_torque(pressure: float, theta: float, arm: ArmModel, law: ForceLaw):
     """PAM joint torque tau_p = r F [N m] (eq. 1) with partials d/dP, d/dtheta."""
     force, d_p, d_th = muscle_force(pressure, theta, arm, law)
@@ -193,14 +194,14 @@ def pam_torque(pressure: float, theta: float, arm: ArmModel, law: ForceLaw):
     return r * force, r * d_p, r * d_th
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def threshold_pressure(theta: float, arm: ArmModel) -> float:
     """Pressure [MPa] below which the muscle gives no force at angle theta."""
     f_lin0, d_p, _ = affine_force(0.0, theta, arm)
     return -f_lin0 / d_p
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def lag_time_constant(pressure: float, p_ref: float, arm: ArmModel) -> float:
     """t_c [s] of the valve lag: filling when the command exceeds the pressure."""
     return arm.tau_fill if p_ref > pressure else arm.tau_vent
@@ -210,66 +211,73 @@ def lag_time_constant(pressure: float, p_ref: float, arm: ArmModel) -> float:
 # Continuous dynamics
 
 
-@njit(cache=True)
-def rates(theta: float, theta_dot: float, pressure: float, p_ref: float, tau_m: float,
-          t_c: float, arm: ArmModel, law: ForceLaw):
-    """f(x, u) as three scalars (theta_dot, theta_ddot, P_dot), t_c held fixed.
+@njit(cache=True, nogil=True)
+def rates_and_partials(theta: float, theta_dot: float, pressure: float, p_ref: float,
+                       tau_m: float, t_c: float, arm: ArmModel, law: ForceLaw):
+    """f(x, u) with t_c held fixed, and the partials of theta_ddot, as six scalars:
+    ``(theta_dot, theta_ddot, P_dot, d theta_ddot/d theta, d theta_ddot/d theta_dot,
+    d theta_ddot/d P)``. The other partials are constants: d theta_ddot/d tau_m = 1/I,
+    dP_dot/dP = -1/t_c, dP_dot/dP_ref = 1/t_c (the rest are 0 or 1).
 
     Scalar in, scalar out, so that the integrators allocate nothing per stage.
     """
-    tau_p = pam_torque(pressure, theta, arm, law)[0]
-    theta_ddot = (tau_p + tau_m - arm.friction * theta_dot - _coulomb(theta_dot, arm)
+    tau_p, dtau_dp, dtau_dth = pam_torque(pressure, theta, arm, law)
+    coulomb, d_coulomb = _coulomb(theta_dot, arm)
+    theta_ddot = (tau_p + tau_m - arm.friction * theta_dot - coulomb
                   + arm.gravity_torque * math.sin(theta)) / arm.inertia
-    return theta_dot, theta_ddot, (p_ref - pressure) / t_c
+    inv_i = 1.0 / arm.inertia
+    return (theta_dot, theta_ddot, (p_ref - pressure) / t_c,
+            (dtau_dth + arm.gravity_torque * math.cos(theta)) * inv_i,
+            -(arm.friction + d_coulomb) * inv_i,
+            dtau_dp * inv_i)
 
 
-@njit(cache=True)
-def _coulomb(theta_dot: float, arm: ArmModel) -> float:
-    """Static (Coulomb) friction torque [N m], smoothed over COULOMB_VELOCITY."""
+@njit(cache=True, nogil=True, inline="always")
+def rates(theta: float, theta_dot: float, pressure: float, p_ref: float, tau_m: float,
+          t_c: float, arm: ArmModel, law: ForceLaw):
+    """f(x, u) as three scalars (theta_dot, theta_ddot, P_dot), t_c held fixed."""
+    out = rates_and_partials(theta, theta_dot, pressure, p_ref, tau_m, t_c, arm, law)
+    return out[0], out[1], out[2]
+
+
+@njit(cache=True, nogil=True)
+def _coulomb(theta_dot: float, arm: ArmModel):
+    """Static (Coulomb) friction torque [N m], smoothed over COULOMB_VELOCITY, and its
+    slope d/d theta_dot."""
     if arm.coulomb_friction == 0.0:
-        return 0.0
-    return arm.coulomb_friction * math.tanh(theta_dot / COULOMB_VELOCITY)
+        return 0.0, 0.0
+    slope = math.tanh(theta_dot / COULOMB_VELOCITY)
+    return (arm.coulomb_friction * slope,
+            arm.coulomb_friction * (1.0 - slope * slope) / COULOMB_VELOCITY)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def dynamics(x: np.ndarray, u: np.ndarray, t_c: float, arm: ArmModel,
              law: ForceLaw) -> np.ndarray:
     """x_dot = f(x, u) with the lag time constant t_c held fixed. Shapes (3,), (2,)."""
-    xdot = np.empty(N_STATE)
-    xdot[THETA], xdot[THETA_DOT], xdot[PRESSURE] = rates(
-        x[THETA], x[THETA_DOT], x[PRESSURE], u[P_REF], u[TAU_MOTOR], t_c, arm, law)
-    return xdot
+    return dynamics_jacobians(x, u, t_c, arm, law)[0]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def dynamics_jacobians(x: np.ndarray, u: np.ndarray, t_c: float, arm: ArmModel,
                        law: ForceLaw):
     """f(x, u) and its analytic Jacobians df/dx (3, 3) and df/du (3, 2)."""
-    tau_p, dtau_dp, dtau_dth = pam_torque(x[PRESSURE], x[THETA], arm, law)
-    inv_i = 1.0 / arm.inertia
-    xdot = np.empty(N_STATE)
-    xdot[THETA] = x[THETA_DOT]
-    xdot[THETA_DOT] = (tau_p + u[TAU_MOTOR] - arm.friction * x[THETA_DOT]
-                       - _coulomb(x[THETA_DOT], arm)
-                       + arm.gravity_torque * math.sin(x[THETA])) * inv_i
-    xdot[PRESSURE] = (u[P_REF] - x[PRESSURE]) / t_c
-    d_coulomb = 0.0
-    if arm.coulomb_friction != 0.0:
-        slope = math.tanh(x[THETA_DOT] / COULOMB_VELOCITY)
-        d_coulomb = arm.coulomb_friction * (1.0 - slope * slope) / COULOMB_VELOCITY
+    v, acc, p_dot, d_theta, d_theta_dot, d_p = rates_and_partials(
+        x[THETA], x[THETA_DOT], x[PRESSURE], u[P_REF], u[TAU_MOTOR], t_c, arm, law)
+    xdot = np.array([v, acc, p_dot])
     fx = np.zeros((N_STATE, N_STATE))
     fx[THETA, THETA_DOT] = 1.0
-    fx[THETA_DOT, THETA] = (dtau_dth + arm.gravity_torque * math.cos(x[THETA])) * inv_i
-    fx[THETA_DOT, THETA_DOT] = -(arm.friction + d_coulomb) * inv_i
-    fx[THETA_DOT, PRESSURE] = dtau_dp * inv_i
+    fx[THETA_DOT, THETA] = d_theta
+    fx[THETA_DOT, THETA_DOT] = d_theta_dot
+    fx[THETA_DOT, PRESSURE] = d_p
     fx[PRESSURE, PRESSURE] = -1.0 / t_c
     fu = np.zeros((N_STATE, N_INPUT))
-    fu[THETA_DOT, TAU_MOTOR] = inv_i
+    fu[THETA_DOT, TAU_MOTOR] = 1.0 / arm.inertia
     fu[PRESSURE, P_REF] = 1.0 / t_c
     return xdot, fx, fu
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pam_torque_series(pressure: np.ndarray, theta: np.ndarray, arm: ArmModel,
                       law: ForceLaw) -> np.ndarray:
     """tau_p [N m] along a trajectory, shapes (N,) -> (N,)."""

@@ -1,99 +1,92 @@
-"""The box-constrained QP of the backward pass (Tassa, Mansard and Todorov 2014, Alg. 1).
+"""The box-constrained QP of the backward pass, in closed form for two controls.
 
-    minimise 0.5 x'Hx + g'x  subject to  lower <= x <= upper
+    minimise 0.5 x'Hx + g'x  subject to  lower <= x <= upper,   x, g in R^2
 
-by projected Newton steps: the controls held at a bound with the gradient
-pushing outwards are clamped, the others take a Newton step on their block
-of H, and an Armijo search along the projected arc accepts it.
+with H symmetric (Q_uu + mu I). When H is positive semi-definite the problem
+is convex, so its minimiser is the unconstrained one if that lies in the box,
+and otherwise the best of the minimisers on the box's four edges (each a
+one-dimensional clipped minimum): exact, with no iterations and no arrays. An
+indefinite H, or a minimiser at an infinite bound, is a failure (ok=False).
+
+The result also names the free controls (those not held at a bound by a
+gradient pushing outwards, as in Tassa, Mansard and Todorov 2014): the
+backward pass's feedback acts only through them, and H restricted to them
+must be positive definite, else the step fails (the caller regularises more).
 """
 
 from __future__ import annotations
 
-import numpy as np
+import math
+
 from numba import njit
 
-from pam_hybrid_control.solver.linalg import cholesky, cholesky_solve, matvec
+# Pivots at or below this (relative to the diagonal) count as singular.
+SINGULAR = 1e-14
 
 
-@njit(cache=True)
-def _masked(hessian: np.ndarray, free: np.ndarray) -> np.ndarray:
-    """H restricted to the free set, padded with identity rows/columns for the
-    clamped controls, so that one full-size factorisation serves the subset."""
-    n = hessian.shape[0]
-    out = np.zeros((n, n))
-    for i in range(n):
-        for j in range(n):
-            if free[i] and free[j]:
-                out[i, j] = hessian[i, j]
-        if not free[i]:
-            out[i, i] = 1.0
-    return out
+@njit(cache=True, nogil=True)
+def _value(h00, h01, h11, g0, g1, x0, x1):
+    return g0 * x0 + g1 * x1 + 0.5 * (h00 * x0 * x0 + 2.0 * h01 * x0 * x1 + h11 * x1 * x1)
 
 
-@njit(cache=True)
-def _clamped_set(x, grad, lower, upper):
-    n = x.shape[0]
-    clamped = np.zeros(n, dtype=np.bool_)
-    for i in range(n):
-        clamped[i] = (x[i] <= lower[i] and grad[i] > 0.0) or (x[i] >= upper[i] and grad[i] < 0.0)
-    return clamped
+@njit(cache=True, nogil=True)
+def _clip(x, lower, upper):
+    return min(max(x, lower), upper)
 
 
-@njit(cache=True)
-def _qp_value(hessian, gradient, x):
-    return x @ gradient + 0.5 * x @ matvec(hessian, x)
+@njit(cache=True, nogil=True)
+def _edge(h_other, h_cross, g_other, fixed, lower, upper):
+    """Minimiser over the other control with one control fixed at ``fixed``:
+    a convex parabola (a line if its curvature is 0) clipped to the box."""
+    slope = g_other + h_cross * fixed
+    if h_other > 0.0:
+        return _clip(-slope / h_other, lower, upper)
+    return lower if slope > 0.0 else upper if slope < 0.0 else _clip(0.0, lower, upper)
 
 
-@njit(cache=True)
-def box_qp(hessian: np.ndarray, gradient: np.ndarray, lower: np.ndarray,
-           upper: np.ndarray, x_init: np.ndarray, max_iter: int = 100):
-    """Minimise 0.5 x'Hx + g'x subject to lower <= x <= upper from ``x_init``.
+@njit(cache=True, nogil=True)
+def box_qp_2d(h00, h01, h11, g0, g1, lower0, upper0, lower1, upper1):
+    """Minimise the QP above (scalars in, scalars out).
 
-    Returns ``(x, free, chol, ok)``: the minimiser, a boolean mask of the
-    controls not held at a bound, the Cholesky factor of H on the free set
-    (identity on the clamped rows), and ok=False if that block is not positive
-    definite.
+    Returns ``(x0, x1, free0, free1, ok)``: the minimiser, whether each control
+    is free, and ok=False if H on the free controls is not positive definite.
     """
-    n = gradient.shape[0]
-    x = np.minimum(np.maximum(x_init, lower), upper)
-    value = _qp_value(hessian, gradient, x)
-    factored = np.zeros(n, dtype=np.bool_)  # the free set `chol` belongs to
-    chol = np.eye(n)
-    have_factor = False
-    for _ in range(max_iter):
-        grad = gradient + matvec(hessian, x)
-        clamped = _clamped_set(x, grad, lower, upper)
-        free = ~clamped
-        if not free.any():
-            break
-        if not have_factor or (free != factored).any():
-            chol, ok = cholesky(_masked(hessian, free))
-            if not ok:
-                return x, free, chol, False
-            factored, have_factor = free, True
-        if np.sqrt(np.sum((grad * free) ** 2)) < 1e-10:
-            break
-        # Newton step on the free set, clamped controls held where they are.
-        grad_clamped = (gradient + matvec(hessian, x * clamped)) * free
-        newton = cholesky_solve(chol, grad_clamped.reshape(n, 1))[:, 0]
-        search = (-newton - x) * free
-        descent = search @ grad
-        if descent >= -1e-15:
-            break
-        step = 1.0
-        candidate = np.minimum(np.maximum(x + search, lower), upper)
-        cand_value = _qp_value(hessian, gradient, candidate)
-        while (cand_value - value) / (step * descent) < 0.1 and step > 1e-20:
-            step *= 0.6
-            candidate = np.minimum(np.maximum(x + step * search, lower), upper)
-            cand_value = _qp_value(hessian, gradient, candidate)
-        improvement = value - cand_value
-        x, value = candidate, cand_value
-        if improvement < 1e-12 * (abs(value) + 1e-30):
-            break
-    # Free set and factor at the solution: the feedback gains need them.
-    free = ~_clamped_set(x, gradient + matvec(hessian, x), lower, upper)
-    if have_factor and not (free != factored).any():
-        return x, free, chol, True
-    chol, ok = cholesky(_masked(hessian, free))
-    return x, free, chol, ok
+    det = h00 * h11 - h01 * h01
+    if not (h00 >= 0.0 and h11 >= 0.0 and det >= -SINGULAR * h00 * h11):
+        return 0.0, 0.0, False, False, False  # indefinite: not a convex QP
+    if h00 > 0.0 and det > SINGULAR * h00 * h11:
+        x0 = -(h11 * g0 - h01 * g1) / det
+        x1 = -(h00 * g1 - h01 * g0) / det
+        if lower0 <= x0 <= upper0 and lower1 <= x1 <= upper1:
+            return x0, x1, True, True, True
+    # On the boundary: the best of the four edges (the corners are their ends).
+    best0, best1, best = 0.0, 0.0, 0.0
+    have = False
+    for edge in range(4):
+        if edge < 2:
+            x0 = lower0 if edge == 0 else upper0
+            x1 = _edge(h11, h01, g1, x0, lower1, upper1)
+        else:
+            x1 = lower1 if edge == 2 else upper1
+            x0 = _edge(h00, h01, g0, x1, lower0, upper0)
+        value = _value(h00, h01, h11, g0, g1, x0, x1)
+        if not have or value < best:
+            best0, best1, best, have = x0, x1, value, True
+    grad0 = g0 + h00 * best0 + h01 * best1
+    grad1 = g1 + h01 * best0 + h11 * best1
+    # A control whose box has no width is held whatever its gradient.
+    free0 = lower0 < upper0 and not ((best0 <= lower0 and grad0 > 0.0)
+                                     or (best0 >= upper0 and grad0 < 0.0))
+    free1 = lower1 < upper1 and not ((best1 <= lower1 and grad1 > 0.0)
+                                     or (best1 >= upper1 and grad1 < 0.0))
+    if not (math.isfinite(best0) and math.isfinite(best1)):
+        ok = False  # unbounded below along a direction without a finite bound
+    elif free0 and free1:
+        ok = h00 > 0.0 and det > SINGULAR * h00 * h11
+    elif free0:
+        ok = h00 > 0.0
+    elif free1:
+        ok = h11 > 0.0
+    else:
+        ok = True
+    return best0, best1, free0, free1, ok

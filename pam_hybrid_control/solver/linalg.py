@@ -1,8 +1,17 @@
-"""Dense linear algebra for the tiny matrices of the solver (n = 3, m = 2).
+"""Packed storage of one step's derivatives, and its conversions.
 
-Plain loops compiled by numba: for 2x2 and 3x3 operands a BLAS call costs more
-in overhead than the arithmetic, and these run tens of thousands of times per
-solve.
+The solver's kernels are unrolled for n = 3 states and m = 2 controls: scalar
+arithmetic on 3x3 and 2x2 blocks, no temporaries, no library calls. A step's
+linearisation is one row of a ``(N + 1, ROW)`` float array (row N: the final
+cost), written by the problem and read by the backward pass:
+
+    A   dynamics Jacobian df/dx (3, 3), row-major          [DYN_A, DYN_A + 9)
+    B   dynamics Jacobian df/du (3, 2), row-major          [DYN_B, DYN_B + 6)
+    g   cost gradient in z = (x, u) (5,)                   [GRAD,  GRAD + 5)
+    H   cost Hessian in z, upper triangle row-major (15,)  [HESS,  HESS + 15)
+
+so that l_x = g[:3], l_u = g[3:], l_xx = H[:3, :3], l_uu = H[3:, 3:],
+l_ux = H[3:, :3].
 """
 
 from __future__ import annotations
@@ -10,99 +19,43 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-
-@njit(cache=True)
-def matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a (p, q) @ b (q, r) -> (p, r)."""
-    p, q = a.shape
-    r = b.shape[1]
-    out = np.zeros((p, r))
-    for i in range(p):
-        for k in range(q):
-            aik = a[i, k]
-            for j in range(r):
-                out[i, j] += aik * b[k, j]
-    return out
+N_STATE = 3
+N_INPUT = 2
+N_Z = N_STATE + N_INPUT
+DYN_A = 0
+DYN_B = DYN_A + N_STATE * N_STATE
+GRAD = DYN_B + N_STATE * N_INPUT
+HESS = GRAD + N_Z
+ROW = HESS + N_Z * (N_Z + 1) // 2
 
 
-@njit(cache=True)
-def matmul_tn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a.T (q, p) @ b (p, r) -> (q, r), without forming a.T."""
-    p, q = a.shape
-    r = b.shape[1]
-    out = np.zeros((q, r))
-    for k in range(p):
-        for i in range(q):
-            aki = a[k, i]
-            for j in range(r):
-                out[i, j] += aki * b[k, j]
-    return out
+@njit(cache=True, nogil=True, inline="always")
+def hess_index(i: int, j: int) -> int:
+    """Column of H[i, j] (either order) in a packed row."""
+    if i > j:
+        i, j = j, i
+    return HESS + i * N_Z - i * (i - 1) // 2 + (j - i)
 
 
-@njit(cache=True)
-def matvec(a: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """a (p, q) @ v (q,) -> (p,)."""
-    p, q = a.shape
-    out = np.zeros(p)
-    for i in range(p):
-        s = 0.0
-        for k in range(q):
-            s += a[i, k] * v[k]
-        out[i] = s
-    return out
+def pack(a: np.ndarray, b: np.ndarray, grad: np.ndarray, hess: np.ndarray) -> np.ndarray:
+    """Rows (N, ROW) from A (N, 3, 3), B (N, 3, 2), g (N, 5) and H (N, 5, 5)."""
+    rows = np.zeros((a.shape[0], ROW))
+    rows[:, DYN_A:DYN_B] = a.reshape(-1, N_STATE * N_STATE)
+    rows[:, DYN_B:GRAD] = b.reshape(-1, N_STATE * N_INPUT)
+    rows[:, GRAD:HESS] = grad
+    upper = np.triu_indices(N_Z)
+    rows[:, HESS:] = hess[:, upper[0], upper[1]]
+    return rows
 
 
-@njit(cache=True)
-def matvec_t(a: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """a.T (q, p) @ v (p,) -> (q,)."""
-    p, q = a.shape
-    out = np.zeros(q)
-    for k in range(p):
-        vk = v[k]
-        for i in range(q):
-            out[i] += a[k, i] * vk
-    return out
-
-
-@njit(cache=True)
-def quad_form(a: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """a.T @ m @ a for m (p, p), a (p, q) -> (q, q)."""
-    return matmul_tn(a, matmul(m, a))
-
-
-@njit(cache=True)
-def cholesky(matrix: np.ndarray):
-    """Lower Cholesky factor of a symmetric matrix; ok=False if not positive definite."""
-    n = matrix.shape[0]
-    lower = np.zeros((n, n))
-    for i in range(n):
-        for j in range(i + 1):
-            s = matrix[i, j]
-            for p in range(j):
-                s -= lower[i, p] * lower[j, p]
-            if i == j:
-                if not s > 0.0:  # also NaN
-                    return lower, False
-                lower[i, i] = np.sqrt(s)
-            else:
-                lower[i, j] = s / lower[j, j]
-    return lower, True
-
-
-@njit(cache=True)
-def cholesky_solve(lower: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Solve (L L^T) X = rhs for X; rhs of shape (n, k)."""
-    n, cols = rhs.shape
-    y = np.empty((n, cols))
-    for c in range(cols):
-        for i in range(n):
-            s = rhs[i, c]
-            for p in range(i):
-                s -= lower[i, p] * y[p, c]
-            y[i, c] = s / lower[i, i]
-        for i in range(n - 1, -1, -1):
-            s = y[i, c]
-            for p in range(i + 1, n):
-                s -= lower[p, i] * y[p, c]
-            y[i, c] = s / lower[i, i]
-    return y
+def unpack(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(A (N, 3, 3), B (N, 3, 2), g (N, 5), H (N, 5, 5)) of packed rows (N, ROW)."""
+    count = rows.shape[0]
+    a = rows[:, DYN_A:DYN_B].reshape(count, N_STATE, N_STATE).copy()
+    b = rows[:, DYN_B:GRAD].reshape(count, N_STATE, N_INPUT).copy()
+    grad = rows[:, GRAD:HESS].copy()
+    hess = np.zeros((count, N_Z, N_Z))
+    upper = np.triu_indices(N_Z)
+    hess[:, upper[0], upper[1]] = rows[:, HESS:]
+    hess[:, upper[1], upper[0]] = rows[:, HESS:]
+    return a, b, grad, hess

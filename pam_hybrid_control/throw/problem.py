@@ -2,12 +2,15 @@
 
 The cost J and its named terms are in :mod:`pam_hybrid_control.throw.cost`;
 this module holds the problem's constants (:class:`ThrowData`,
-:class:`ThrowSpec`, built from the parameters) and the two trajectory kernels
-the generic solver calls: the closed-loop rollout and the linearisation.
+:class:`ThrowSpec`, built from the parameters) and the trajectory kernel the
+generic solver calls: the closed-loop rollout, which also linearises the new
+trajectory in the same pass (one RK4 evaluation per step for the step, its
+Jacobians and the cost derivatives).
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -22,9 +25,10 @@ from pam_hybrid_control.model.arm import (
     arm_model_from_params,
     planner_force_law,
 )
-from pam_hybrid_control.model.integrators import rk4_step, rk4_step_jacobians
-from pam_hybrid_control.solver.ilqg import Problem, policy
-from pam_hybrid_control.throw.cost import MODE_CODES, N_TERMS, ThrowCost, stage_cost
+from pam_hybrid_control.model.integrators import rk4_jacobians_scalar, rk4_scalar
+from pam_hybrid_control.solver.ilqg import Problem, control
+from pam_hybrid_control.solver.linalg import DYN_A, ROW, unpack
+from pam_hybrid_control.throw.cost import MODE_CODES, ThrowCost, stage_cost
 
 
 class ThrowData(NamedTuple):
@@ -36,54 +40,38 @@ class ThrowData(NamedTuple):
     cost: ThrowCost
 
 
-@njit(cache=True, nogil=True)  # the planner node plans in a worker thread
-def throw_rollout(x0, x_ref, u_ref, k_ff, gains, alpha, u_min, u_max, data):
-    """Closed-loop rollout of the iLQG policy (see ilqg.Problem); cost +inf if it
-    leaves the finite numbers."""
+@njit(cache=True, nogil=True)
+def throw_rollout(x0, x_ref, u_ref, k_ff, gains, alpha, u_min, u_max, data, xs, us, lin,
+                  derivs):
+    """The closed-loop rollout of the iLQG policy (see ilqg's module doc): the
+    states, controls and cost, and with ``derivs`` in the same pass the RK4
+    Jacobians and the cost derivatives of every step into the packed rows ``lin``.
+    The cost is +inf if the trajectory leaves the finite numbers."""
     horizon = u_ref.shape[0]
-    xs = np.empty((horizon + 1, N_STATE))
-    us = np.empty((horizon, N_INPUT))
-    terms = np.zeros(N_TERMS)
-    grad = np.empty(0)
-    hess = np.empty((0, 0))
-    xs[0] = x0
+    theta, theta_dot, pressure = x0[0], x0[1], x0[2]
     total = 0.0
     for k in range(horizon):
-        us[k] = policy(u_ref[k], alpha, k_ff[k], gains[k], xs[k], x_ref[k], u_min[k], u_max[k])
-        total += stage_cost(xs[k], us[k], k, False, data, False, grad, hess, terms)
-        xs[k + 1] = rk4_step(xs[k], us[k], data.dt, data.arm, data.force)
-    total += stage_cost(xs[horizon], us[horizon - 1], horizon, True, data, False, grad, hess,
-                        terms)
-    if not np.isfinite(total) or not np.all(np.isfinite(xs)):
-        total = np.inf
-    return xs, us, total
-
-
-@njit(cache=True, nogil=True)  # the planner node plans in a worker thread
-def throw_linearize(xs, us, data):
-    """RK4 Jacobians and cost derivatives along a trajectory (see ilqg.Problem)."""
-    horizon = us.shape[0]
-    n, m = N_STATE, N_INPUT
-    a = np.empty((horizon, n, n))
-    b = np.empty((horizon, n, m))
-    lx = np.empty((horizon, n))
-    lu = np.empty((horizon, m))
-    lxx = np.empty((horizon, n, n))
-    luu = np.empty((horizon, m, m))
-    lux = np.empty((horizon, m, n))
-    terms = np.zeros(N_TERMS)
-    grad = np.empty(n + m)
-    hess = np.empty((n + m, n + m))
-    for k in range(horizon):
-        _, a[k], b[k] = rk4_step_jacobians(xs[k], us[k], data.dt, data.arm, data.force)
-        stage_cost(xs[k], us[k], k, False, data, True, grad, hess, terms)
-        lx[k] = grad[:n]
-        lu[k] = grad[n:]
-        lxx[k] = hess[:n, :n]
-        luu[k] = hess[n:, n:]
-        lux[k] = hess[n:, :n]
-    stage_cost(xs[horizon], us[horizon - 1], horizon, True, data, True, grad, hess, terms)
-    return a, b, lx, lu, lxx, luu, lux, grad[:n].copy(), hess[:n, :n].copy()
+        xs[k, 0], xs[k, 1], xs[k, 2] = theta, theta_dot, pressure
+        p_ref, tau_m = control(k, theta, theta_dot, pressure, alpha, x_ref, u_ref, k_ff, gains,
+                               u_min, u_max)
+        us[k, 0], us[k, 1] = p_ref, tau_m
+        row = lin[k]
+        for value in stage_cost(xs[k], us[k], k, False, data, derivs, row):
+            total += value
+        if derivs:
+            step = rk4_jacobians_scalar(theta, theta_dot, pressure, p_ref, tau_m, data.dt,
+                                        data.arm, data.force)
+            for i in range(N_STATE * N_STATE + N_STATE * N_INPUT):
+                row[DYN_A + i] = step[N_STATE + i]
+            theta, theta_dot, pressure = step[0], step[1], step[2]
+        else:
+            theta, theta_dot, pressure = rk4_scalar(theta, theta_dot, pressure, p_ref, tau_m,
+                                                    data.dt, data.arm, data.force)
+    xs[horizon, 0], xs[horizon, 1], xs[horizon, 2] = theta, theta_dot, pressure
+    for value in stage_cost(xs[horizon], us[horizon - 1], horizon, True, data, derivs,
+                            lin[horizon]):
+        total += value
+    return total if math.isfinite(total) else math.inf
 
 
 class ThrowSpec(NamedTuple):
@@ -94,6 +82,17 @@ class ThrowSpec(NamedTuple):
     x0: np.ndarray
     u_min: np.ndarray  # (N, 2)
     u_max: np.ndarray  # (N, 2)
+
+    def shifted(self, steps: int, x0: np.ndarray) -> ThrowSpec:
+        """The rest of the throw from step ``steps`` on, starting at ``x0`` (3,): the
+        problem of a shrinking-horizon re-plan (pair it with ilqg.shift of the plan).
+        Targets keep their times; a via point already passed no longer counts."""
+        if not 0 <= steps < self.horizon:
+            raise ValueError(f"cannot shift a {self.horizon}-step throw by {steps}")
+        cost = self.data.cost._replace(via_index=self.data.cost.via_index - steps)
+        return ThrowSpec(self.data._replace(cost=cost), self.horizon - steps,
+                         np.asarray(x0, float).copy(), self.u_min[steps:].copy(),
+                         self.u_max[steps:].copy())
 
 
 def throw_spec(params: Params, mode: str | None = None, eps: float | None = None,
@@ -139,5 +138,17 @@ def make_problem(spec: ThrowSpec, eps: float | None = None) -> Problem:
     data = spec.data
     if eps is not None:
         data = data._replace(force=planner_force_law(data.arm, eps))
-    return Problem(x0=spec.x0, u_min=spec.u_min, u_max=spec.u_max,
-                   rollout=throw_rollout, linearize=throw_linearize, data=data)
+    return Problem(x0=spec.x0, u_min=spec.u_min, u_max=spec.u_max, rollout=throw_rollout,
+                   data=data)
+
+
+def linearize(spec: ThrowSpec, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The open-loop trajectory of controls ``u`` (N, 2) from spec.x0 and its RK4
+    Jacobians: (states (N+1, 3), A (N, 3, 3), B (N, 3, 2))."""
+    n = spec.horizon
+    xs, us, lin = np.empty((n + 1, N_STATE)), np.empty((n, N_INPUT)), np.zeros((n + 1, ROW))
+    throw_rollout(spec.x0, np.zeros((n + 1, N_STATE)), np.ascontiguousarray(u, float),
+                  np.zeros((n, N_INPUT)), np.zeros((n, N_INPUT, N_STATE)), 0.0, spec.u_min,
+                  spec.u_max, spec.data, xs, us, lin, True)
+    a, b, _, _ = unpack(lin[:n])
+    return xs, a, b

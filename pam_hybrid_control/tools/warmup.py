@@ -32,7 +32,7 @@ def kernel_calls() -> list[tuple[str, Thunk]]:
     from pam_hybrid_control.config.params import load_params
     from pam_hybrid_control.model import arm as model
     from pam_hybrid_control.model import integrators
-    from pam_hybrid_control.solver import ilqg
+    from pam_hybrid_control.solver import box_qp, ilqg
     from pam_hybrid_control.throw import cost, problem
 
     params = load_params()
@@ -41,16 +41,16 @@ def kernel_calls() -> list[tuple[str, Thunk]]:
     period = spec.data.dt
     planner_law, plant_law = spec.data.force, model.plant_force_law(arm)
     x, u = np.array([0.1, 0.5, 0.7]), np.array([0.75, 0.2])
-    states = np.tile(spec.x0, (spec.horizon + 1, 1))
     controls = np.zeros((spec.horizon, 2))
+    states = problem.linearize(spec, controls)[0]
     substeps = int(params.plant["substeps"])
 
-    def solve() -> ilqg.Solution:  # the solver's own kernels, for the throw's
+    def solve() -> ilqg.Solution:  # the driver's kernels (backward pass, step size)
         return ilqg.solve(problem.make_problem(spec), controls,
                           ilqg.Options(max_iterations=2, tolerance=0.0, gradient_tolerance=0.0))
 
     def tracking_gains() -> np.ndarray:
-        a, b, *_ = problem.throw_linearize(states, controls, spec.data)
+        _, a, b = problem.linearize(spec, controls)
         q = np.eye(3)
         return ilqg.lqr_gains(a, b, q, np.eye(2), q, controls, spec.u_min, spec.u_max)
 
@@ -62,6 +62,8 @@ def kernel_calls() -> list[tuple[str, Thunk]]:
             (f"arm.pam_torque[{law_name}]", lambda law=law: model.pam_torque(0.7, 0.1, arm, law)),
             (f"arm.pam_torque_series[{law_name}]", lambda law=law: model.pam_torque_series(
                 states[:, 2].copy(), states[:, 0].copy(), arm, law)),
+            (f"arm.rates_and_partials[{law_name}]", lambda law=law: model.rates_and_partials(
+                0.1, 0.5, 0.7, 0.75, 0.2, arm.tau_fill, arm, law)),
             (f"arm.dynamics[{law_name}]", lambda law=law: model.dynamics(x, u, arm.tau_fill, arm,
                                                                          law)),
             (f"arm.dynamics_jacobians[{law_name}]", lambda law=law: model.dynamics_jacobians(
@@ -70,6 +72,9 @@ def kernel_calls() -> list[tuple[str, Thunk]]:
                 x, u, period, arm, law)),
             (f"integrators.rk4_step_jacobians[{law_name}]",
              lambda law=law: integrators.rk4_step_jacobians(x, u, period, arm, law)),
+            (f"integrators.rk4_jacobians_scalar[{law_name}]",
+             lambda law=law: integrators.rk4_jacobians_scalar(0.1, 0.5, 0.7, 0.75, 0.2, period,
+                                                              arm, law)),
         ]
     calls += [
         ("arm.affine_force", lambda: model.affine_force(0.7, 0.1, arm)),
@@ -78,9 +83,14 @@ def kernel_calls() -> list[tuple[str, Thunk]]:
         ("integrators.plant_step", lambda: integrators.plant_step(x, u, period, substeps, arm)),
         ("integrators.plant_step[substep]", lambda: integrators.plant_step(
             x, u, period / substeps, 1, arm)),
-        ("problem.throw_rollout", lambda: ilqg.rollout(problem.make_problem(spec), controls)),
-        ("problem.throw_linearize", lambda: problem.throw_linearize(states, controls, spec.data)),
+        ("box_qp.box_qp_2d", lambda: box_qp.box_qp_2d(2.0, 0.5, 1.0, -4.0, 1.0, -1.0, 1.0,
+                                                      -1.0, 1.0)),
+        ("problem.throw_rollout[derivatives]", lambda: problem.linearize(spec, controls)),
+        ("problem.throw_rollout[cost only]",
+         lambda: ilqg.rollout(problem.make_problem(spec), controls)),
         ("cost.cost_terms", lambda: cost.cost_terms(states, controls, spec.data)),
+        ("ilqg.policy", lambda: ilqg.policy(controls, 0.0, controls, np.zeros((spec.horizon, 2, 3)),
+                                            0, x, states, spec.u_min, spec.u_max)),
         ("ilqg.solve", solve),
         ("ilqg.lqr_gains", tracking_gains),
     ]

@@ -1,19 +1,31 @@
 """The paper's study from a cold start (docs/model.md).
 
-Best known costs on the default problem (an independent direct solver with
-continuation and hand-picked warm starts): J = 8.230 (pressure), J = 9.469
-(torque); motor-only costs ~400 and misses the targets.
+Best known costs on the default problem: J = 8.230 (pressure, also an
+independent direct solver with continuation and hand-picked warm starts) and
+J = 9.269 (torque: this planner since the ready valve between continuation
+stages; the direct solver found 9.469); motor-only costs ~400 and misses the
+targets.
 """
+
+import threading
 
 import numpy as np
 import pytest
 
 from pam_hybrid_control.config.params import START_FAMILIES, apply_overrides, load_params
-from pam_hybrid_control.model.arm import P_REF, TAU_MOTOR
-from pam_hybrid_control.throw.cold_start import START_FUNCTIONS, plan_throw
+from pam_hybrid_control.model.arm import (
+    P_REF,
+    PRESSURE,
+    TAU_MOTOR,
+    THETA,
+    pam_torque_series,
+    threshold_pressure,
+)
+from pam_hybrid_control.throw.cold_start import START_FUNCTIONS, plan_throw, ready_valve
+from pam_hybrid_control.throw.problem import linearize
 
-BEST_KNOWN = {"pressure": 8.230, "torque": 9.469}
-ALLOWED = {"pressure": 0.01, "torque": 0.03}
+BEST_KNOWN = {"pressure": 8.230, "torque": 9.269}
+ALLOWED = {"pressure": 0.01, "torque": 0.025}  # torque: <= 9.50
 
 
 @pytest.fixture(scope="module")
@@ -78,3 +90,46 @@ def test_every_start_family_has_a_start_function():
                           "pressure")
         assert plan.candidates and all(c.name.startswith(family) for c in plan.candidates)
         assert np.isfinite(plan.solution.cost)
+
+
+def test_ready_valve_readies_the_idle_muscle_for_a_sliver_of_force(study):
+    # Where the plan leaves the muscle idle deep in the dead zone, the ready valve
+    # brings the pressure up to margin softplus widths below the threshold: there the
+    # force is at most eps_F log(1 + e^-margin), and the motor is left alone.
+    plan = study["torque"]
+    spec = plan.spec
+    arm, law = spec.data.arm, spec.data.force
+    margin = 2.0
+    lifted = ready_valve(plan.x, plan.u, law.width, margin, float(spec.u_max[0, P_REF]),
+                         spec.data)
+    np.testing.assert_array_equal(lifted[:, TAU_MOTOR], plan.u[:, TAU_MOTOR])
+    xs = linearize(spec, lifted)[0]
+    thresholds = np.array([threshold_pressure(theta, arm) for theta in xs[:, 0]])
+    deep = plan.x[:, PRESSURE] < thresholds - 0.01  # MPa: idle, far from ready
+    deep[0] = False  # x0 is given
+    assert deep.sum() > 50
+    assert np.all(xs[deep, PRESSURE] > plan.x[deep, PRESSURE])
+    assert np.all(xs[:, PRESSURE] >= plan.x[:, PRESSURE] - 1e-7)  # (RK4 of the lag vs its exp)
+    sliver = arm.pulley_radius * law.width * np.log1p(np.exp(-margin))
+    idle = pam_torque_series(plan.x[:, PRESSURE].copy(), plan.x[:, THETA].copy(), arm,
+                             law) < 1e-6
+    ready = pam_torque_series(xs[:, PRESSURE].copy(), xs[:, THETA].copy(), arm, law)
+    assert np.all(ready[idle & deep] <= 1.01 * sliver)
+    assert ready[deep].max() > 0.1 * sliver  # ... and it is at the edge, not below
+
+
+def test_cancel_stops_a_cold_start_within_an_iteration():
+    cancel = threading.Event()
+    stages = []
+
+    def progress(stage, iteration, cost):
+        stages.append(stage)
+        if len(stages) == 5:
+            cancel.set()  # as the planner node's shutdown would, from another thread
+
+    plan = plan_throw(load_params(), "torque", progress, cancel=cancel)
+    assert plan.solution.status == "cancelled" and not plan.converged
+    assert "cancelled" in plan.summary()["reason"]
+    # Each solve running at that moment finishes at most its current iteration.
+    assert len(stages) <= 5 + 4
+    assert plan.iterations < 50

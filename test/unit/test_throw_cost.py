@@ -5,16 +5,11 @@ import pytest
 
 from pam_hybrid_control.config.params import load_params
 from pam_hybrid_control.solver.ilqg import rollout
-from pam_hybrid_control.throw.cost import (
-    COST_TERM_NAMES,
-    N_TERMS,
-    cost_terms,
-    stage_cost,
-)
+from pam_hybrid_control.solver.linalg import ROW, unpack
+from pam_hybrid_control.throw.cost import COST_TERM_NAMES, cost_terms, stage_cost
 from pam_hybrid_control.throw.problem import make_problem, throw_spec
 
 PARAMS = load_params()
-N_Z = 5  # z = (theta, theta_dot, P, P_ref, tau_m)
 
 
 def data_for(mode):
@@ -23,9 +18,10 @@ def data_for(mode):
 
 def evaluate(z, k, final, data):
     """(total, terms (N_TERMS,), grad (5,), hess (5, 5)) of stage_cost at z = (x, u)."""
-    grad, hess, terms = np.empty(N_Z), np.empty((N_Z, N_Z)), np.zeros(N_TERMS)
-    total = stage_cost(z[:3].copy(), z[3:].copy(), k, final, data, True, grad, hess, terms)
-    return total, terms, grad, hess
+    row = np.full(ROW, np.nan)  # stage_cost must set every derivative it owns
+    terms = np.array(stage_cost(z[:3].copy(), z[3:].copy(), k, final, data, True, row))
+    _, _, grad, hess = unpack(row[None])
+    return terms.sum(), terms, grad[0], hess[0]
 
 
 def central_difference(fun, z, h=1e-6):
@@ -53,8 +49,7 @@ STEPS = [(0, False), (VIA, False), (HORIZON, True)]  # a plain step, the via poi
 def test_gradient_of_every_term_matches_finite_differences(mode, k, final):
     data = data_for(mode)
     for z in random_points(12, seed=k):  # theta in and outside the movable range
-        total, terms, grad, _ = evaluate(z, k, final, data)
-        assert total == pytest.approx(terms.sum(), rel=1e-14)
+        total, _, grad, _ = evaluate(z, k, final, data)
         # Each term's own value, differentiated numerically, adds up to the analytic gradient.
         per_term = central_difference(lambda v: evaluate(v, k, final, data)[1], z)  # (5 terms, 5)
         atol = 1e-6 + 1e-9 * abs(total)  # round-off of a difference scales with the cost
