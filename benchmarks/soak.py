@@ -41,6 +41,11 @@ from pam_hybrid_testing.cluster import MODULES, PERIOD, WATCHED_TOPICS, Cluster 
 from pam_hybrid_testing.parameter_fuzz import fuzz_parameters  # noqa: E402
 from pam_hybrid_testing.params_files import bad_file_cases, params_file_errors  # noqa: E402
 from pam_hybrid_testing.records import finished_records  # noqa: E402
+from pam_hybrid_testing.stalls import StallWatch  # noqa: E402
+
+# A planner's SIGKILL may not put the plant's main thread to sleep for this long (it ticks
+# every 4 ms; Fast DDS's shared-memory health check held it for 333 ms and 1 s).
+PLANT_PAUSE_MS = 100.0
 
 
 @dataclass
@@ -145,13 +150,31 @@ class Soak:
         row.records_lost = 0
         for k in range(n):
             into = 0.2 + 2.6 * k / max(1, n - 1)  # spread over the throw
-            figures = self.trial(row, lambda t=into, m=("pressure", "torque")[k % 2]:
-                                 scenarios.planner_kill_trial(self.client, self.cluster, t, m))
+            figures = self.trial(row, lambda t=into, m=("pressure", "torque")[k % 2], i=k:
+                                 self.planner_kill_unpaused(t, m, i))
             if figures is None:
                 continue
             row.worst_safe_ticks = max(row.worst_safe_ticks or 0.0, figures["safe_ticks"])
             if not figures.get("record"):
                 row.lost(1)
+
+    def planner_kill_unpaused(self, into: float, mode: str, k: int) -> dict[str, Any]:
+        """:func:`scenarios.planner_kill_trial`, with the plant's main thread watched from
+        outside (pam_hybrid_testing.stalls): neither the planner's death nor the new
+        planner's start may pause it. A stall in which it waited for a CPU is the machine's
+        and only reported; one in which it slept (blocked inside the process) for 100 ms or
+        more fails the trial."""
+        plant = self.cluster.procs["plant"].proc
+        assert plant is not None
+        with StallWatch({"plant": plant.pid}, self.work / f"plant_stalls_{k}.jsonl") as watch:
+            figures = scenarios.planner_kill_trial(self.client, self.cluster, into, mode)
+            stalls = watch.stalls()
+        longest = max(stalls, key=lambda s: s.ms, default=None)
+        figures["plant_longest_stall"] = longest.describe() if longest else "none >= 30 ms"
+        paused = [s for s in stalls if s.kind == "blocked" and s.ms >= PLANT_PAUSE_MS]
+        assert not paused, "the planner's SIGKILL and restart paused the plant: " + "; ".join(
+            s.describe() for s in paused)
+        return figures
 
     def plant_restarts(self, row: Row) -> None:
         row.records_lost = 0
@@ -305,14 +328,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", nargs="*", help="run the scenarios whose name contains a word")
     parser.add_argument("--json", help="write every scenario's figures to this file")
     parser.add_argument("--keep", action="store_true", help="keep the work folder (logs, runs)")
+    parser.add_argument("--transport", choices=sorted(ros_harness.TRANSPORTS),
+                        help="Fast DDS transport of every process (default: "
+                        f"${ros_harness.TRANSPORT_VARIABLE}, else "
+                        f"{ros_harness.DEFAULT_TRANSPORT}; docs/reliability.md)")
     args = parser.parse_args(argv)
 
-    domain = ros_harness.configure_environment()
+    domain = ros_harness.configure_environment(args.transport)
     import rclpy
 
     rclpy.init()
     work = Path(tempfile.mkdtemp(prefix="pam_soak_"))
-    print(f"soak: ROS_DOMAIN_ID={domain}, work folder {work}", flush=True)
+    print(f"soak: ROS_DOMAIN_ID={domain}, DDS transport {ros_harness.current_transport()}, "
+          f"work folder {work}", flush=True)
     client = ros_harness.RosTestClient("pam_soak_client")
     soak = Soak(work, client, args.quick)
     started = time.monotonic()

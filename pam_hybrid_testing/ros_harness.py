@@ -1,8 +1,8 @@
 """Shared helpers for tests with real ROS nodes over real (localhost-only) DDS.
 
 * :func:`configure_environment`: one ``ROS_DOMAIN_ID`` per test run (held by a
-  lock file, so parallel runs on this machine never share a domain) and
-  ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, set in ``os.environ`` (so
+  lock file, so parallel runs on this machine never share a domain) and the DDS transport
+  (:data:`TRANSPORTS`, discovery on this machine only), set in ``os.environ`` (so
   in-process rclpy joins it) and in :func:`ros_env` for subprocesses.
 * :class:`NodeProcess`: a node as a real subprocess, output in a log file,
   stopped with SIGTERM; the log tails of live processes are attached to a
@@ -37,7 +37,24 @@ START_TIMEOUT = 120.0
 STOP_TIMEOUT = 30.0
 DEFAULT_TIMEOUT = 20.0
 
+FASTDDS_UDP_PROFILE = REPO / "config" / "fastdds_udp_localhost.xml"
+# The Fast DDS transports a run can use: the environment of every participant of the run,
+# all on this machine only. "shm+udp" is rmw_fastrtps's LOCALHOST range (it adds shared memory
+# and UDPv4 itself, whatever FASTDDS_BUILTIN_TRANSPORTS says); the others need the range that
+# leaves the transports to Fast DDS. docs/reliability.md ("DDS transport") compares them.
+TRANSPORTS: dict[str, dict[str, str]] = {
+    "shm+udp": {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"},
+    "udp": {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT",
+            "FASTRTPS_DEFAULT_PROFILES_FILE": str(FASTDDS_UDP_PROFILE)},
+    "shm": {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT",
+            "FASTDDS_BUILTIN_TRANSPORTS": "SHM"},
+}
+DEFAULT_TRANSPORT = "udp"
+TRANSPORT_VARIABLE = "PAM_HYBRID_DDS_TRANSPORT"  # another of TRANSPORTS for a whole run
+_TRANSPORT_KEYS = sorted({key for env in TRANSPORTS.values() for key in env})
+
 _DOMAIN: int | None = None
+_TRANSPORT: str | None = None
 _DOMAIN_LOCK: IO[Any] | None = None
 _LIVE: list[NodeProcess] = []
 
@@ -70,29 +87,55 @@ def reserve_domain() -> tuple[int, IO[Any]]:
     raise RuntimeError("no free ROS_DOMAIN_ID in 1..100")
 
 
-def configure_environment() -> int:
-    """Reserve this run's domain (once) and export it; returns the domain id.
+def configure_environment(transport: str | None = None) -> int:
+    """Reserve this run's domain (once), choose its DDS transport (once: ``transport``, else
+    ``$PAM_HYBRID_DDS_TRANSPORT``, else :data:`DEFAULT_TRANSPORT`) and export both; returns
+    the domain id.
 
-    Must run before ``rclpy.init`` in this process (conftest.py does it at import).
+    Must run before ``rclpy.init`` in this process (conftest.py does it at import): Fast DDS
+    reads its transport settings once per process.
     """
-    global _DOMAIN, _DOMAIN_LOCK
+    global _DOMAIN, _DOMAIN_LOCK, _TRANSPORT
+    wanted = transport or _TRANSPORT or os.environ.get(TRANSPORT_VARIABLE) or DEFAULT_TRANSPORT
+    if wanted not in TRANSPORTS:
+        raise ValueError(f"unknown DDS transport {wanted!r} (${TRANSPORT_VARIABLE}); "
+                         f"known: {', '.join(TRANSPORTS)}")
+    if _TRANSPORT is not None and wanted != _TRANSPORT:
+        raise RuntimeError(f"this process already runs DDS transport {_TRANSPORT!r}")
+    _TRANSPORT = wanted
     if _DOMAIN is None:
         _DOMAIN, _DOMAIN_LOCK = reserve_domain()
     os.environ["ROS_DOMAIN_ID"] = str(_DOMAIN)
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ.update(transport_env(_TRANSPORT))
+    for key in _TRANSPORT_KEYS:
+        if key not in TRANSPORTS[_TRANSPORT]:
+            os.environ.pop(key, None)
     os.environ.pop("ROS_STATIC_PEERS", None)
     return _DOMAIN
 
 
+def transport_env(transport: str) -> dict[str, str]:
+    """The environment variables of a DDS transport of :data:`TRANSPORTS`, plus its name in
+    ``$PAM_HYBRID_DDS_TRANSPORT`` (so that a child test run or benchmark keeps it)."""
+    return {**TRANSPORTS[transport], TRANSPORT_VARIABLE: transport}
+
+
+def current_transport() -> str:
+    """The DDS transport of this run (after :func:`configure_environment`)."""
+    if _TRANSPORT is None:
+        raise RuntimeError("configure_environment() has not run")
+    return _TRANSPORT
+
+
 def ros_env(extra: dict[str, str] | None = None) -> dict[str, str]:
-    """Environment for a node subprocess: this run's domain, localhost-only
-    discovery, the repo importable, unbuffered and uncoloured output."""
+    """Environment for a node subprocess: this run's domain and DDS transport (discovery on
+    this machine only), the repo importable, unbuffered and uncoloured output."""
     domain = configure_environment()
-    env = dict(os.environ)
+    env = {k: v for k, v in os.environ.items() if k not in _TRANSPORT_KEYS}
     path = [str(REPO)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+    env.update(transport_env(current_transport()))
     env.update({
         "ROS_DOMAIN_ID": str(domain),
-        "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
         "PYTHONPATH": os.pathsep.join(path),
         "PYTHONUNBUFFERED": "1",
         "RCUTILS_COLORIZED_OUTPUT": "0",
