@@ -121,7 +121,7 @@ pam_plant:
                                    #   dips 9.5 mrad below -0.6 rad
     seed: 0                        # seed of the pressure-sensor noise RNG, re-seeded at every reset
     mismatch:                      # deliberate plant-vs-model mismatch (docs/experiment.md)
-      preset: nominal              # nominal | hardware_like: a named preset below; custom: these values
+      preset: nominal              # nominal | mild | hardware_like: a named preset below; custom: these values
       inertia_scale: 1.0           # [-], plant inertia = scale * model.inertia
       friction_scale: 1.0          # [-], plant viscous friction = scale * model.friction
       force_scale: 1.0             # [-], plant PAM force = scale * the model's (model.force_scale)
@@ -133,6 +133,12 @@ pam_plant:
         friction_scale: 1.0
         force_scale: 1.0
         pressure_noise_pa: 0.0
+        static_friction: 0.0
+      mild:                        # a milder mismatch, where the throw's targets stay reachable
+        inertia_scale: 1.05        #   for the true arm (docs/experiment.md, "Reachability")
+        friction_scale: 1.2
+        force_scale: 0.95
+        pressure_noise_pa: 2000.0
         static_friction: 0.0
       hardware_like:               # errors of the paper's hardware size open loop (~80-90 mrad):
         inertia_scale: 1.2         #   inertia and friction misidentified, a weaker muscle

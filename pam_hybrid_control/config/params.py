@@ -25,6 +25,7 @@ NODE_KEYS = (ALL_NODES, PLANNER_NODE, PLANT_NODE, MONITOR_NODE)
 COST_MODES = ("pressure", "torque")
 START_FAMILIES = ("motor_only", "terminal_burst", "precharge")
 EXECUTION_MODES = ("feedforward", "feedforward_scaled", "feedback")
+MISMATCH_PRESETS = ("nominal", "mild", "hardware_like")  # the plant's named presets
 
 
 class ParameterError(ValueError):
@@ -216,9 +217,9 @@ PLANT_SCHEMA: dict[str, Spec] = {
     "seed": Spec(int, "", "seed of the pressure-sensor noise (re-seeded at every reset)",
                  low=0, high=2**31 - 1),
     "mismatch.preset": Spec(str, "", "the mismatch in force: a named preset, or custom "
-                            "(the mismatch.* values)", choices=("custom", "nominal",
-                                                                "hardware_like")),
-    **{f"{prefix}.{k}": v for prefix in ("mismatch", "presets.nominal", "presets.hardware_like")
+                            "(the mismatch.* values)", choices=("custom", *MISMATCH_PRESETS)),
+    **{f"{prefix}.{k}": v
+       for prefix in ("mismatch", *(f"presets.{name}" for name in MISMATCH_PRESETS))
        for k, v in _mismatch().items()},
 }
 

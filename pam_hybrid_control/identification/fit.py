@@ -580,6 +580,7 @@ def identify(records: Sequence[Record], arm0: ArmModel, integration: Integration
             "name": p.record.name, "path": p.record.path, "mode": p.record.mode,
             "execution": p.record.execution, "duration_s": p.record.duration,
             "start_pressure_mpa": float(fit.start_pressures[i]),
+            "start_pressure_current_mpa": p0_before,
             "before": evaluate(arm0, integration, p, p0_before, options.segment),
             "after": evaluate(fit.arm, integration, p, fit.start_pressures[i], options.segment),
         })

@@ -6,9 +6,11 @@
     pam-hybrid throw [--mode MODE]       (needs the three nodes running)
     pam-hybrid demo                      (starts the nodes, throws in each mode)
     pam-hybrid experiment [--trials N] [--preset ...] [--mode ...] [--execution ...]
-                          [--seed S] [--json] [--record-dir runs]
+                          [--seed S] [--json] [--record-dir runs] [--planner-params FILE ...]
+    pam-hybrid identify RECORD [RECORD ...] [--fit NAME ...] [--out FILE.yaml] [--json]
+    pam-hybrid excite [--pulses N] [--torque-fraction F]   (needs the plant and monitor)
 
-throw, demo and experiment take ``--namespace NS`` and, last, ``--ros-args ...``
+throw, demo, experiment and excite take ``--namespace NS`` and, last, ``--ros-args ...``
 (remaps, ``-r __ns:=/NS``) as a node does: the client resolves every name in
 them; demo and experiment start their nodes with the same arguments.
 
@@ -38,7 +40,7 @@ from pam_hybrid_control.tools.client import RosArgumentError, namespace_argument
 from pam_hybrid_msgs_py.wire import to_json
 
 ROS_ARGS = "--ros-args"
-ROS_COMMANDS = ("throw", "demo", "experiment")  # the commands that talk to nodes
+ROS_COMMANDS = ("throw", "demo", "experiment", "excite")  # the commands that talk to nodes
 
 # What the paper reports for its simulation (Fig. 4 and section V.A).
 PAPER_FIGURES = {
@@ -86,7 +88,13 @@ def build_parser() -> argparse.ArgumentParser:
     experiment = sub.add_parser("experiment", help="the paper's hardware experiment in "
                                 "simulation: execution modes x plant presets x cost modes")
     _experiment_arguments(experiment)
-    for ros_command in (throw, demo, experiment):
+    identify = sub.add_parser("identify", help="fit the model to recorded throws and write a "
+                              "planner params file")
+    _identify_arguments(identify)
+    excite = sub.add_parser("excite", help="stream a safe designed excitation to the plant, "
+                            "recorded like a throw, for pam-hybrid identify")
+    _excite_arguments(excite)
+    for ros_command in (throw, demo, experiment, excite):
         ros_command.add_argument("--namespace", metavar="NS", help="the nodes' namespace, "
                                  "same as --ros-args -r __ns:=/NS (default: the root)")
     return parser
@@ -114,13 +122,18 @@ def ros_arguments(args: argparse.Namespace) -> list[str]:
 
 
 def _experiment_arguments(p: argparse.ArgumentParser) -> None:
-    from pam_hybrid_control.tools.experiment import DEFAULT_EXECUTIONS, EXECUTIONS, PRESETS
+    from pam_hybrid_control.tools.experiment import (
+        DEFAULT_EXECUTIONS,
+        DEFAULT_PRESETS,
+        EXECUTIONS,
+        PRESETS,
+    )
 
     p.add_argument("--trials", type=int, default=1, help="throws per cell (default 1)")
     p.add_argument("--mode", nargs="+", choices=COST_MODES, default=list(COST_MODES),
                    help="cost modes (default: both)")
-    p.add_argument("--preset", nargs="+", choices=PRESETS, default=list(PRESETS),
-                   help="plant mismatch presets (default: both)")
+    p.add_argument("--preset", nargs="+", choices=PRESETS, default=list(DEFAULT_PRESETS),
+                   help="plant mismatch presets (default: " + " ".join(DEFAULT_PRESETS) + ")")
     p.add_argument("--execution", nargs="+", choices=EXECUTIONS,
                    default=list(DEFAULT_EXECUTIONS),
                    help="execution modes (default: " + " ".join(DEFAULT_EXECUTIONS) + ")")
@@ -140,6 +153,63 @@ def _experiment_arguments(p: argparse.ArgumentParser) -> None:
                    "planning included (default 900)")
     p.add_argument("--retries", type=int, default=1, help="repeats of a throw that ends "
                    "incomplete, e.g. aborted when the plant stalls (default 1)")
+    p.add_argument("--planner-params", nargs="+", default=[], metavar="FILE",
+                   help="params files for the planner only, after --params (e.g. the model "
+                   "pam-hybrid identify fitted); the plant keeps its own")
+    p.add_argument("--no-oracle", action="store_true", help="skip the oracle plans (J*: the "
+                   "planner with the plant's true parameters, offline, after the throws)")
+    p.add_argument("--oracle-cache", metavar="DIR", help="where oracle plans are cached "
+                   "(default: $XDG_CACHE_HOME/pam_hybrid/oracle)")
+
+
+def _identify_arguments(p: argparse.ArgumentParser) -> None:
+    from pam_hybrid_control.identification.parameters import DEFAULT_FIT, FITTABLE
+
+    p.add_argument("records", nargs="+", metavar="RECORD", help="throw record folders, or "
+                   "experiment folders (their throws' records)")
+    p.add_argument("--fit", nargs="+", choices=list(FITTABLE), default=list(DEFAULT_FIT),
+                   metavar="NAME", help="parameters to fit (default: " + " ".join(DEFAULT_FIT)
+                   + "; also: coulomb_friction)")
+    p.add_argument("--params", metavar="FILE", help="params file of the current model "
+                   "(default: the packaged config/pam_hybrid.yaml)")
+    p.add_argument("--planner-params", nargs="+", default=[], metavar="FILE",
+                   help="planner params files on top of --params (the model the planner "
+                   "plans with, e.g. an earlier fit)")
+    p.add_argument("--preset", nargs="+", default=[], help="of an experiment folder: only "
+                   "the throws on these plant presets")
+    p.add_argument("--execution", nargs="+", default=[], help="of an experiment folder: only "
+                   "the throws of these executions (e.g. feedforward)")
+    p.add_argument("--mode", nargs="+", choices=COST_MODES, default=[], help="of an "
+                   "experiment folder: only the throws of these cost modes")
+    p.add_argument("--segment", type=float, default=0.5, metavar="S", help="length of the "
+                   "multiple-shooting segments of the arm's fit [s] (default 0.5)")
+    p.add_argument("--delay-ticks", type=int, default=0, metavar="N", help="the plant's "
+                   "extra input delay the records were made with, in periods (default 0)")
+    p.add_argument("--max-relative-ci", type=float, default=0.1, metavar="X",
+                   help="a parameter whose 95 %% interval's relative half-width exceeds this "
+                   "is not excited: kept, with a warning (default 0.1)")
+    p.add_argument("--no-validation", action="store_true", help="skip the leave-one-out check")
+    p.add_argument("--no-plots", action="store_true", help="no fit_<record>.png figures")
+    p.add_argument("--out", metavar="FILE.yaml", help="also write the planner params file here")
+    p.add_argument("--record-dir", default="runs", help="where the identify folder goes")
+    p.add_argument("--json", action="store_true", help="print one JSON object, nothing else")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def _excite_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--pulses", type=int, default=2, help="muscle pulses (default 2)")
+    p.add_argument("--torque-fraction", type=float, default=0.5, metavar="F",
+                   help="motor amplitude as a fraction of its limit (default 0.5)")
+    p.add_argument("--pulse-excess", type=float, default=0.02, metavar="MPA",
+                   help="how far the pulses end above the muscle's threshold [MPa] "
+                   "(default 0.02; shortened until safe)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the motor sequence")
+    p.add_argument("--params", metavar="FILE", help="params file of the current model")
+    p.add_argument("--planner-params", nargs="+", default=[], metavar="FILE",
+                   help="planner params files on top (design for the fitted model)")
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the "
+                   "nodes and for the record")
+    p.add_argument("--json", action="store_true", help="print the monitor's summary as JSON")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -250,25 +320,73 @@ def _ff_gains(values: list[str]) -> str | tuple[float, ...]:
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    from pam_hybrid_control.tools.experiment import ExperimentConfig, run_experiment
+    from pam_hybrid_control.tools.experiment import (
+        ExperimentConfig,
+        planner_params_of,
+        run_experiment,
+    )
 
     config = ExperimentConfig(
         trials=args.trials, modes=tuple(args.mode), presets=tuple(args.preset),
         executions=tuple(args.execution), seed=args.seed, record_dir=args.record_dir,
         params_file=args.params, ff_gains=_ff_gains(args.ff_gains),
         extra_delay_ticks=args.extra_delay_ticks, timeout=args.timeout,
-        retries=args.retries, ros_args=tuple(ros_arguments(args)))
+        retries=args.retries, ros_args=tuple(ros_arguments(args)),
+        planner_params=tuple(args.planner_params), oracle=not args.no_oracle,
+        oracle_cache=args.oracle_cache)
     try:
         config.validate()
     except ValueError as err:
         raise UsageError(str(err)) from None
-    if args.params:
-        load_params(args.params)  # a bad file: one line, exit 2, before any node starts
+    # A bad params file or overlay: one line, exit 2, before any node starts.
+    planner_params_of(config)
     return run_experiment(config, as_json=args.json)
 
 
+def cmd_identify(args: argparse.Namespace) -> int:
+    from pam_hybrid_control.identification.fit import FitOptions
+    from pam_hybrid_control.identification.records import RecordError
+    from pam_hybrid_control.tools.identify import IdentifyConfig, run_identify
+
+    if args.out:
+        _check_output(args.out, (".yaml", ".yml"))
+    config = IdentifyConfig(
+        records=tuple(args.records), fit=tuple(args.fit), params_file=args.params,
+        planner_params=tuple(args.planner_params), presets=tuple(args.preset),
+        executions=tuple(args.execution), modes=tuple(args.mode),
+        options=FitOptions(segment=args.segment, max_relative_ci=args.max_relative_ci,
+                           delay_ticks=args.delay_ticks),
+        validate=not args.no_validation, out=args.out, record_dir=args.record_dir,
+        plots=not args.no_plots)
+    try:
+        config.options.validate()
+        return run_identify(config, as_json=args.json, quiet=args.quiet or args.json)
+    except (RecordError, ValueError) as err:
+        if isinstance(err, ParameterError):
+            raise
+        raise UsageError(str(err)) from None
+
+
+def cmd_excite(args: argparse.Namespace) -> int:
+    from pam_hybrid_control.identification.excitation import ExcitationDesign
+    from pam_hybrid_control.tools.excite import ExciteConfig, run_excite
+
+    config = ExciteConfig(
+        design=ExcitationDesign(pulses=args.pulses, torque_fraction=args.torque_fraction,
+                                pulse_excess=args.pulse_excess, seed=args.seed),
+        params_file=args.params, planner_params=tuple(args.planner_params),
+        timeout=args.timeout, ros_args=tuple(ros_arguments(args)))
+    try:
+        config.design.validate()
+        return run_excite(config, as_json=args.json)
+    except ValueError as err:
+        if isinstance(err, ParameterError):
+            raise
+        raise UsageError(str(err)) from None
+
+
 _COMMANDS = {"plan": cmd_plan, "compare": cmd_compare, "throw": cmd_throw, "demo": cmd_demo,
-             "experiment": cmd_experiment}
+             "experiment": cmd_experiment, "identify": cmd_identify, "excite": cmd_excite}
 
 
 def _check_output(path: str | None, suffixes: tuple[str, ...]) -> None:

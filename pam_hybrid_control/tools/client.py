@@ -32,6 +32,19 @@ class RosArgumentError(ValueError):
     """ROS arguments (``--ros-args``, ``--namespace``) that rcl cannot use."""
 
 
+class ThrowRefused(RuntimeError):
+    """The planner refused the throw; ``answer`` is its reply (the JSON object it sends
+    with a refusal: ``error`` and the plan's figures, or ``{"error": text}``)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(f"throw refused: {message}")
+        try:
+            answer = json.loads(message)
+        except ValueError:
+            answer = None
+        self.answer: dict[str, Any] = answer if isinstance(answer, dict) else {"error": message}
+
+
 def namespace_arguments(namespace: str | None) -> list[str]:
     """``--namespace NS`` as the ROS arguments it stands for (``-r __ns:=/NS``); raises
     RosArgumentError for a name ROS does not accept."""
@@ -204,6 +217,11 @@ class ThrowClient:
             self._rclpy.spin_once(self.node, timeout_sec=0.1)
         return value
 
+    def spin_once(self, timeout: float) -> None:
+        """Handle what has arrived, waiting at most ``timeout`` s for something."""
+        self._alive()
+        self._rclpy.spin_once(self.node, timeout_sec=timeout)
+
     def wait_for_nodes(self, timeout: float) -> None:
         """Block until every service is discovered (raises TimeoutError)."""
         deadline = time.monotonic() + timeout
@@ -292,10 +310,15 @@ class ThrowClient:
                 break
             self.node.get_logger().info(f"refused ({message}); resetting again")
         if not ok:
-            raise RuntimeError(f"throw refused: {message}")
+            raise ThrowRefused(message)
         plan = json.loads(message)
         throw_id = str(plan["throw_id"])
+        summary = self.wait_for_summary(throw_id, timeout)
+        return ThrowResult(plan, summary, self.events.get(throw_id, {}).get("finished"))
 
+    def wait_for_summary(self, throw_id: str, timeout: float) -> dict[str, Any]:
+        """The monitor's summary of throw ``throw_id`` once its record is closed (raises
+        TimeoutError after ``timeout`` s)."""
         def reported() -> dict[str, Any] | None:
             ok, text = self.trigger(self.last_summary, CALL_TIMEOUT)
             if ok:
@@ -309,7 +332,7 @@ class ThrowClient:
         summary = self.wait_until(reported, timeout, f"the monitor's report of throw {throw_id}")
         # The finished event precedes the monitor's close; take a last look.
         self._rclpy.spin_once(self.node, timeout_sec=0.05)
-        return ThrowResult(plan, summary, self.events.get(throw_id, {}).get("finished"))
+        return summary
 
     def close(self) -> None:
         self.node.destroy_node()

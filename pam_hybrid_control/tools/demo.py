@@ -86,9 +86,13 @@ def format_throw(result: ThrowResult) -> str:
 
 
 def start_nodes(record_dir: str, params_file: str | None, env: dict[str, str],
-                log_dir: Path, ros_args: Sequence[str] = ()) -> dict[str, subprocess.Popen]:
+                log_dir: Path, ros_args: Sequence[str] = (),
+                node_params: dict[str, Sequence[str]] | None = None
+                ) -> dict[str, subprocess.Popen]:
     """The three nodes as separate processes, output in ``log_dir``; ``ros_args`` go to
-    each of them (a namespace, remaps) after their params files."""
+    each of them (a namespace, remaps) after their params files. ``node_params``:
+    further params files for one node only ({"planner": [overlay, ...]}), after the
+    shared one (a planner overlay must not reach the plant)."""
     from pam_hybrid_msgs_py import MONITOR_NODE
 
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -105,6 +109,8 @@ def start_nodes(record_dir: str, params_file: str | None, env: dict[str, str],
             args += ["--params-file", params_file]
         if name == "monitor":
             args += ["--params-file", str(overlay)]
+        for extra in (node_params or {}).get(name, ()):
+            args += ["--params-file", str(Path(extra).resolve())]
         args += list(ros_args)
         log = open(log_dir / f"{name}.log", "w")
         processes[name] = subprocess.Popen(args, env=env, stdout=log, stderr=subprocess.STDOUT,

@@ -9,11 +9,18 @@ every cell of the matrix
     execution {feedforward, feedforward_scaled, feedback} x plant preset
     {nominal, hardware_like} x cost mode {pressure, torque}
 
-``trials`` times each (trial ``i`` runs with the plant's noise seed ``seed + i``
-in every cell, so cells compare on the same noise). The cost mode is the
-outer loop: the planner caches its plan, so each mode is planned once and the
-other throws of that mode reuse it. ``feedback_plain`` (feedback without the
-delay-aware prediction) can be added with ``--execution``.
+(``--preset`` also takes ``mild``), ``trials`` times each (trial ``i`` runs with
+the plant's noise seed ``seed + i`` in every cell, so cells compare on the same
+noise). The cost mode is the outer loop: the planner caches its plan, so each mode
+is planned once and the other throws of that mode reuse it. ``feedback_plain`` (feedback without the
+delay-aware prediction) can be added with ``--execution``; ``--planner-params FILE``
+gives the planner (only) an overlay, e.g. the model ``pam-hybrid identify`` fitted.
+
+Yardsticks: every throw's realized cost J_exec (the plan's cost on what the plant
+did, :func:`~pam_hybrid_control.identification.yardsticks.realized_cost`) beside the
+plan's J, and per cost mode and preset the oracle's J*: the planner run once,
+offline, with the plant's true parameters (the model with the preset's mismatch),
+after the nodes have stopped; cached on disk under a key of everything it depends on.
 
 Everything goes into one record folder ``<record_dir>/<UTC>_experiment/``,
 written as ``.<name>.tmp/`` and renamed at the end (it appears complete or not
@@ -21,7 +28,7 @@ at all):
 
     table.csv / table.md   one row per cell: means over the trials
     trials.csv             one row per throw
-    experiment.json        the configuration, the rows and the trials
+    experiment.json        the configuration, the rows, the trials and the oracle plans
     tracking.png           reference vs measured angle per execution, one panel per
                            cost mode x preset (Fig. 6-like), error underneath
     throws/                the monitor's record of every throw
@@ -35,6 +42,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 import os
 import shutil
@@ -46,14 +54,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from pam_hybrid_control.config.params import COST_MODES
+from pam_hybrid_control.config.params import COST_MODES, MISMATCH_PRESETS, Params, load_params
 from pam_hybrid_control.recording.files import atomic_write, atomic_write_with, fsync_dir
 from pam_hybrid_control.recording.record import record_name
 from pam_hybrid_msgs_py.wire import PLANNER_NODE, PLANT_NODE, json_safe, to_json
 
 EXECUTIONS = ("feedforward", "feedforward_scaled", "feedback", "feedback_plain")
 DEFAULT_EXECUTIONS = ("feedforward", "feedforward_scaled", "feedback")
-PRESETS = ("nominal", "hardware_like")
+PRESETS = MISMATCH_PRESETS
+DEFAULT_PRESETS = ("nominal", "hardware_like")
 # The paper's hardware result (Fig. 6): mean |e_theta| feed-forward, and the
 # hand-tuned gains it used (K_p on the pressure, K_m on the motor torque).
 PAPER_MEAN_ERROR_RAD = {"pressure": 0.05, "torque": 0.07}
@@ -71,7 +80,7 @@ _EXECUTION_STATS = {"feedback_saturations": "saturations",
 # Per-throw numbers averaged over trials (nested: via/final errors).
 _NUMERIC = ("mean_abs_error_theta_rad", "max_abs_error_theta_rad", "sum_P_MPa",
             "sum_abs_tau_m_Nm", "saturations", "feedback_saturations", "stale_fallbacks",
-            "command_timeouts")
+            "command_timeouts", "plan_cost", "realized_cost")
 _ERRORS = (("via_error", "theta"), ("via_error", "theta_dot"), ("final_error", "theta"),
            ("final_error", "theta_dot"))
 
@@ -86,7 +95,7 @@ class ExperimentConfig:
 
     trials: int = 1
     modes: tuple[str, ...] = COST_MODES
-    presets: tuple[str, ...] = PRESETS
+    presets: tuple[str, ...] = DEFAULT_PRESETS
     executions: tuple[str, ...] = DEFAULT_EXECUTIONS
     seed: int = 0
     record_dir: str = "runs"
@@ -96,6 +105,9 @@ class ExperimentConfig:
     timeout: float = 900.0  # s, per throw (planning included)
     retries: int = 1  # repeats of a throw that ends incomplete (e.g. aborted: plant stalled)
     ros_args: tuple[str, ...] = ()  # for the nodes and the client (a namespace, remaps)
+    planner_params: tuple[str, ...] = ()  # overlay files for the planner only
+    oracle: bool = True  # plan with the plant's true parameters for J*
+    oracle_cache: str | None = None  # folder of the oracle plans (default: the user's cache)
 
     def validate(self) -> None:
         """Raise ValueError (one line) for a configuration that cannot run."""
@@ -185,7 +197,38 @@ def trial_result(mode: str, preset: str, execution: str, trial: int, seed: int,
         result[key] = stats.get(name)
     result["record"] = record if record is not None else summary.get("record_path")
     result["targets"] = _targets(summary)
+    result["plan_cost"] = answer.get("cost")
     return json_safe(result)
+
+
+def refused_result(mode: str, preset: str, execution: str, trial: int, seed: int,
+                   answer: dict[str, Any]) -> dict[str, Any]:
+    """A throw the planner refused (``answer``: its reply): incomplete, with the plan's
+    own predicted target errors (the miss it refused for) and cost."""
+    result = trial_result(mode, preset, execution, trial, seed,
+                          {"complete": False, "incomplete_reason":
+                           f"refused: {answer.get('error', 'no reason given')}"}, answer)
+    result["refused"] = True
+    for when in ("via_error", "final_error"):
+        planned = answer.get(when) or {}
+        result[f"planned_{when}"] = {"theta": planned.get("theta"),
+                                     "theta_dot": planned.get("theta_dot")}
+    return json_safe(result)
+
+
+def realized_cost_of(record_path: str | None, spec: Any) -> dict[str, Any]:
+    """``realized_cost`` (J_exec of the throw in ``record_path`` under the plan's cost,
+    ``spec`` its ThrowSpec), its terms, or None and why."""
+    from pam_hybrid_control.identification.records import RecordError, load_record
+    from pam_hybrid_control.identification.yardsticks import realized_cost
+
+    if not record_path:
+        return {"realized_cost": None, "realized_cost_error": "no record"}
+    try:
+        realized = realized_cost(load_record(record_path), spec.data)
+    except (RecordError, ValueError) as err:
+        return {"realized_cost": None, "realized_cost_error": str(err)}
+    return {"realized_cost": realized["cost"], "realized_cost_terms": realized["cost_terms"]}
 
 
 def _targets(summary: dict[str, Any]) -> dict[str, list[float]] | None:
@@ -236,6 +279,11 @@ def aggregate(trials: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         for when, q in _ERRORS:
             row.setdefault(when, {})[q] = _mean((t.get(when) or {}).get(q) for t in group)
         row["complete"] = all(t.get("complete") for t in everything)
+        row["refused_trials"] = sum(bool(t.get("refused")) for t in everything)
+        refused = [t for t in everything if t.get("refused")]
+        if refused:
+            row["planned_via_error"] = refused[0].get("planned_via_error")
+            row["planned_final_error"] = refused[0].get("planned_final_error")
         row["ff_gains"] = group[0].get("ff_gains")
         row["seeds"] = [t.get("seed") for t in everything]
         row["records"] = [t.get("record") for t in everything]
@@ -249,7 +297,94 @@ def aggregate(trials: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             value / base if base is not None and base >= RATIO_FLOOR_RAD and value is not None
             else None)
         row["paper_mean_abs_error_theta_rad"] = PAPER_MEAN_ERROR_RAD.get(row["mode"])
+        row.setdefault("oracle_cost", None)
+        row.setdefault("realized_to_oracle", None)
     return rows
+
+
+def attach_oracles(rows: Sequence[dict[str, Any]],
+                   oracles: Sequence[dict[str, Any]]) -> None:
+    """Give each row its (mode, preset)'s oracle cost J* and the ratio J_exec / J*."""
+    costs = {(o["mode"], o["preset"]): o.get("cost") for o in oracles}
+    for row in rows:
+        oracle = costs.get((row["mode"], row["preset"]))
+        row["oracle_cost"] = oracle
+        realized = row.get("realized_cost")
+        row["realized_to_oracle"] = (realized / oracle if oracle and realized is not None
+                                     else None)
+
+
+# ---------------------------------------------------------------------------------- oracle
+
+# What a plan depends on besides the parameters: the code of the model, cost and solver.
+_PLANNING_CODE = ("model", "throw", "solver")
+
+
+def _code_version() -> str:
+    import hashlib
+
+    import pam_hybrid_control
+
+    root = Path(pam_hybrid_control.__file__).parent
+    digest = hashlib.sha256()
+    for package in _PLANNING_CODE:
+        for path in sorted((root / package).glob("*.py")):
+            digest.update(path.name.encode() + path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def oracle_params(params: Params, preset: str) -> Params:
+    """What the oracle plans with: ``params`` (the plant's model and the planner's task,
+    cost and solver) with the model section set to the plant's truth under ``preset``."""
+    from pam_hybrid_control.identification.yardsticks import true_params
+    from pam_hybrid_sim.plant import plant_arm
+
+    plant = dict(params.plant, **{"mismatch.preset": preset})
+    return true_params(params, plant_arm(params.model, plant))
+
+
+def oracle_cache_dir(configured: str | None) -> Path:
+    """The oracle plans' cache: ``configured``, else $XDG_CACHE_HOME (~/.cache)/pam_hybrid."""
+    if configured:
+        return Path(configured)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "pam_hybrid" / "oracle"
+
+
+def oracle_plan(params: Params, preset: str, mode: str, cache: Path | None,
+                progress: Callable[[str], None] = lambda text: None) -> dict[str, Any]:
+    """The oracle of ``mode`` on the plant ``preset``: its cost J* and target errors,
+    planned offline (or read from ``cache``, keyed by the true model, the planner's
+    task, cost and solver settings and the planning code)."""
+    import hashlib
+
+    truth = oracle_params(params, preset)
+    relevant = {k: v for k, v in truth.planner.items() if not k.startswith("execution.")}
+    key = hashlib.sha256(to_json([truth.model, relevant, mode, _code_version()],
+                                 sort_keys=True).encode()).hexdigest()[:24]
+    path = cache / f"{key}.json" if cache is not None else None
+    if path is not None and path.is_file():
+        try:
+            cached = json.loads(path.read_text())
+            return {**cached, "preset": preset, "cached": True}
+        except ValueError:
+            pass  # a damaged entry is planned again
+    from pam_hybrid_control.throw.cold_start import plan_throw
+
+    progress(f"oracle: planning {mode} mode with the true parameters of {preset} ...")
+    summary = plan_throw(truth, mode).summary()
+    result = {"mode": mode, "preset": preset, "key": key,
+              "model": {k: v for k, v in truth.model.items() if k.startswith("model.")},
+              **{k: summary[k] for k in ("cost", "cost_terms", "via_error", "final_error",
+                                         "converged", "status", "solve_time_s", "sum_P_MPa",
+                                         "sum_abs_tau_m_Nm")},
+              "strategy": summary["strategy"]["chosen"]}
+    progress(f"oracle: {mode} mode on {preset}: J* = {result['cost']:.4f}, final e_theta "
+             f"{result['final_error']['theta'] * 1e3:+.1f} mrad "
+             f"({summary['solve_time_s']:.0f} s)")
+    if path is not None:
+        atomic_write(path, to_json(result, indent=1) + "\n")
+    return {**result, "cached": False}
 
 
 # ----------------------------------------------------------------------------- formatting
@@ -323,6 +458,13 @@ TABLE_COLUMNS = (
     Column("sum_abs_tau_m_Nm", "sum abs tau_m [N m]", lambda r: r["sum_abs_tau_m_Nm"],
            _num(".1f"),
            short="sum|tau_m|\n[N m]"),
+    Column("plan_cost", "J plan", lambda r: r.get("plan_cost"), _num(".2f"),
+           short="J\nplan"),
+    Column("realized_cost", "J_exec", lambda r: r.get("realized_cost"), _num(".2f"),
+           short="J_exec"),
+    Column("oracle_cost", "J*", lambda r: r.get("oracle_cost"), _num(".2f"), short="J*"),
+    Column("realized_to_oracle", "J_exec / J*", lambda r: r.get("realized_to_oracle"),
+           _num(".3f"), short="J_exec\n/ J*"),
     Column("saturations", "plant saturations", lambda r: r["saturations"], _counter,
            short="plant\nsat."),
     Column("feedback_saturations", "command saturations",
@@ -349,7 +491,8 @@ TRIAL_COLUMNS = (
                                                "ff_gains",
                                                "incomplete_trials",
                                                "mean_abs_error_theta_std_rad",
-                                               "error_ratio_to_feedforward", "complete")),
+                                               "error_ratio_to_feedforward", "complete",
+                                               "oracle_cost", "realized_to_oracle")),
     Column("complete", "", lambda t: t["complete"], str),
     Column("attempts", "", lambda t: t.get("attempts"), str),
     Column("record", "", lambda t: t.get("record"), str),
@@ -392,6 +535,20 @@ def table_markdown(rows: Sequence[dict[str, Any]]) -> str:
                       for mode in COST_MODES)
     lines.append("")
     lines.append(f"Paper (hardware, feed-forward, Fig. 6): mean |e_θ| {paper}.")
+    return "\n".join(lines) + "\n"
+
+
+def oracle_markdown(oracles: Sequence[dict[str, Any]]) -> str:
+    """The oracle plans (the planner with the plant's true parameters) as a Markdown
+    table: J*, its target errors (angles in mrad), whether it converged."""
+    lines = ["| mode | preset | J* | via e_θ [mrad] | via e_θ̇ [rad/s] | final e_θ [mrad] | "
+             "final e_θ̇ [rad/s] | converged |", "|---|---|---:|---:|---:|---:|---:|---|"]
+    for o in oracles:
+        via, final = o["via_error"], o["final_error"]
+        lines.append(f"| {o['mode']} | {o['preset']} | {o['cost']:.2f} | "
+                     f"{via['theta'] * 1e3:+.1f} | {via['theta_dot']:+.3f} | "
+                     f"{final['theta'] * 1e3:+.1f} | {final['theta_dot']:+.3f} | "
+                     f"{'yes' if o.get('converged') else 'no'} |")
     return "\n".join(lines) + "\n"
 
 
@@ -582,18 +739,21 @@ class ExperimentFolder:
 
 def write_results(folder: ExperimentFolder, config: ExperimentConfig,
                   trials: Sequence[dict[str, Any]], rows: Sequence[dict[str, Any]],
-                  error: str | None = None) -> None:
+                  error: str | None = None, oracles: Sequence[dict[str, Any]] = ()) -> None:
     """table.csv, table.md, trials.csv, experiment.json and tracking.png (if any
     record can be read) into ``folder``."""
     folder.write("table.csv", table_csv(rows))
     md = table_markdown(rows)
     if error:
         md = f"**Incomplete: {error}**\n\n" + md
+    if oracles:
+        md += ("\nOracle (planned offline with the plant's true parameters):\n\n"
+               + oracle_markdown(oracles))
     folder.write("table.md", md)
     folder.write("trials.csv", table_csv(trials, TRIAL_COLUMNS))
     folder.write("experiment.json", to_json({
         "config": asdict(config), "error": error, "rows": list(rows), "trials": list(trials),
-        "paper_mean_abs_error_theta_rad": PAPER_MEAN_ERROR_RAD,
+        "oracles": list(oracles), "paper_mean_abs_error_theta_rad": PAPER_MEAN_ERROR_RAD,
         "paper_ff_gains": PAPER_FF_GAINS}, indent=1) + "\n")
     series = figure_series(trials, folder.path)
     if series:
@@ -610,11 +770,16 @@ def _progress(text: str) -> None:
 
 
 class _Runner:
-    """The matrix through the live nodes (a :class:`~.client.ThrowClient`)."""
+    """The matrix through the live nodes (a :class:`~.client.ThrowClient`).
+    ``specs[mode]``: the throw the planner plans (its cost is J_exec's)."""
 
-    def __init__(self, client: Any, config: ExperimentConfig, folder: ExperimentFolder) -> None:
-        self.client, self.config, self.folder = client, config, folder
+    def __init__(self, client: Any, config: ExperimentConfig, folder: ExperimentFolder,
+                 specs: dict[str, Any]) -> None:
+        self.client, self.config, self.folder, self.specs = client, config, folder, specs
         self.trials: list[dict[str, Any]] = []
+        # The planner's refusal per cost mode: its plan does not depend on the preset or
+        # the execution (it keeps no refused plan, so asking again would plan again).
+        self.refusals: dict[str, dict[str, Any]] = {}
 
     def run(self) -> None:
         config, client = self.config, self.client
@@ -636,40 +801,92 @@ class _Runner:
                 current["mismatch.preset"] = preset
             for trial in range(config.trials):
                 seed = config.seed + trial
-                client.set_parameters(PLANT_NODE, {"seed": seed})
                 done += 1
                 label = (f"[{done}/{total}] {mode} mode, {preset}, {execution}, trial "
                          f"{trial + 1}/{config.trials} (seed {seed})")
                 _progress(f"{label} ...")
-                for attempt in range(1, config.retries + 2):
-                    started = time.monotonic()
-                    # The arm's reset inside re-seeds the plant's noise.
-                    thrown = client.throw(None, config.timeout)
-                    answer = thrown.plan
-                    result = trial_result(mode, preset, execution, trial, seed, thrown.summary,
-                                          answer, thrown.finished,
-                                          self.folder.relative(thrown.summary.get("record_path")))
-                    result["attempts"] = attempt
-                    gains = ff_gain_settings(config.ff_gains, mode)
-                    if execution == "feedforward_scaled" and gains:
-                        result["ff_gains"] = [gains["execution.ff_gain_pressure"],
-                                              gains["execution.ff_gain_motor"]]
-                    if result["complete"] or attempt > config.retries:
-                        break
-                    # An incomplete throw says nothing about the execution mode (on a
-                    # loaded machine the plant can stall and the planner aborts): again,
-                    # with the same seed; the trials table keeps the attempt count.
-                    _progress(f"  incomplete ({result['incomplete_reason']}); again")
-                self.trials.append(result)
-                if result["execution_reported"] not in (None, planner["execution.mode"]):
-                    _progress(f"  warning: the monitor reports execution "
-                              f"{result['execution_reported']!r}")
-                mean = result["mean_abs_error_theta_rad"]
-                _progress(f"  {'cached plan' if answer.get('cached') else 'planned'}, "
-                          f"{time.monotonic() - started:.1f} s: mean |e_theta| = "
-                          + ("n/a" if mean is None else f"{mean * 1e3:.1f} mrad")
-                          + ("" if result["complete"] else
-                             f" INCOMPLETE ({result['incomplete_reason']})"))
+                if mode in self.refusals:
+                    self.trials.append(refused_result(mode, preset, execution, trial, seed,
+                                                      self.refusals[mode]))
+                    _progress(f"  refused (as the {mode}-mode plan before): "
+                              f"{self.refusals[mode].get('error')}")
+                    continue
+                client.set_parameters(PLANT_NODE, {"seed": seed})
+                self.trials.append(self._trial(mode, preset, execution, trial, seed,
+                                               planner["execution.mode"]))
+
+    def _trial(self, mode: str, preset: str, execution: str, trial: int, seed: int,
+               execution_mode: str) -> dict[str, Any]:
+        from pam_hybrid_control.tools.client import ThrowRefused
+
+        config, client = self.config, self.client
+        for attempt in range(1, config.retries + 2):
+            started = time.monotonic()
+            try:
+                # The arm's reset inside re-seeds the plant's noise.
+                thrown = client.throw(None, config.timeout)
+            except ThrowRefused as refusal:
+                self.refusals[mode] = refusal.answer
+                _progress(f"  refused: {refusal.answer.get('error')}")
+                return refused_result(mode, preset, execution, trial, seed, refusal.answer)
+            answer = thrown.plan
+            result = trial_result(mode, preset, execution, trial, seed, thrown.summary,
+                                  answer, thrown.finished,
+                                  self.folder.relative(thrown.summary.get("record_path")))
+            result.update(json_safe(realized_cost_of(thrown.summary.get("record_path"),
+                                                     self.specs[mode])))
+            result["attempts"] = attempt
+            gains = ff_gain_settings(config.ff_gains, mode)
+            if execution == "feedforward_scaled" and gains:
+                result["ff_gains"] = [gains["execution.ff_gain_pressure"],
+                                      gains["execution.ff_gain_motor"]]
+            if result["complete"] or attempt > config.retries:
+                break
+            # An incomplete throw says nothing about the execution mode (on a loaded
+            # machine the plant can stall and the planner aborts): again, with the
+            # same seed; the trials table keeps the attempt count.
+            _progress(f"  incomplete ({result['incomplete_reason']}); again")
+        if result["execution_reported"] not in (None, execution_mode):
+            _progress(f"  warning: the monitor reports execution "
+                      f"{result['execution_reported']!r}")
+        mean, realized = result["mean_abs_error_theta_rad"], result.get("realized_cost")
+        _progress(f"  {'cached plan' if answer.get('cached') else 'planned'}, "
+                  f"{time.monotonic() - started:.1f} s: mean |e_theta| = "
+                  + ("n/a" if mean is None else f"{mean * 1e3:.1f} mrad")
+                  + ("" if realized is None else
+                     f", J_exec = {realized:.2f} (plan J = {answer.get('cost', math.nan):.2f})")
+                  + ("" if result["complete"] else
+                     f" INCOMPLETE ({result['incomplete_reason']})"))
+        return result
+
+
+def planner_params_of(config: ExperimentConfig) -> Params:
+    """What the planner runs with: the params file plus the planner overlays."""
+    from pam_hybrid_control.identification.planner_file import with_planner_overlays
+
+    return with_planner_overlays(load_params(config.params_file), config.planner_params)
+
+
+def oracle_base(config: ExperimentConfig) -> Params:
+    """The oracle's parameters before the truth goes in: the plant's model (the params
+    file's) with the planner's task, cost and solver (the overlays' non-model keys)."""
+    from pam_hybrid_control.config.params import apply_overrides
+    from pam_hybrid_control.identification.planner_file import read_planner_overlay
+
+    params = load_params(config.params_file)
+    for path in config.planner_params:
+        planner_only = {k: v for k, v in read_planner_overlay(path).items()
+                        if not k.startswith(("model.", "start."))}
+        params = apply_overrides(params, planner_only)
+    return params
+
+
+def run_oracles(config: ExperimentConfig) -> list[dict[str, Any]]:
+    """The oracle of every (cost mode, preset) of ``config`` (planned or cached)."""
+    base = oracle_base(config)
+    cache = oracle_cache_dir(config.oracle_cache)
+    return [oracle_plan(base, preset, mode, cache, _progress)
+            for mode in _unique(config.modes) for preset in _unique(config.presets)]
 
 
 class _Terminated(Exception):
@@ -694,6 +911,10 @@ def run_experiment(config: ExperimentConfig, as_json: bool = False) -> int:
     )
 
     config.validate()
+    planner_params = planner_params_of(config)  # a bad overlay fails before anything starts
+    from pam_hybrid_control.throw.problem import throw_spec
+
+    specs = {mode: throw_spec(planner_params, mode) for mode in _unique(config.modes)}
     env = share_ros_environment()
     # Our own SIGTERM handling (not rclpy's, which would only invalidate the context
     # under a waiting call): the nodes are stopped and the folder written either way.
@@ -704,13 +925,14 @@ def run_experiment(config: ExperimentConfig, as_json: bool = False) -> int:
               f"{folder.final / 'logs'}/)")
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     processes = start_nodes(str(folder.path / "throws"), config.params_file, env,
-                            folder.path / "logs", config.ros_args)
+                            folder.path / "logs", config.ros_args,
+                            {"planner": config.planner_params})
     client = runner = None
     error = None
     try:
         client = ThrowClient(alive=lambda: check_alive(processes))
         client.wait_for_nodes(180.0)
-        runner = _Runner(client, config, folder)
+        runner = _Runner(client, config, folder, specs)
         runner.run()
     except (TimeoutError, RuntimeError) as err:
         error = str(err)
@@ -722,10 +944,19 @@ def run_experiment(config: ExperimentConfig, as_json: bool = False) -> int:
                 client.close()
         finally:
             stop_nodes(processes)
-            signal.signal(signal.SIGTERM, previous)
     trials = runner.trials if runner is not None else []
     rows = aggregate(trials)
-    write_results(folder, config, trials, rows, error)
+    oracles: list[dict[str, Any]] = []
+    try:
+        if config.oracle and trials and not error:
+            # With the nodes stopped: the oracle plans take the machine for a while.
+            oracles = run_oracles(config)
+            attach_oracles(rows, oracles)
+    except (KeyboardInterrupt, _Terminated) as err:
+        error = f"stopped while planning the oracles ({type(err).__name__})"
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    write_results(folder, config, trials, rows, error, oracles)
     final = folder.finalise()
     if error:
         print(f"pam-hybrid experiment: error: {error} (what was measured is in {final})",

@@ -1,0 +1,260 @@
+"""``pam-hybrid excite``: stream a designed excitation to the plant, recorded as a throw.
+
+The excitation (:mod:`pam_hybrid_control.identification.excitation`: valve steps
+below the muscle's threshold, motor torque steps, short muscle pulses, checked safe
+in simulation) is designed for the current model (``--params`` and
+``--planner-params``), then sent through the same stamped command path as a plan:
+the arm is reset, the commands apply from a tick of the plant's grid on, each sent
+ahead of its time, and the stream ends with the safe command. To the monitor it is a
+throw: a ``started`` event (mode ``excite``), ``plan/reference`` and ``plan/pam``
+holding what the model predicts, then ``finished``; its record folder is then input
+for ``pam-hybrid identify``. The planner need not run (it must not be throwing).
+
+The stream stops early, vents the muscle and zeroes the motor (an ``aborted``
+event) if the joint states stop or the arm leaves the predicted path by more than
+the planner's ``execution.abort_deviation_theta``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+
+from pam_hybrid_control.config.params import load_params
+from pam_hybrid_control.execution.controller import SAFE_COMMAND, CommandStream
+from pam_hybrid_control.identification.excitation import (
+    Excitation,
+    ExcitationDesign,
+    design_excitation,
+)
+from pam_hybrid_control.identification.planner_file import with_planner_overlays
+from pam_hybrid_control.identification.simulate import Integration
+from pam_hybrid_control.model.arm import (
+    P_REF,
+    PRESSURE,
+    TAU_MOTOR,
+    THETA,
+    THETA_DOT,
+    arm_model_from_params,
+    pam_torque_series,
+    plant_force_law,
+)
+from pam_hybrid_msgs_py.wire import to_json
+
+MODE = "excite"  # the started event's mode: the record folder's name ends in it
+# Commands go this far ahead of their time: there is no feedback to keep fresh, so a
+# longer lead only protects the stream from the client's own scheduling jitter.
+LEAD = 0.1  # s
+START_DELAY = 0.5  # s, from the reset to the first command
+
+
+@dataclass
+class ExciteConfig:
+    """What ``pam-hybrid excite`` does."""
+
+    design: ExcitationDesign = field(default_factory=ExcitationDesign)
+    params_file: str | None = None
+    planner_params: tuple[str, ...] = ()
+    timeout: float = 60.0  # s, for the nodes and for the monitor's record
+    ros_args: tuple[str, ...] = ()
+
+
+class ExcitationStream:
+    """Publishes one excitation as a throw on ``node`` (an rclpy node)."""
+
+    def __init__(self, node: Any, excitation: Excitation, arm: Any, period: float,
+                 abort_deviation: float) -> None:
+        from pam_hybrid_msgs_py import (
+            JOINT_STATES,
+            MOTOR_COMMAND,
+            PLAN_EVENTS,
+            PLAN_PAM,
+            PLAN_REFERENCE,
+            PRESSURE_COMMAND,
+        )
+
+        self.node, self.excitation, self.arm, self.period = node, excitation, arm, period
+        self.abort_deviation = abort_deviation
+        self.theta = math.nan  # newest measured angle and its stamp [ns]
+        self.theta_stamp_ns = 0
+        self.theta_received = -math.inf
+        self._pressure = node.create_publisher(PRESSURE_COMMAND.type, PRESSURE_COMMAND.name,
+                                               PRESSURE_COMMAND.qos)
+        self._motor = node.create_publisher(MOTOR_COMMAND.type, MOTOR_COMMAND.name,
+                                            MOTOR_COMMAND.qos)
+        self._reference = node.create_publisher(PLAN_REFERENCE.type, PLAN_REFERENCE.name,
+                                                PLAN_REFERENCE.qos)
+        self._pam = node.create_publisher(PLAN_PAM.type, PLAN_PAM.name, PLAN_PAM.qos)
+        self._events = node.create_publisher(PLAN_EVENTS.type, PLAN_EVENTS.name,
+                                             PLAN_EVENTS.qos)
+        node.create_subscription(JOINT_STATES.type, JOINT_STATES.name, self._on_joint_state,
+                                 JOINT_STATES.qos)
+
+    def _on_joint_state(self, msg: Any) -> None:
+        from pam_hybrid_msgs_py import MessageError, ns_from_time, parse_joint_state
+
+        try:
+            _, theta, _ = parse_joint_state(msg)
+        except MessageError:
+            return
+        self.theta, self.theta_stamp_ns = theta, ns_from_time(msg.header.stamp)
+        self.theta_received = time.monotonic()
+
+    def publish_plan(self, throw_id: str, start: float) -> None:
+        """plan/reference, plan/pam (the model's prediction) and the started event."""
+        from pam_hybrid_msgs_py import (
+            JOINT_NAME,
+            PAM_CHANNELS,
+            event_msg,
+            pa_from_mpa,
+            trajectory_msg,
+        )
+
+        ex, dt = self.excitation, self.period
+        x, n = ex.predicted, ex.horizon
+        tau_m = np.append(ex.commands[:, TAU_MOTOR], SAFE_COMMAND[1])
+        p_ref = np.append(ex.commands[:, P_REF], SAFE_COMMAND[0])
+        self._reference.publish(trajectory_msg(
+            start, dt, [JOINT_NAME], x[:, THETA:THETA + 1], x[:, THETA_DOT:THETA_DOT + 1],
+            tau_m[:, None]))
+        tau_p = pam_torque_series(x[:, PRESSURE].copy(), x[:, THETA].copy(), self.arm,
+                                  plant_force_law(self.arm))
+        channels = np.column_stack([pa_from_mpa(x[:, PRESSURE]), pa_from_mpa(p_ref), tau_p])
+        self._pam.publish(trajectory_msg(start, dt, PAM_CHANNELS, channels))
+        via = n // 2
+        self._events.publish(event_msg({
+            "event": "started", "throw_id": throw_id, "mode": MODE, "execution": "feedforward",
+            "start_time": start, "period": dt, "horizon": n, "via_index": via,
+            # No task: the "targets" are the prediction's own states, so the record's
+            # via/final errors are the model's prediction errors there.
+            "targets": {"via": {"theta": float(x[via, THETA]),
+                                "theta_dot": float(x[via, THETA_DOT])},
+                        "final": {"theta": float(x[n, THETA]),
+                                  "theta_dot": float(x[n, THETA_DOT])}},
+            "plan": {"mode": MODE, "excitation": {
+                "torque_amplitude_Nm": ex.torque_amplitude, "pulse_excess_MPa": ex.pulse_excess,
+                "predicted_theta_range_rad": list(ex.worst_theta)}},
+        }))
+
+    def send(self, stamp: float, p_ref: float, tau_m: float) -> None:
+        from pam_hybrid_msgs_py import motor_command_msg, pressure_msg
+
+        self._pressure.publish(pressure_msg(stamp, p_ref))
+        self._motor.publish(motor_command_msg(stamp, tau_m))
+
+    def problem(self, stream: CommandStream, now: float, measurement_timeout: float) -> str:
+        """Why the excitation must stop now, or ""."""
+        if now > stream.start and time.monotonic() - self.theta_received > measurement_timeout:
+            return "no joint state (plant lost?)"
+        k = int(round((self.theta_stamp_ns * 1e-9 - stream.start) / self.period))
+        if 0 <= k <= self.excitation.horizon and self.abort_deviation > 0:
+            error = self.theta - float(self.excitation.predicted[k, THETA])
+            if not abs(error) <= self.abort_deviation:
+                return (f"measured angle {self.theta:+.3f} rad is {error:+.3f} rad off the "
+                        f"prediction at step {k}")
+        return ""
+
+    def finish(self, throw_id: str, event: str, reason: str, now: float) -> None:
+        from pam_hybrid_msgs_py import event_msg
+
+        body = {"event": event, "throw_id": throw_id, "end_time": now}
+        if reason:
+            body["reason"] = reason
+        self._events.publish(event_msg(body))
+
+
+def _start_time(client: Any, period: float, delay: float) -> float:
+    """The first command's time [s]: ``delay`` from now, on the plant's tick grid."""
+    period_ns = int(round(period * 1e9))
+    grid_ns = client.newest_joint_ns
+    earliest_ns = client.node.get_clock().now().nanoseconds + int(delay * 1e9)
+    ticks = max(0, -(-(earliest_ns - grid_ns) // period_ns))
+    return (grid_ns + ticks * period_ns) * 1e-9
+
+
+def stream_excitation(client: Any, excitation: Excitation, period: float, values: dict,
+                      arm: Any) -> tuple[str, str]:
+    """Reset the arm, publish the excitation's plan and stream its commands; returns
+    (throw id, "" or why it was aborted)."""
+    streamer = ExcitationStream(client.node, excitation, arm, period,
+                                values["execution.abort_deviation_theta"])
+    client.reset_arm()
+    throw_id = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")[:-4] + "Z_" + MODE
+    start = _start_time(client, period, START_DELAY)
+    streamer.publish_plan(throw_id, start)
+    stream = CommandStream(excitation.horizon, start, period, LEAD,
+                           lambda k: tuple(excitation.commands[k]))
+    now = client.node.get_clock().now().nanoseconds * 1e-9
+    reason = ""
+    while not stream.done:
+        reason = streamer.problem(stream, now, values["execution.measurement_timeout"])
+        if reason:
+            streamer.send(now, *SAFE_COMMAND)
+            break
+        for command in stream.due(now):
+            streamer.send(command.stamp, command.p_ref, command.tau_m)
+        client.spin_once(period / 2)
+        now = client.node.get_clock().now().nanoseconds * 1e-9
+    # The monitor closes a throw at its 'finished' event: send it once the horizon is over.
+    while now < stream.end_time and not reason:
+        client.spin_once(period)
+        now = client.node.get_clock().now().nanoseconds * 1e-9
+    streamer.finish(throw_id, "aborted" if reason else "finished", reason, now)
+    return throw_id, reason
+
+
+def _wait_for_services(client: Any, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    for service in (client.reset, client.last_summary):
+        while not service.wait_for_service(timeout_sec=0.5):
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"service {client.service_name(service)} not found within "
+                                   f"{timeout:g} s; are the plant and the monitor running?")
+
+
+def run_excite(config: ExciteConfig, as_json: bool = False) -> int:
+    """``pam-hybrid excite``: design, stream, wait for the monitor's record; print its
+    summary (or JSON). 0 when the record is complete, 1 otherwise (aborted, a node
+    missing). Raises ValueError / ExcitationError / ParameterError for bad input."""
+    from pam_hybrid_control.tools.client import ThrowClient, init_ros
+
+    params = with_planner_overlays(load_params(config.params_file), config.planner_params)
+    arm = arm_model_from_params(params.model_dict())
+    integration = Integration.from_params(params)
+    x0 = np.array([params.model["start.theta"], params.model["start.theta_dot"],
+                   params.model["start.pressure_mpa"]])
+    excitation = design_excitation(arm, integration, x0, config.design)
+    print(f"excite: {excitation.horizon * integration.period:.2f} s, motor up to "
+          f"{excitation.torque_amplitude:.2f} N m, {config.design.pulses} muscle pulse(s) "
+          f"{excitation.pulse_excess * 1e3:.1f} kPa over the threshold; predicted angle "
+          f"{excitation.worst_theta[0]:+.2f} .. {excitation.worst_theta[1]:+.2f} rad over the "
+          "perturbed models", file=sys.stderr, flush=True)
+    init_ros(config.ros_args)
+    client = ThrowClient()
+    try:
+        _wait_for_services(client, config.timeout)
+        throw_id, aborted = stream_excitation(client, excitation, integration.period,
+                                              params.planner, arm)
+        summary = client.wait_for_summary(throw_id, config.timeout)
+    except (TimeoutError, RuntimeError) as err:
+        print(f"pam-hybrid excite: error: {err}", file=sys.stderr)
+        return 1
+    finally:
+        client.close()
+    if as_json:
+        print(to_json(summary))
+    else:
+        mean = summary.get("mean_abs_error_theta_rad")
+        print(f"excitation {throw_id}: {'complete' if summary.get('complete') else 'INCOMPLETE'}"
+              + (f" (aborted: {aborted})" if aborted else "")
+              + ("" if mean is None else f"; the model predicted it to a mean |e_theta| of "
+                 f"{mean * 1e3:.2f} mrad")
+              + f"\nrecord: {summary.get('record_path')}")
+    return 0 if summary.get("complete") else 1
+
