@@ -2,14 +2,12 @@
 record format, the fit on synthetic noisy records (known parameters recovered, an
 unexcited parameter flagged), the excitation's safety, the planner params file."""
 
-import json
 import math
 
 import numpy as np
 import pytest
 import yaml
 
-from pam_hybrid_control.analysis.tracking import ThrowPlan, ThrowTracker
 from pam_hybrid_control.config.params import ParameterError, apply_overrides, load_params
 from pam_hybrid_control.identification.excitation import (
     ExcitationDesign,
@@ -31,12 +29,13 @@ from pam_hybrid_control.identification.records import (
 )
 from pam_hybrid_control.identification.simulate import Integration, simulate
 from pam_hybrid_control.model.arm import arm_model_from_params, threshold_pressure
-from pam_hybrid_control.recording.record import _csv_bytes
 from pam_hybrid_sim.plant import Plant
+from pam_hybrid_testing.identification_records import run_plant, throw_like, write_record
 
 BASE = load_params()
 ARM = arm_model_from_params(BASE.model_dict())
 INTEGRATION = Integration.from_params(BASE)
+PERIOD = INTEGRATION.period
 REST = np.zeros(3)
 ALL = tuple(FITTABLE)
 # A plant that differs from the model in every parameter identification fits.
@@ -49,30 +48,6 @@ TRUTH = {"inertia": 0.272 * 1.15, "friction": 0.169 * 1.3, "force_scale": 0.92,
 VISCOUS = {**MISMATCH, "mismatch.static_friction": 0.0}
 
 
-def run_plant(overrides: dict, commands: np.ndarray, seed: int = 0):
-    """Commands (N, 2) on the simulated plant, stamped for its ticks: measured states
-    (N+1, 3) with the pressure sensor's noise, and the plant's PAM torque (N+1,)."""
-    plant = Plant.from_params(apply_overrides(BASE, {**overrides, "seed": seed}))
-    t0, dt = plant.time_ns, plant.config.period_ns
-    samples = [plant.sample]
-    for k, (p_ref, tau_m) in enumerate(commands):
-        plant.command_pressure(None, p_ref, stamp_ns=t0 + k * dt)
-        plant.command_torque(None, tau_m, stamp_ns=t0 + k * dt)
-        samples.append(plant.tick())
-    states = np.array([[s.theta, s.theta_dot, s.pressure] for s in samples])
-    return states, np.array([s.tau_p for s in samples])
-
-
-def throw_like(n: int = 750) -> np.ndarray:
-    """A throw's kind of commands: the motor swinging the arm, a terminal valve burst
-    (the muscle never vents inside the horizon)."""
-    t = np.arange(n) * INTEGRATION.period
-    commands = np.zeros((n, 2))
-    commands[:, 1] = 1.5 * np.sin(2 * np.pi * 0.8 * t) * np.minimum(1.0, t)
-    commands[n - 50:, 0] = 0.8
-    return commands
-
-
 @pytest.fixture(scope="module")
 def excitation():
     return design_excitation(ARM, INTEGRATION, REST)
@@ -81,11 +56,11 @@ def excitation():
 # ----------------------------------------------------------------------------- simulation
 
 def test_simulation_of_the_applied_commands_is_the_plants_physics():
-    commands = throw_like()
+    commands = throw_like(PERIOD)
     commands[100:160, 1] = 5.0  # beyond the motor's limit: the plant clips it
     commands[:200, 0] = 0.9  # beyond the valve's limit
     plant_arm_overrides = {k: v for k, v in MISMATCH.items() if k != "mismatch.pressure_noise_pa"}
-    measured, _ = run_plant(plant_arm_overrides, commands)
+    measured, _ = run_plant(BASE, plant_arm_overrides, commands)
     truth = ARM._replace(**TRUTH)
     simulated = simulate(truth, INTEGRATION, INTEGRATION.clip(commands), REST)
     np.testing.assert_allclose(simulated, measured, atol=1e-12)
@@ -101,37 +76,10 @@ def test_simulation_of_the_applied_commands_is_the_plants_physics():
 
 # -------------------------------------------------------------------------------- records
 
-def write_record(folder, commands, states, tau_p, summary_extra=None, drop=()):
-    """A record folder as the monitor writes it: the tracker fed with the commands and
-    the samples, its rows as tracking.csv and its summary as summary.json."""
-    n = commands.shape[0]
-    period = INTEGRATION.period
-    plan = ThrowPlan("t0", "pressure", "feedforward", 100.0, period, n, n // 2, (0.0, 0.0),
-                     (0.0, 0.0), np.zeros(n + 1), np.zeros(n + 1), np.zeros(n + 1),
-                     np.zeros(n + 1), np.zeros(n + 1), np.zeros(n + 1))
-    tracker = ThrowTracker(plan, BASE.model["model.tau_motor_max"])
-    for k in range(n + 1):
-        stamp = 100.0 + k * period
-        if k < n:
-            tracker.add_pressure_command(stamp, commands[k, 0])
-            tracker.add_motor_command(stamp, commands[k, 1])
-        if k in drop:
-            continue
-        tracker.add_joint_state(stamp, states[k, 0], states[k, 1],
-                                tau_p[k] + (commands[k, 1] if k < n else 0.0))
-        tracker.add_pressure(stamp, states[k, 2])
-    tracker.close("finished")
-    folder.mkdir(parents=True)
-    (folder / "tracking.csv").write_bytes(_csv_bytes(tracker.rows()))
-    (folder / "summary.json").write_text(json.dumps({**tracker.summary(),
-                                                     **(summary_extra or {})}))
-    return folder
-
-
 def test_a_monitor_record_loads_as_the_applied_commands_and_measured_states(tmp_path):
-    commands = throw_like(200)
-    states, tau_p = run_plant(MISMATCH, commands)
-    record = load_record(write_record(tmp_path / "rec", commands, states, tau_p, drop={50}))
+    commands = throw_like(PERIOD, 200)
+    states, tau_p = run_plant(BASE, MISMATCH, commands)
+    record = load_record(write_record(tmp_path / "rec", BASE, commands, states, tau_p, drop={50}))
     assert record.horizon == 200 and record.period == pytest.approx(INTEGRATION.period)
     np.testing.assert_allclose(record.commands, commands)
     np.testing.assert_allclose(record.theta[:50], states[:50, 0])
@@ -142,9 +90,9 @@ def test_a_monitor_record_loads_as_the_applied_commands_and_measured_states(tmp_
 
 
 def test_a_record_the_plant_intervened_in_unseen_is_refused(tmp_path):
-    commands = throw_like(100)
-    states, tau_p = run_plant({}, commands)
-    folder = write_record(tmp_path / "rec", commands, states, tau_p, {"command_timeouts": 1})
+    commands = throw_like(PERIOD, 100)
+    states, tau_p = run_plant(BASE, {}, commands)
+    folder = write_record(tmp_path / "rec", BASE, commands, states, tau_p, {"command_timeouts": 1})
     with pytest.raises(RecordError, match="timed out"):
         load_record(folder)
     (tmp_path / "bare").mkdir()
@@ -159,7 +107,7 @@ def test_a_record_the_plant_intervened_in_unseen_is_refused(tmp_path):
 
 @pytest.fixture(scope="module")
 def excitation_record(excitation):
-    states, tau_p = run_plant(MISMATCH, excitation.commands, seed=4)
+    states, tau_p = run_plant(BASE, MISMATCH, excitation.commands, seed=4)
     return record_from_arrays("excitation", INTEGRATION.period, states, excitation.commands,
                               tau_p)
 
@@ -186,8 +134,8 @@ def test_the_fit_recovers_a_known_plant_from_a_noisy_excitation(excitation_recor
 def test_a_parameter_the_records_do_not_excite_is_flagged_and_kept():
     """A throw whose muscle never vents inside the horizon says nothing of the vent
     time: a wide interval, the current value kept, a warning naming the excitation."""
-    states, tau_p = run_plant(VISCOUS, throw_like(), seed=1)
-    record = record_from_arrays("throw", INTEGRATION.period, states, throw_like(), tau_p)
+    states, tau_p = run_plant(BASE, VISCOUS, throw_like(PERIOD), seed=1)
+    record = record_from_arrays("throw", INTEGRATION.period, states, throw_like(PERIOD), tau_p)
     vented = ARM._replace(tau_vent=0.55)  # a current model that is wrong about it
     result = identify([record], vented, INTEGRATION, validate=False)
     vent = result.estimates["tau_vent"]
@@ -202,8 +150,8 @@ def test_a_parameter_the_records_do_not_excite_is_flagged_and_kept():
 
 
 def test_the_held_out_check_predicts_each_record_from_the_others(excitation_record):
-    states, tau_p = run_plant(MISMATCH, throw_like(), seed=2)
-    throw = record_from_arrays("throw", INTEGRATION.period, states, throw_like(), tau_p)
+    states, tau_p = run_plant(BASE, MISMATCH, throw_like(PERIOD), seed=2)
+    throw = record_from_arrays("throw", INTEGRATION.period, states, throw_like(PERIOD), tau_p)
     result = identify([excitation_record, throw], ARM, INTEGRATION, ALL,
                       options=FitOptions(segment=0.25))
     folds = result.validation["folds"]
@@ -245,7 +193,7 @@ def test_the_excitation_stays_safe_and_keeps_the_valve_steps_below_the_threshold
     assert excitation.predicted[:steps, 2].max() < threshold
     assert excitation.commands[steps:, 0].max() > threshold
     # On the mismatched plant the arm stays inside the range too.
-    states, _ = run_plant(MISMATCH, excitation.commands)
+    states, _ = run_plant(BASE, MISMATCH, excitation.commands)
     assert lower < states[:, 0].min() and states[:, 0].max() < upper
 
 
