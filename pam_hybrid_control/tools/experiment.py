@@ -359,7 +359,9 @@ def oracle_plan(params: Params, preset: str, mode: str, cache: Path | None,
     import hashlib
 
     truth = oracle_params(params, preset)
-    relevant = {k: v for k, v in truth.planner.items() if not k.startswith("execution.")}
+    # How a plan is executed and when it is refused (the tolerances) do not change it.
+    relevant = {k: v for k, v in truth.planner.items()
+                if not k.startswith(("execution.", "task.tolerance_"))}
     key = hashlib.sha256(to_json([truth.model, relevant, mode, _code_version()],
                                  sort_keys=True).encode()).hexdigest()[:24]
     path = cache / f"{key}.json" if cache is not None else None
@@ -833,8 +835,9 @@ class _Runner:
             result = trial_result(mode, preset, execution, trial, seed, thrown.summary,
                                   answer, thrown.finished,
                                   self.folder.relative(thrown.summary.get("record_path")))
-            result.update(json_safe(realized_cost_of(thrown.summary.get("record_path"),
-                                                     self.specs[mode])))
+            if result["complete"]:  # a throw cut short did not run the plan: no J_exec
+                result.update(json_safe(realized_cost_of(thrown.summary.get("record_path"),
+                                                         self.specs[mode])))
             result["attempts"] = attempt
             gains = ff_gain_settings(config.ff_gains, mode)
             if execution == "feedforward_scaled" and gains:
