@@ -49,9 +49,12 @@ from pam_hybrid_msgs_py.wire import to_json
 
 MODE = "excite"  # the started event's mode: the record folder's name ends in it
 # Commands go this far ahead of their time: there is no feedback to keep fresh, so a
-# longer lead only protects the stream from the client's own scheduling jitter.
-LEAD = 0.1  # s
+# longer lead only protects the stream from the client's own stalls (the plant times out
+# a command timeout after the newest stamp). 75 commands per topic: inside the depth
+# (100) of the plant's command queues.
+LEAD = 0.3  # s
 START_DELAY = 0.5  # s, from the reset to the first command
+MEASUREMENT_DEPTH = 1000  # joint states taken at most before a look at the arm
 
 
 @dataclass
@@ -93,8 +96,8 @@ class ExcitationStream:
         self._pam = node.create_publisher(PLAN_PAM.type, PLAN_PAM.name, PLAN_PAM.qos)
         self._events = node.create_publisher(PLAN_EVENTS.type, PLAN_EVENTS.name,
                                              PLAN_EVENTS.qos)
-        node.create_subscription(JOINT_STATES.type, JOINT_STATES.name, self._on_joint_state,
-                                 JOINT_STATES.qos)
+        self._joint_states = node.create_subscription(JOINT_STATES.type, JOINT_STATES.name,
+                                                      self._on_joint_state, JOINT_STATES.qos)
 
     def _on_joint_state(self, msg: Any) -> None:
         from pam_hybrid_msgs_py import MessageError, ns_from_time, parse_joint_state
@@ -149,7 +152,11 @@ class ExcitationStream:
         self._motor.publish(motor_command_msg(stamp, tau_m))
 
     def problem(self, stream: CommandStream, now: float, measurement_timeout: float) -> str:
-        """Why the excitation must stop now, or ""."""
+        """Why the excitation must stop now, or "" (judged on every joint state delivered
+        so far, not only on those the executor got to)."""
+        from pam_hybrid_control.ros.queue import take_delivered
+
+        take_delivered(self._joint_states, MEASUREMENT_DEPTH)
         if now > stream.start and time.monotonic() - self.theta_received > measurement_timeout:
             return "no joint state (plant lost?)"
         k = int(round((self.theta_stamp_ns * 1e-9 - stream.start) / self.period))

@@ -10,7 +10,7 @@ import sys
 import pytest
 import yaml
 
-from pam_hybrid_msgs_py import LAST_SUMMARY, PLANNER_NODE, PLANT_NODE, RESET
+from pam_hybrid_msgs_py import LAST_SUMMARY, MONITOR_NODE, PLANNER_NODE, PLANT_NODE, RESET
 from pam_hybrid_testing.ros_harness import NodeProcess, ros_env
 
 # The plant's truth, relative to the model (0.272 kg m^2, 0.169 N m s/rad, force x1).
@@ -27,13 +27,22 @@ def pam_hybrid(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=600, env=ros_env())
 
 
+def overlay(folder, node: str, values: dict) -> list[str]:
+    """A params file for ``node`` (its own section beats the packaged file's, which
+    ``-p`` would not)."""
+    path = folder / f"{node}.yaml"
+    path.write_text(yaml.safe_dump({f"/**/{node}": {"ros__parameters": values}}))
+    return ["--params-file", str(path)]
+
+
 @pytest.fixture(scope="module")
 def plant_and_monitor(tmp_path_factory, ros_client):
     logs = tmp_path_factory.mktemp("logs")
     records = tmp_path_factory.mktemp("runs")
-    procs = [NodeProcess("pam_hybrid_sim.plant_node", logs, params=MISMATCH),
+    procs = [NodeProcess("pam_hybrid_sim.plant_node", logs,
+                         ros_args=overlay(logs, PLANT_NODE, MISMATCH)),
              NodeProcess("pam_hybrid_control.ros.monitor_node", logs,
-                         params={"record_dir": str(records)})]
+                         ros_args=overlay(logs, MONITOR_NODE, {"record_dir": str(records)}))]
     for proc in procs:
         proc.start()
     try:
