@@ -118,8 +118,9 @@ def _read_columns(path: Path) -> dict[str, np.ndarray]:
 
 def load_record(path: str | Path, allow_incomplete: bool = True) -> Record:
     """The record in folder ``path`` (or its tracking.csv). Raises RecordError for a
-    folder without tracking.csv, a missing column, too few rows, or a throw during
-    which the plant intervened unseen (:data:`HIDDEN_INTERVENTIONS`); an incomplete
+    folder without tracking.csv, a missing column, too few rows, a throw during
+    which the plant intervened unseen (:data:`HIDDEN_INTERVENTIONS`) or whose commands
+    the monitor did not all see; an incomplete
     throw (samples missing, aborted) is used as far as it was measured unless
     ``allow_incomplete`` is false."""
     path = Path(path)
@@ -139,6 +140,12 @@ def load_record(path: str | Path, allow_incomplete: bool = True) -> Record:
     if not allow_incomplete and summary and not summary.get("complete"):
         raise RecordError(f"{folder}: incomplete throw ({summary.get('incomplete_reason')})")
     t = columns["t"]
+    seen, sent = summary.get("motor_commands"), len(t) - 1
+    if summary.get("end_reason") == "finished" and seen is not None and seen < sent:
+        # A stream that ran to its end sent a command per step: the monitor lost some, so
+        # its reconstruction of what the plant held is wrong somewhere.
+        raise RecordError(f"{folder}: the monitor saw {seen} of the {sent} motor commands; "
+                          "the commands in force are not known at every step")
     steps = np.diff(t)
     if not np.all(np.isfinite(steps)) or np.any(steps <= 0):
         raise RecordError(f"{folder}: column t_s is not increasing")

@@ -226,7 +226,7 @@ def plot_record(record: Record, before: np.ndarray, after: np.ndarray, path: Pat
                 (record.theta_dot, THETA_DOT, "velocity θ̇ [rad/s]", 1.0),
                 (record.pressure, PRESSURE, "pressure P [MPa]", 1.0))
     for ax, (measured, index, label, scale) in zip(axes, channels, strict=False):
-        ax.plot(t, measured * scale, color="k", lw=1.0, label="measured")
+        ax.plot(t, measured * scale, color="0.55", lw=3.0, label="measured")
         ax.plot(t, before[:, index] * scale, color="tab:red", ls="--", lw=1.1,
                 label="simulated, current model")
         ax.plot(t, after[:, index] * scale, color="tab:blue", lw=1.1,

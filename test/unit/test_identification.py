@@ -95,6 +95,9 @@ def test_a_record_the_plant_intervened_in_unseen_is_refused(tmp_path):
     folder = write_record(tmp_path / "rec", BASE, commands, states, tau_p, {"command_timeouts": 1})
     with pytest.raises(RecordError, match="timed out"):
         load_record(folder)
+    lost = write_record(tmp_path / "lost", BASE, commands, states, tau_p, {"motor_commands": 60})
+    with pytest.raises(RecordError, match="saw 60 of the 100 motor commands"):
+        load_record(lost)
     (tmp_path / "bare").mkdir()
     (tmp_path / "bare" / "tracking.csv").write_text("k,t_s\n0,0.0\n1,0.004\n")
     with pytest.raises(RecordError, match="no column 'theta_measured_rad'"):
