@@ -477,9 +477,30 @@ TABLE_COLUMNS = (
            short="stale\nticks"),
     Column("command_timeouts", "command timeouts", lambda r: r.get("command_timeouts"),
            _counter),
+    Column("refused_trials", "refused", lambda r: r.get("refused_trials"), _counter),
     Column("complete", "complete", lambda r: r["complete"], lambda v: "yes" if v else "NO",
            short="done"),
 )
+
+
+def refusal_notes(rows: Sequence[dict[str, Any]]) -> list[str]:
+    """One line per refused cell: the miss the planner predicted for its best plan."""
+    notes = []
+    for row in rows:
+        if not row.get("refused_trials"):
+            continue
+        via, final = row.get("planned_via_error") or {}, row.get("planned_final_error") or {}
+
+        def miss(err: dict[str, Any]) -> str:
+            if err.get("theta") is None or err.get("theta_dot") is None:
+                return "n/a"
+            return f"{err['theta'] * 1e3:+.1f} mrad, {err['theta_dot']:+.3f} rad/s"
+
+        notes.append(f"{row['mode']} / {row['preset']}: refused, the plan (J = "
+                     + ("n/a" if row.get("plan_cost") is None else f"{row['plan_cost']:.2f}")
+                     + f") misses the via target by {miss(via)} and the final one by "
+                     + f"{miss(final)}")
+    return notes
 
 TRIAL_COLUMNS = (
     Column("mode", "", lambda t: t["mode"], str),
@@ -494,7 +515,8 @@ TRIAL_COLUMNS = (
                                                "incomplete_trials",
                                                "mean_abs_error_theta_std_rad",
                                                "error_ratio_to_feedforward", "complete",
-                                               "oracle_cost", "realized_to_oracle")),
+                                               "oracle_cost", "realized_to_oracle",
+                                               "refused_trials")),
     Column("complete", "", lambda t: t["complete"], str),
     Column("attempts", "", lambda t: t.get("attempts"), str),
     Column("record", "", lambda t: t.get("record"), str),
@@ -536,6 +558,7 @@ def table_markdown(rows: Sequence[dict[str, Any]]) -> str:
                       f"(K_p = {PAPER_FF_GAINS[mode][0]}, K_m = {PAPER_FF_GAINS[mode][1]})"
                       for mode in COST_MODES)
     lines.append("")
+    lines += [f"{note}." for note in refusal_notes(rows)]
     lines.append(f"Paper (hardware, feed-forward, Fig. 6): mean |e_θ| {paper}.")
     return "\n".join(lines) + "\n"
 
@@ -577,6 +600,7 @@ def table_text(rows: Sequence[dict[str, Any]]) -> str:
     for row in cells:
         lines.append("  ".join(v.ljust(widths[i]) if columns[i].show is str
                                else v.rjust(widths[i]) for i, v in enumerate(row)).rstrip())
+    lines += refusal_notes(rows)
     lines.append("paper (hardware, feed-forward): mean |e_theta| "
                  + ", ".join(f"{m} {PAPER_MEAN_ERROR_RAD[m]:.2f} rad" for m in COST_MODES))
     return "\n".join(lines)
