@@ -368,22 +368,35 @@ def oracle_plan(params: Params, preset: str, mode: str, cache: Path | None,
     if path is not None and path.is_file():
         try:
             cached = json.loads(path.read_text())
-            return {**cached, "preset": preset, "cached": True}
+            if "inside_stops" in cached:  # else an entry of an older format: plan again
+                return {**cached, "preset": preset, "cached": True}
         except ValueError:
             pass  # a damaged entry is planned again
     from pam_hybrid_control.throw.cold_start import plan_throw
 
     progress(f"oracle: planning {mode} mode with the true parameters of {preset} ...")
-    summary = plan_throw(truth, mode).summary()
+    plan = plan_throw(truth, mode)
+    summary = plan.summary()
+    theta = plan.x[:, 0]
+    margin = truth.plant["stop_margin"]
+    stops = (truth.model["model.theta_lower"] - margin, truth.model["model.theta_upper"] + margin)
     result = {"mode": mode, "preset": preset, "key": key,
               "model": {k: v for k, v in truth.model.items() if k.startswith("model.")},
               **{k: summary[k] for k in ("cost", "cost_terms", "via_error", "final_error",
                                          "converged", "status", "solve_time_s", "sum_P_MPa",
                                          "sum_abs_tau_m_Nm")},
-              "strategy": summary["strategy"]["chosen"]}
+              "strategy": summary["strategy"]["chosen"],
+              # The planner's range term is soft, the plant's stops are not: a plan that
+              # passes them cannot be followed there, and its J* is not achievable.
+              "theta_range": [float(theta.min()), float(theta.max())],
+              "stops": list(stops),
+              "inside_stops": bool(stops[0] <= theta.min() and theta.max() <= stops[1])}
     progress(f"oracle: {mode} mode on {preset}: J* = {result['cost']:.4f}, final e_theta "
-             f"{result['final_error']['theta'] * 1e3:+.1f} mrad "
-             f"({summary['solve_time_s']:.0f} s)")
+             f"{result['final_error']['theta'] * 1e3:+.1f} mrad ({summary['solve_time_s']:.0f} s)"
+             + ("" if result["inside_stops"] else
+                f"; WARNING: the plan reaches {theta.min():+.3f} .. {theta.max():+.3f} rad, past "
+                f"the plant's hard stops at {stops[0]:+.3f} / {stops[1]:+.3f} rad: this J* is "
+                "not achievable on the plant"))
     if path is not None:
         atomic_write(path, to_json(result, indent=1) + "\n")
     return {**result, "cached": False}
@@ -565,14 +578,18 @@ def table_markdown(rows: Sequence[dict[str, Any]]) -> str:
 
 def oracle_markdown(oracles: Sequence[dict[str, Any]]) -> str:
     """The oracle plans (the planner with the plant's true parameters) as a Markdown
-    table: J*, its target errors (angles in mrad), whether it converged."""
+    table: J*, its target errors (angles in mrad), its angle range and whether that
+    stays inside the plant's hard stops (else J* is not achievable), convergence."""
     lines = ["| mode | preset | J* | via e_θ [mrad] | via e_θ̇ [rad/s] | final e_θ [mrad] | "
-             "final e_θ̇ [rad/s] | converged |", "|---|---|---:|---:|---:|---:|---:|---|"]
+             "final e_θ̇ [rad/s] | θ range [rad] | inside the stops | converged |",
+             "|---|---|---:|---:|---:|---:|---:|---|---|---|"]
     for o in oracles:
         via, final = o["via_error"], o["final_error"]
+        low, high = o.get("theta_range") or (math.nan, math.nan)
         lines.append(f"| {o['mode']} | {o['preset']} | {o['cost']:.2f} | "
                      f"{via['theta'] * 1e3:+.1f} | {via['theta_dot']:+.3f} | "
                      f"{final['theta'] * 1e3:+.1f} | {final['theta_dot']:+.3f} | "
+                     f"{low:+.3f} .. {high:+.3f} | {'yes' if o.get('inside_stops') else 'NO'} | "
                      f"{'yes' if o.get('converged') else 'no'} |")
     return "\n".join(lines) + "\n"
 

@@ -153,6 +153,8 @@ def test_the_oracle_plans_with_the_plants_truth_and_is_cached(tmp_path, monkeypa
     class FakePlan:
         def __init__(self, params, mode):
             planned.append((params.model["model.inertia"], mode))
+            self.x = np.zeros((751, 3))
+            self.x[100, 0] = -0.692  # past the plant's hard stop at -0.65 rad
 
         def summary(self):
             return {"cost": 980.0, "cost_terms": {}, "via_error": {"theta": 0.0,
@@ -167,6 +169,8 @@ def test_the_oracle_plans_with_the_plants_truth_and_is_cached(tmp_path, monkeypa
     again = X.oracle_plan(BASE, "hardware_like", "torque", tmp_path)
     assert planned == [(pytest.approx(0.3264), "torque")]  # the second came from the cache
     assert not first["cached"] and again["cached"] and again["cost"] == 980.0
+    assert first["theta_range"] == [-0.692, 0.0] and not first["inside_stops"]
+    assert first["stops"] == [pytest.approx(-0.65), pytest.approx(1.65)]
     X.oracle_plan(BASE, "mild", "torque", tmp_path)  # another truth: planned
     X.oracle_plan(apply_overrides(BASE, {"cost.torque.w_pam": 11.0}), "hardware_like",
                   "torque", tmp_path)  # another cost: planned
