@@ -8,8 +8,8 @@
 # Units: SI, except pressures inside the model, which are in MPa (the unit the
 # paper's fitted force curves expect) and carry an `_mpa` suffix. Topics carry
 # pressure in Pa; the conversion happens once, in pam_hybrid_msgs_py.
-# Source column: Table/eq. of the paper, or [assumed]/[corrected] as in
-# shared/MODEL.md (see docs/model.md for the reasons).
+# Source column: Table/eq. of the paper, or [assumed]/[corrected]: docs/model.md,
+# "Assumptions and corrections", says what was assumed or corrected and why.
 
 # Model parameters shared by the planner and the plant.
 /**:
@@ -34,7 +34,7 @@
       theta_lower: -0.6            # rad, movable range (Fig. 4 caption)
       theta_upper: 1.6             # rad, movable range (Fig. 4 caption)
       p_ref_max_mpa: 0.8           # MPa, valve command limit [assumed]: rated maximum
-      tau_motor_max: 2.0           # N m, |tau_m| limit [assumed]: a light motor (MODEL.md 6)
+      tau_motor_max: 2.0           # N m, |tau_m| limit [assumed]: a light motor, the premise of the hybrid design
       force_model: clamped         # clamped: F = max(0, F_lin) [corrected]; paper_affine: eq. (2) as printed
       force_scale: 1.0             # [-], PAM force = scale * the fitted force (model identification fits it)
       coulomb_friction: 0.0        # N m, Coulomb (static) friction torque of the joint (model identification fits it)
@@ -45,7 +45,7 @@
 
 pam_planner:
   ros__parameters:
-    lock_memory: true              # mlockall: keep every page in RAM, so that no page fault pauses the node
+    lock_memory: false             # mlockall: keep every page in RAM, so that no page fault pauses the node (wall-clock timing)
     task:
       mode: pressure               # pressure (proposed, eqs. 24-27) | torque (conventional, eqs. 20-23)
       horizon: 3.0                 # s, T_f (Fig. 4)
@@ -72,7 +72,7 @@ pam_planner:
         w_pam: 10.0                # on tau_p^2 [N^-2 m^-2 s^-1]
         w_motor: 1.0
       w_range: 1.0e+5              # movable-range penalty, per rad^2 s
-    solver:                        # box-constrained iLQG and its cold start (docs/planner.md)
+    solver:                        # box-constrained iLQG and its cold start (docs/model.md, "The dead zone")
       smoothing_force: 1.0         # N, eps_F: softplus width of the planned force clamp [assumed]
       max_iterations: 1000         # iLQG iterations per solve
       tolerance: 1.0e-7            # relative cost change that ends a final solve
@@ -112,14 +112,21 @@ pam_planner:
 
 pam_plant:
   ros__parameters:
-    lock_memory: true              # mlockall: keep every page in RAM, so that no page fault pauses the node
+    lock_memory: false             # mlockall: keep every page in RAM, so that no page fault pauses the node (wall-clock timing)
     substeps: 4                    # RK4 substeps per control period (1 ms)
-    command_timeout: 0.1           # s, no command this long during a throw -> safe state
+    command_timeout: 0.1           # s of plant time, no command this long during a throw -> safe state (lockstep: outside a plan's window)
     extra_delay_ticks: 0           # deliberate input delay for experiments, whole periods
     stop_margin: 0.05              # rad, hard stops this far outside the movable range: the cost's
                                    #   range term is soft (the paper's), and the optimal throw
                                    #   dips 9.5 mrad below -0.6 rad
-    seed: 0                        # seed of the pressure-sensor noise RNG, re-seeded at every reset
+    seed: 0                        # seed of the pressure-sensor noise RNG, re-seeded at every reset (lockstep: and at each plan's start)
+    clock:                         # who owns time (docs/interfaces.md, "Simulation time")
+      mode: wall                   # lockstep: the plant publishes /clock and waits for each tick's commands during a throw
+                                   #   (run planner and monitor with use_sim_time); wall: ticks on the wall clock (real-time rehearsal)
+      real_time_factor: 1.0        # lockstep, no throw streaming: plant seconds per wall second (0: as fast as possible)
+      wait_timeout: 1.0            # s of wall time: lockstep, a throw's tick whose commands have not come for this long
+                                   #   -> safe state (the plant's time stands still while it waits, so this is no
+                                   #   physical delay; 0.1 s timed out a loaded planner mid-throw)
     mismatch:                      # deliberate plant-vs-model mismatch (docs/experiment.md)
       preset: nominal              # nominal | mild | hardware_like: a named preset below; custom: these values
       inertia_scale: 1.0           # [-], plant inertia = scale * model.inertia
@@ -143,13 +150,13 @@ pam_plant:
       hardware_like:               # errors of the paper's hardware size open loop (~80-90 mrad):
         inertia_scale: 1.2         #   inertia and friction misidentified, a weaker muscle
         friction_scale: 1.5        #   (wire slack, fit error) and a noisy pressure sensor
-        force_scale: 0.9           #   (MODEL.md 6, the paper's section V.B)
+        force_scale: 0.9           #   (the paper's section V.B; docs/experiment.md, "The plant's presets")
         pressure_noise_pa: 2000.0
         static_friction: 0.0
 
 pam_monitor:
   ros__parameters:
-    lock_memory: true              # mlockall: keep every page in RAM, so that no page fault pauses the node
+    lock_memory: false             # mlockall: keep every page in RAM, so that no page fault pauses the node (wall-clock timing)
     record_dir: runs               # where each throw's record folder is written (relative: to the monitor's working folder)
     end_margin: 1.0                # s, after the horizon: wait this long for 'finished' and the last samples, then close
     close_delay: 0.1               # s, keep recording this long after a throw finished (trailing messages)

@@ -12,9 +12,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from builtin_interfaces.msg import Duration, Time
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import FluidPressure, JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -24,15 +25,16 @@ __all__ = [
     "PACKAGE", "PLANNER_NODE", "PLANT_NODE", "MONITOR_NODE", "JOINT_NAME",
     "PAM_CHANNELS", "Topic", "Service", "JOINT_STATES", "PAM_PRESSURE",
     "PRESSURE_COMMAND", "MOTOR_COMMAND", "PLAN_REFERENCE", "PLAN_PAM", "PLAN_EVENTS",
-    "TRACKING_ERROR", "DIAGNOSTICS", "PLAN_THROW", "RESET", "LAST_SUMMARY",
-    "parameter_service", "STREAM_QOS",
+    "TRACKING_ERROR", "TRACKING_SUMMARY", "DIAGNOSTICS", "CLOCK", "PLAN_THROW", "RESET",
+    "LAST_SUMMARY", "parameter_service", "STREAM_QOS", "CLOCK_QOS",
     "PLAN_QOS", "EVENT_QOS", "SERVICE_QOS", "RECORDER_DEPTH", "recorder_qos", "TOPICS",
     "MessageError", "pa_from_mpa",
-    "mpa_from_pa", "to_time", "from_time", "ns_from_time", "to_duration", "from_duration",
-    "pressure_msg",
+    "mpa_from_pa", "to_time", "from_time", "ns_from_time", "time_from_ns", "to_duration",
+    "from_duration", "ns_from_duration", "clock_msg", "pressure_msg",
     "parse_pressure",
     "joint_state_msg", "parse_joint_state", "motor_command_msg", "parse_motor_command",
     "trajectory_msg", "parse_trajectory", "event_msg", "parse_event", "parse_plant_status",
+    "status_array_msg",
 ]
 
 from pam_hybrid_msgs_py.wire import (  # noqa: E402,F401  (re-exported)
@@ -66,6 +68,11 @@ SERVICE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 # in its own threads, so a pause of the recording process loses nothing shorter than this;
 # the depth of a reader does not affect QoS compatibility.
 RECORDER_DEPTH = 2500
+# /clock: what ROS's own time source subscribes with (rclpy TimeSource, rclcpp ClockQoS):
+# the newest time only, best effort. A lockstep plant repeats it while it waits.
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                       reliability=ReliabilityPolicy.BEST_EFFORT,
+                       durability=DurabilityPolicy.VOLATILE)
 # Throw events: a few kept for a monitor that starts late.
 EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                        reliability=ReliabilityPolicy.RELIABLE,
@@ -130,6 +137,20 @@ DIAGNOSTICS = Topic("diagnostics", DiagnosticArray, EVENT_QOS,
                     "held commands, instance as key/value pairs, stamp = plant time; "
                     "at 2 Hz and on changes (at most 20 Hz; safe state, timeouts, resets "
                     "and clock jumps at once)")
+# The monitor's view of the last throw for typed tools (ros2 topic echo --field, plotters);
+# plan QoS: the latest throw stays available to a late joiner. Published after the
+# throw's record is written, so not in TOPICS (not recorded).
+TRACKING_SUMMARY = Topic("tracking/summary", DiagnosticArray, PLAN_QOS,
+                         "status pam_monitor, hardware_id = throw id, one key/value per "
+                         "outcome figure, SI units in the key names (e.g. "
+                         "mean_abs_error_theta_rad, sum_P_Pa); level OK complete, WARN "
+                         "timing not ok, ERROR incomplete; stamp = the throw's start")
+# The simulation time of a lockstep plant (absolute, as ROS's time source expects; remap
+# it per arm, -r /clock:=/arm1/clock, when several lockstep plants share a domain).
+CLOCK = Topic("/clock", Clock, CLOCK_QOS,
+              "clock: the lockstep plant's time, exact ns, as it reaches each tick (before "
+              "it waits for that tick's commands; the sample at that time follows them)")
+# The project's topics, each recorded by the monitor (/clock is not: the stamps carry it).
 TOPICS = (JOINT_STATES, PAM_PRESSURE, PRESSURE_COMMAND, MOTOR_COMMAND, PLAN_REFERENCE,
           PLAN_PAM, PLAN_EVENTS, TRACKING_ERROR, DIAGNOSTICS)
 
@@ -150,14 +171,16 @@ def recorder_qos(topic: Topic) -> QoSProfile:
     return qos
 
 
+NS_PER_S = 1_000_000_000
+
+
 class MessageError(ValueError):
     """A message that is badly formed for its topic (wrong joint, empty field)."""
 
 
 def to_time(seconds: float) -> Time:
     """Seconds of ROS time -> builtin_interfaces/Time."""
-    nanoseconds = int(round(seconds * 1e9))
-    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+    return time_from_ns(int(round(seconds * 1e9)))
 
 
 def from_time(stamp: Time) -> float:
@@ -167,16 +190,33 @@ def from_time(stamp: Time) -> float:
 
 def ns_from_time(stamp: Time) -> int:
     """builtin_interfaces/Time -> integer nanoseconds (exact)."""
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
+    return stamp.sec * NS_PER_S + stamp.nanosec
+
+
+def time_from_ns(stamp_ns: int) -> Time:
+    """Integer nanoseconds -> builtin_interfaces/Time (exact, no float rounding)."""
+    return Time(sec=stamp_ns // NS_PER_S, nanosec=stamp_ns % NS_PER_S)
+
+
+def clock_msg(stamp_ns: int) -> Clock:
+    """A rosgraph_msgs/Clock at exactly ``stamp_ns`` [ns]."""
+    return Clock(clock=time_from_ns(stamp_ns))
 
 
 def to_duration(seconds: float) -> Duration:
+    """Seconds -> builtin_interfaces/Duration."""
     nanoseconds = int(round(seconds * 1e9))
-    return Duration(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+    return Duration(sec=nanoseconds // NS_PER_S, nanosec=nanoseconds % NS_PER_S)
 
 
 def from_duration(duration: Duration) -> float:
+    """builtin_interfaces/Duration -> seconds."""
     return duration.sec + duration.nanosec * 1e-9
+
+
+def ns_from_duration(duration: Duration) -> int:
+    """builtin_interfaces/Duration -> integer nanoseconds (exact)."""
+    return duration.sec * NS_PER_S + duration.nanosec
 
 
 def pressure_msg(stamp: float, pressure_mpa: float) -> FluidPressure:
@@ -286,3 +326,19 @@ def parse_plant_status(msg: DiagnosticArray) -> dict[str, str] | None:
         if status.name == PLANT_NODE:
             return {pair.key: pair.value for pair in status.values}
     return None
+
+
+_LEVELS = {"ok": DiagnosticStatus.OK, "warn": DiagnosticStatus.WARN,
+           "error": DiagnosticStatus.ERROR, "stale": DiagnosticStatus.STALE}
+
+
+def status_array_msg(name: str, level: str, message: str, values: dict[str, str],
+                     stamp: float, hardware_id: str = "") -> DiagnosticArray:
+    """A DiagnosticArray of one status: ``level`` ok | warn | error | stale, ``values``
+    (key -> text) as KeyValue pairs in their order, header stamp ``stamp`` s."""
+    status = DiagnosticStatus(level=_LEVELS[level], name=name, message=message,
+                              hardware_id=hardware_id,
+                              values=[KeyValue(key=k, value=v) for k, v in values.items()])
+    array = DiagnosticArray(status=[status])
+    array.header.stamp = to_time(stamp)
+    return array

@@ -13,12 +13,21 @@ timed out waiting for commands nor skipped time during it.
 
 Applied motor torque: the plant holds, at each tick, the newest command whose
 stamp has come, saturated to its limit. The tracker does the same from the
-commands it saw: tau_m applied at step k = the newest motor command stamped
-<= t_k (plus a tolerance of 1e-3 periods for float stamps), clipped to
+commands it saw: tau_m applied at step k = the newest motor command due at t_k
+by the plant's own rule (:func:`pam_hybrid_msgs_py.wire.command_due`), clipped to
 +-tau_motor_max, 0 before any command. It cannot see a deliberate plant delay
 or the plant's safe state; the plant counters (``command_timeouts``) in the
 summary tell when the latter happened. The measured PAM torque is then
 ``tau_p = effort - tau_m_applied`` (the plant publishes effort = tau_m + tau_p).
+
+Timing: a throw may be complete and still not have run as planned in time. The
+summary's ``timing`` is ``degraded`` when, during the throw, the plant applied
+commands at a later tick than their stamp (``late_commands``), skipped time
+(``clock_jumps``) or timed out waiting for commands (``command_timeouts``), or the
+planner's feedback fell back to feed-forward on stale measurements
+(``execution_stats.stale_measurements``); ``timing_issues`` holds those counts.
+``ok`` when none happened, ``unknown`` when the plant never reported
+``late_commands`` during the throw.
 """
 
 from __future__ import annotations
@@ -31,12 +40,20 @@ from typing import Any
 
 import numpy as np
 
-# Stamps are floats of ROS time; a command stamped for a tick is "due" at that
-# tick even if rounding put it a hair later.
-_STAMP_TOLERANCE = 1e-3
+from pam_hybrid_msgs_py.wire import command_due, json_safe
 
 # Plant counters whose increase during a throw goes into the summary.
-COUNTERS = ("saturations", "rejected_commands", "command_timeouts", "clock_jumps", "resets")
+COUNTERS = ("saturations", "rejected_commands", "command_timeouts", "clock_jumps", "resets",
+            "late_commands")
+# Plant figures that are the worst since its last reset (not cumulative), with their type:
+# the worst lateness of a late command [ns], the worst lag of a wall-mode tick [ms].
+WORST_SINCE_RESET = {"max_command_lateness_ns": int, "max_tick_lag_ms": float}
+# The counts that make a throw's timing degraded (plant counters, then the planner's).
+TIMING_COUNTERS = ("late_commands", "clock_jumps", "command_timeouts")
+TIMING_EXECUTION_STATS = ("stale_measurements",)
+TIMING_OK = "ok"
+TIMING_DEGRADED = "degraded"
+TIMING_UNKNOWN = "unknown"
 
 # Ways a throw ends.
 END_FINISHED = "finished"
@@ -49,22 +66,29 @@ class PlanError(ValueError):
     """A plan (event plus trajectories) that cannot be tracked."""
 
 
-def json_safe(value: Any) -> Any:
-    """``value`` with numpy scalars/arrays turned into plain Python and NaN/inf into None."""
-    if isinstance(value, dict):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return json_safe(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        value = float(value)
-        return value if math.isfinite(value) else None
-    return value
+def same_step(t_a: float, t_b: float, period: float) -> bool:
+    """True if times ``t_a`` and ``t_b`` [s] fall on the same step of a ``period`` [s] grid
+    (less than half a period apart): e.g. a plan message and the started event of one throw."""
+    return abs(t_a - t_b) <= 0.5 * period
+
+
+def counters_from_status(status: dict[str, str] | None) -> dict[str, float] | None:
+    """The :data:`COUNTERS` (integers) and :data:`WORST_SINCE_RESET` figures in the plant's
+    diagnostics key/values (those that parse), or None when the message held no plant
+    status."""
+    if status is None:
+        return None
+    counters: dict[str, float] = {}
+    for key, kind in {**dict.fromkeys(COUNTERS, int), **WORST_SINCE_RESET}.items():
+        try:
+            counters[key] = kind(status[key])
+        except (KeyError, ValueError):
+            continue
+    return counters
+
+
+def _ns(seconds: float) -> int:
+    return round(seconds * 1e9)
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -170,7 +194,7 @@ def plan_from_messages(event: dict[str, Any], reference: dict[str, Any] | None,
     if len(reference["positions"]) < n_points:
         raise PlanError(f"plan reference has {len(reference['positions'])} points, "
                         f"the event says {n_points}")
-    if abs(reference["start"] - start) > 0.5 * period:
+    if not same_step(reference["start"], start, period):
         raise PlanError(f"plan reference starts at {reference['start']:.6f} s, the event at "
                         f"{start:.6f} s: not the same throw")
     theta = _column(reference["positions"], 0, n_points, "plan reference positions")
@@ -180,7 +204,7 @@ def plan_from_messages(event: dict[str, Any], reference: dict[str, Any] | None,
     pressure = np.full(n_points, np.nan)
     pressure_command = np.full(n_points, np.nan)
     tau_p = np.full(n_points, np.nan)
-    if pam is not None and abs(pam["start"] - start) <= 0.5 * period:
+    if pam is not None and same_step(pam["start"], start, period):
         names = list(pam["joint_names"])
         for channel, target, convert in ((pam_channels[0], pressure, pressure_to_mpa),
                                          (pam_channels[1], pressure_command, pressure_to_mpa),
@@ -223,10 +247,10 @@ class ThrowTracker:
         self._effort = np.full(n_points, np.nan)
         self._pressure = np.full(n_points, np.nan)
         self._pressure_stamp = np.full(n_points, np.nan)
-        self._motor: list[tuple[float, float]] = []  # (stamp, tau_m), sorted by stamp
-        self._valve: list[tuple[float, float]] = []  # (stamp, P_ref MPa), sorted by stamp
-        self._counters_start: dict[str, int] | None = None
-        self._counters_end: dict[str, int] | None = None
+        self._motor: list[tuple[int, float]] = []  # (stamp ns, tau_m), sorted by stamp
+        self._valve: list[tuple[int, float]] = []  # (stamp ns, P_ref MPa), sorted by stamp
+        self._counters_start: dict[str, float] | None = None
+        self._counters_end: dict[str, float] | None = None
         self.end_reason: str | None = None
         self.end_detail: str = ""
         self.ignored_samples = 0  # outside 0..N or non-finite
@@ -277,9 +301,9 @@ class ThrowTracker:
             self._pressure[k] = pressure_mpa
 
     @staticmethod
-    def _insert(commands: list[tuple[float, float]], stamp: float, value: float) -> None:
+    def _insert(commands: list[tuple[int, float]], stamp: float, value: float) -> None:
         if math.isfinite(stamp) and math.isfinite(value):
-            bisect.insort(commands, (stamp, value))
+            bisect.insort(commands, (_ns(stamp), value))
 
     def add_motor_command(self, stamp: float, tau_m: float) -> None:
         """Add a motor command (N m) stamped with the time it applies at. Non-finite
@@ -292,12 +316,12 @@ class ThrowTracker:
         if self.end_reason is None:
             self._insert(self._valve, stamp, p_ref_mpa)
 
-    def set_baseline_counters(self, counters: dict[str, int] | None) -> None:
+    def set_baseline_counters(self, counters: dict[str, float] | None) -> None:
         """The plant counters as they were when the throw started."""
         if counters is not None:
             self._counters_start = dict(counters)
 
-    def add_counters(self, counters: dict[str, int]) -> None:
+    def add_counters(self, counters: dict[str, float]) -> None:
         """The plant counters from a diagnostics message received during the throw."""
         if self.end_reason is not None:
             return
@@ -324,8 +348,12 @@ class ThrowTracker:
         """Every plan step (0..N) has a measured state."""
         return self.samples == self.plan.horizon + 1
 
-    def _held(self, commands: list[tuple[float, float]], t: float) -> float:
-        i = bisect.bisect_right(commands, (t + _STAMP_TOLERANCE * self.plan.period, math.inf))
+    @staticmethod
+    def _held(commands: list[tuple[int, float]], t: float) -> float:
+        """The value of the newest command due at time ``t`` [s], NaN before the first."""
+        tick_ns = _ns(t)
+        # Sorted by stamp, so the commands due at the tick come first.
+        i = bisect.bisect_left(commands, True, key=lambda c: not command_due(c[0], tick_ns))
         return commands[i - 1][1] if i > 0 else math.nan
 
     def applied_motor_torque(self) -> np.ndarray:
@@ -350,6 +378,29 @@ class ThrowTracker:
         # A smaller value means the plant restarted: count from its restart.
         return int(end[name] - base) if end[name] >= base else int(end[name])
 
+    def _worst_during(self, name: str, counter: str | None = None) -> float | None:
+        """A worst-since-reset plant figure over the throw: its value at the end if it
+        changed during the throw (it grew, or the plant was reset or restarted), or if
+        ``counter`` (the events it is the worst of) grew: the throw's worst is then at most
+        that value. 0 if neither, None if the plant never reported it."""
+        start, end = self._counters_start or {}, self._counters_end
+        if end is None or name not in end:
+            return None
+        if end[name] != start.get(name) or (counter and self._counter_increase(counter)):
+            return end[name]
+        return 0
+
+    def timing(self) -> tuple[str, dict[str, int]]:
+        """(``ok`` | ``degraded`` | ``unknown``, the counts > 0 that degraded it): see the
+        module docstring."""
+        counts = {name: self._counter_increase(name) for name in TIMING_COUNTERS}
+        stats = self.execution_stats or {}
+        counts.update({name: stats.get(name) for name in TIMING_EXECUTION_STATS})
+        issues = {name: int(n) for name, n in counts.items() if n}
+        if issues:
+            return TIMING_DEGRADED, issues
+        return (TIMING_UNKNOWN if counts["late_commands"] is None else TIMING_OK), {}
+
     def _state_error(self, k: int, target: tuple[float, float]) -> dict[str, float | None]:
         return {"theta": _finite_or_none(self._theta[k] - target[0]),
                 "theta_dot": _finite_or_none(self._theta_dot[k] - target[1])}
@@ -365,7 +416,10 @@ class ThrowTracker:
         if end_reason is None:
             return "throw still running"
         if not self.all_seen():
-            return f"{n + 1 - self.samples} of {n + 1} samples missing"
+            missing = f"{n + 1 - self.samples} of {n + 1} samples missing"
+            if end_reason == END_TIMEOUT and self.end_detail:  # e.g. the clock stood still
+                return f"{missing} ({self.end_detail})"
+            return missing
         if end_reason != END_FINISHED:
             return ("no 'finished' event from the planner"
                     + (f" ({self.end_detail})" if self.end_detail else ""))
@@ -401,11 +455,14 @@ class ThrowTracker:
         end_reason = self.end_reason
         incomplete_reason = self._incomplete_reason()
         complete = incomplete_reason is None
+        timing, timing_issues = self.timing()
         summary = {
             "throw_id": plan.throw_id,
             "mode": plan.mode,
             "execution": plan.execution,
             "complete": bool(complete),
+            "timing": timing,
+            "timing_issues": timing_issues,
             "end_reason": end_reason,
             "aborted_reason": (self.end_detail or "aborted") if end_reason == END_ABORTED
             else None,
@@ -441,6 +498,10 @@ class ThrowTracker:
             "planned_sum_P_MPa": _finite_or_none(float(np.sum(plan.pressure[:n]))),
             "planned_sum_abs_tau_m_Nm": float(np.sum(np.abs(plan.tau_m[:n]))),
             **{name: self._counter_increase(name) for name in COUNTERS},
+            # The worst of the throw (bounds: see _worst_during).
+            "max_command_lateness_ns": self._worst_during("max_command_lateness_ns",
+                                                          "late_commands"),
+            "max_tick_lag_ms": self._worst_during("max_tick_lag_ms"),
             "plan": plan.planner_summary,
         }
         return json_safe(summary)

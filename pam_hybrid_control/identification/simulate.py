@@ -15,14 +15,8 @@ import numpy as np
 from numba import njit
 
 from pam_hybrid_control.config.params import Params
-from pam_hybrid_control.model.arm import (
-    THETA,
-    THETA_DOT,
-    ArmModel,
-    ForceLaw,
-    plant_force_law,
-    rk4_step,
-)
+from pam_hybrid_control.model.arm import THETA, THETA_DOT, ArmModel, ForceLaw, plant_force_law
+from pam_hybrid_control.model.integrators import rk4_step
 
 
 @dataclass(frozen=True)

@@ -20,14 +20,8 @@ from pam_hybrid_control.config.params import Params, apply_overrides
 from pam_hybrid_control.identification.parameters import model_overrides
 from pam_hybrid_control.identification.records import Record
 from pam_hybrid_control.model.arm import ArmModel
-from pam_hybrid_control.throw.problem import (
-    COST_TERM_NAMES,
-    MODE_TORQUE,
-    ThrowData,
-    cost_terms,
-)
-
-EFFORT_PAM = COST_TERM_NAMES.index("effort_pam")
+from pam_hybrid_control.throw.cost import COST_TERM_NAMES, EFFORT_PAM, MODE_TORQUE, cost_terms
+from pam_hybrid_control.throw.problem import ThrowData
 
 
 def _filled(values: np.ndarray, what: str, record: Record) -> tuple[np.ndarray, int]:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from typing import Any
 
@@ -28,6 +28,7 @@ import numpy as np
 
 from pam_hybrid_control.config.params import load_params
 from pam_hybrid_control.execution.controller import SAFE_COMMAND, CommandStream
+from pam_hybrid_control.execution.request import RequestRules, throw_id
 from pam_hybrid_control.identification.excitation import (
     Excitation,
     ExcitationDesign,
@@ -54,6 +55,7 @@ MODE = "excite"  # the started event's mode: the record folder's name ends in it
 # (100) of the plant's command queues.
 LEAD = 0.3  # s
 START_DELAY = 0.5  # s, from the reset to the first command
+JOINT_STATES_NAME = "joint_states"  # named in a start refusal (the excitation checks none)
 MEASUREMENT_DEPTH = 1000  # joint states taken at most before a look at the arm
 
 
@@ -109,7 +111,7 @@ class ExcitationStream:
         self.theta, self.theta_stamp_ns = theta, ns_from_time(msg.header.stamp)
         self.theta_received = time.monotonic()
 
-    def publish_plan(self, throw_id: str, start: float) -> None:
+    def publish_plan(self, excitation_id: str, start: float) -> None:
         """plan/reference, plan/pam (the model's prediction) and the started event."""
         from pam_hybrid_msgs_py import (
             JOINT_NAME,
@@ -132,7 +134,8 @@ class ExcitationStream:
         self._pam.publish(trajectory_msg(start, dt, PAM_CHANNELS, channels))
         via = n // 2
         self._events.publish(event_msg({
-            "event": "started", "throw_id": throw_id, "mode": MODE, "execution": "feedforward",
+            "event": "started", "throw_id": excitation_id, "mode": MODE,
+            "execution": "feedforward",
             "start_time": start, "period": dt, "horizon": n, "via_index": via,
             # No task: the "targets" are the prediction's own states, so the record's
             # via/final errors are the model's prediction errors there.
@@ -167,34 +170,30 @@ class ExcitationStream:
                         f"prediction at step {k}")
         return ""
 
-    def finish(self, throw_id: str, event: str, reason: str, now: float) -> None:
+    def finish(self, excitation_id: str, event: str, reason: str, now: float) -> None:
         from pam_hybrid_msgs_py import event_msg
 
-        body = {"event": event, "throw_id": throw_id, "end_time": now}
+        body = {"event": event, "throw_id": excitation_id, "end_time": now}
         if reason:
             body["reason"] = reason
         self._events.publish(event_msg(body))
 
 
-def _start_time(client: Any, period: float, delay: float) -> float:
-    """The first command's time [s]: ``delay`` from now, on the plant's tick grid."""
-    period_ns = int(round(period * 1e9))
-    grid_ns = client.newest_joint_ns
-    earliest_ns = client.node.get_clock().now().nanoseconds + int(delay * 1e9)
-    ticks = max(0, -(-(earliest_ns - grid_ns) // period_ns))
-    return (grid_ns + ticks * period_ns) * 1e-9
-
-
 def stream_excitation(client: Any, excitation: Excitation, period: float, values: dict,
                       arm: Any) -> tuple[str, str]:
     """Reset the arm, publish the excitation's plan and stream its commands; returns
-    (throw id, "" or why it was aborted)."""
+    (throw id, "" or why it was aborted). ``values``: the planner's parameters and the
+    shared ones (flat dotted names)."""
     streamer = ExcitationStream(client.node, excitation, arm, period,
                                 values["execution.abort_deviation_theta"])
+    # The planner's start rule (on the plant's tick grid), with the excitation's lead.
+    rules = replace(RequestRules.from_values(values, JOINT_STATES_NAME, "reset"),
+                    start_delay=START_DELAY, lead_time=LEAD)
     client.reset_arm()
-    throw_id = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")[:-4] + "Z_" + MODE
-    start = _start_time(client, period, START_DELAY)
-    streamer.publish_plan(throw_id, start)
+    excitation_id = throw_id(datetime.now(UTC), MODE)
+    start = rules.start_time(client.newest_joint_ns, client.node.get_clock().now().nanoseconds,
+                             period)
+    streamer.publish_plan(excitation_id, start)
     stream = CommandStream(excitation.horizon, start, period, LEAD,
                            lambda k: tuple(excitation.commands[k]))
     now = client.node.get_clock().now().nanoseconds * 1e-9
@@ -212,8 +211,8 @@ def stream_excitation(client: Any, excitation: Excitation, period: float, values
     while now < stream.end_time and not reason:
         client.spin_once(period)
         now = client.node.get_clock().now().nanoseconds * 1e-9
-    streamer.finish(throw_id, "aborted" if reason else "finished", reason, now)
-    return throw_id, reason
+    streamer.finish(excitation_id, "aborted" if reason else "finished", reason, now)
+    return excitation_id, reason
 
 
 def _wait_for_services(client: Any, timeout: float) -> None:
@@ -246,9 +245,9 @@ def run_excite(config: ExciteConfig, as_json: bool = False) -> int:
     client = ThrowClient()
     try:
         _wait_for_services(client, config.timeout)
-        throw_id, aborted = stream_excitation(client, excitation, integration.period,
-                                              params.planner, arm)
-        summary = client.wait_for_summary(throw_id, config.timeout)
+        excitation_id, aborted = stream_excitation(client, excitation, integration.period,
+                                                   {**params.model, **params.planner}, arm)
+        summary = client.wait_for_summary(excitation_id, config.timeout)
     except (TimeoutError, RuntimeError) as err:
         print(f"pam-hybrid excite: error: {err}", file=sys.stderr)
         return 1
@@ -258,7 +257,8 @@ def run_excite(config: ExciteConfig, as_json: bool = False) -> int:
         print(to_json(summary))
     else:
         mean = summary.get("mean_abs_error_theta_rad")
-        print(f"excitation {throw_id}: {'complete' if summary.get('complete') else 'INCOMPLETE'}"
+        state = "complete" if summary.get("complete") else "INCOMPLETE"
+        print(f"excitation {excitation_id}: {state}"
               + (f" (aborted: {aborted})" if aborted else "")
               + ("" if mean is None else f"; the model predicted it to a mean |e_theta| of "
                  f"{mean * 1e3:.2f} mrad")

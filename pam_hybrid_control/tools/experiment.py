@@ -782,9 +782,10 @@ class ExperimentFolder:
 
 def write_results(folder: ExperimentFolder, config: ExperimentConfig,
                   trials: Sequence[dict[str, Any]], rows: Sequence[dict[str, Any]],
-                  error: str | None = None, oracles: Sequence[dict[str, Any]] = ()) -> None:
+                  error: str | None = None, wall_time_s: float | None = None,
+                  oracles: Sequence[dict[str, Any]] = ()) -> None:
     """table.csv, table.md, trials.csv, experiment.json and tracking.png (if any
-    record can be read) into ``folder``."""
+    record can be read) into ``folder``; ``wall_time_s``: how long the run took."""
     folder.write("table.csv", table_csv(rows))
     md = table_markdown(rows)
     if error:
@@ -795,8 +796,9 @@ def write_results(folder: ExperimentFolder, config: ExperimentConfig,
     folder.write("table.md", md)
     folder.write("trials.csv", table_csv(trials, TRIAL_COLUMNS))
     folder.write("experiment.json", to_json({
-        "config": asdict(config), "error": error, "rows": list(rows), "trials": list(trials),
-        "oracles": list(oracles), "paper_mean_abs_error_theta_rad": PAPER_MEAN_ERROR_RAD,
+        "config": asdict(config), "error": error, "wall_time_s": wall_time_s,
+        "rows": list(rows), "trials": list(trials), "oracles": list(oracles),
+        "paper_mean_abs_error_theta_rad": PAPER_MEAN_ERROR_RAD,
         "paper_ff_gains": PAPER_FF_GAINS}, indent=1) + "\n")
     series = figure_series(trials, folder.path)
     if series:
@@ -955,6 +957,7 @@ def run_experiment(config: ExperimentConfig, as_json: bool = False) -> int:
     )
 
     config.validate()
+    started = time.monotonic()
     planner_params = planner_params_of(config)  # a bad overlay fails before anything starts
     from pam_hybrid_control.throw.problem import throw_spec
 
@@ -990,6 +993,7 @@ def run_experiment(config: ExperimentConfig, as_json: bool = False) -> int:
             stop_nodes(processes)
     trials = runner.trials if runner is not None else []
     rows = aggregate(trials)
+    wall_time_s = time.monotonic() - started  # nodes' start and stop included
     oracles: list[dict[str, Any]] = []
     try:
         if config.oracle and trials and not error:
@@ -1000,18 +1004,20 @@ def run_experiment(config: ExperimentConfig, as_json: bool = False) -> int:
         error = f"stopped while planning the oracles ({type(err).__name__})"
     finally:
         signal.signal(signal.SIGTERM, previous)
-    write_results(folder, config, trials, rows, error, oracles)
+    write_results(folder, config, trials, rows, error, wall_time_s=wall_time_s,
+                  oracles=oracles)
     final = folder.finalise()
     if error:
         print(f"pam-hybrid experiment: error: {error} (what was measured is in {final})",
               file=sys.stderr)
+    ending = f"experiment record: {final}\nexperiment wall time: {wall_time_s:.1f} s"
     if as_json:
         print(json_rows(rows))
-        _progress(f"experiment record: {final}")
+        _progress(ending)
     else:
         if rows:
             print(table_text(rows))
-        print(f"\nexperiment record: {final}")
+        print(f"\n{ending}")
     if error:
         return 1
     incomplete = [t for t in trials if not t["complete"]]

@@ -13,7 +13,8 @@ from pam_hybrid_control.config.params import apply_overrides, load_params
 from pam_hybrid_control.identification.records import record_from_arrays
 from pam_hybrid_control.identification.simulate import Integration
 from pam_hybrid_control.identification.yardsticks import realized_cost
-from pam_hybrid_control.throw.problem import cost_terms, throw_spec
+from pam_hybrid_control.throw.cost import cost_terms
+from pam_hybrid_control.throw.problem import throw_spec
 from pam_hybrid_control.tools import experiment as X
 from pam_hybrid_control.tools.cli import main
 from pam_hybrid_control.tools.identify import expand_records
