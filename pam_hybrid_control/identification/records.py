@@ -34,7 +34,9 @@ COLUMNS = {"t": "t_s", "theta": "theta_measured_rad", "theta_dot": "theta_dot_me
 HIDDEN_INTERVENTIONS = {"command_timeouts": "the plant timed out waiting for commands "
                                             "(its safe state is not in the commands)",
                         "clock_jumps": "the plant skipped time",
-                        "resets": "the plant was reset mid-throw"}
+                        "resets": "the plant was reset mid-throw",
+                        "late_commands": "the plant applied commands at later ticks than "
+                                         "their stamps (they arrived late)"}
 
 
 class RecordError(ValueError):

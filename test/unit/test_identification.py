@@ -95,6 +95,9 @@ def test_a_record_the_plant_intervened_in_unseen_is_refused(tmp_path):
     folder = write_record(tmp_path / "rec", BASE, commands, states, tau_p, {"command_timeouts": 1})
     with pytest.raises(RecordError, match="timed out"):
         load_record(folder)
+    late = write_record(tmp_path / "late", BASE, commands, states, tau_p, {"late_commands": 3})
+    with pytest.raises(RecordError, match="later ticks than their stamps"):
+        load_record(late)
     lost = write_record(tmp_path / "lost", BASE, commands, states, tau_p, {"motor_commands": 60})
     with pytest.raises(RecordError, match="saw 60 of the 100 motor commands"):
         load_record(lost)
