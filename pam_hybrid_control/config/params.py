@@ -26,6 +26,7 @@ NODE_KEYS = (ALL_NODES, PLANNER_NODE, PLANT_NODE, MONITOR_NODE)
 COST_MODES = ("pressure", "torque")
 START_FAMILIES = ("motor_only", "terminal_burst", "precharge")
 EXECUTION_MODES = ("feedforward", "feedforward_scaled", "feedback")
+MISMATCH_PRESETS = ("nominal", "mild", "hardware_like")  # the plant's named presets
 CLOCK_MODES = ("lockstep", "wall")  # the plant's clock.mode
 # The longest throw a planner may be asked for (task.horizon) [s]; the plant refuses
 # commands stamped further ahead than this.
@@ -229,9 +230,9 @@ PLANT_SCHEMA: dict[str, Spec] = {
     "clock.wait_timeout": _pos("s", "lockstep: wall time a throw's tick waits for its "
                                "commands before the safe state", high=60.0),
     "mismatch.preset": Spec(str, "", "the mismatch in force: a named preset, or custom "
-                            "(the mismatch.* values)", choices=("custom", "nominal",
-                                                                "hardware_like")),
-    **{f"{prefix}.{k}": v for prefix in ("mismatch", "presets.nominal", "presets.hardware_like")
+                            "(the mismatch.* values)", choices=("custom", *MISMATCH_PRESETS)),
+    **{f"{prefix}.{k}": v
+       for prefix in ("mismatch", *(f"presets.{name}" for name in MISMATCH_PRESETS))
        for k, v in _mismatch().items()},
 }
 
