@@ -20,7 +20,7 @@ from pam_hybrid_control.config.params import Params, apply_overrides
 from pam_hybrid_control.identification.parameters import model_overrides
 from pam_hybrid_control.identification.records import Record
 from pam_hybrid_control.model.arm import ArmModel
-from pam_hybrid_control.throw.cost import COST_TERM_NAMES, EFFORT_PAM, MODE_TORQUE, cost_terms
+from pam_hybrid_control.throw.cost import COST_TERM_NAMES, MODE_TORQUE, cost_terms
 from pam_hybrid_control.throw.problem import ThrowData
 
 
@@ -55,7 +55,7 @@ def realized_cost(record: Record, data: ThrowData) -> dict[str, Any]:
     interpolated = max(a, b, c)
     if data.cost.mode == MODE_TORQUE:
         tau_p, d = _filled(record.tau_p, "PAM torque", record)
-        terms[EFFORT_PAM] = data.dt * data.cost.w_pam * float(np.sum(tau_p ** 2))
+        terms[COST_TERM_NAMES.index("effort_pam")] = data.dt * data.cost.w_pam * float(np.sum(tau_p ** 2))
         interpolated = max(interpolated, d)
     return {"cost": float(np.sum(terms)),
             "cost_terms": {name: float(v) for name, v in zip(COST_TERM_NAMES, terms,
