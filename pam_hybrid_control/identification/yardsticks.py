@@ -55,7 +55,9 @@ def realized_cost(record: Record, data: ThrowData) -> dict[str, Any]:
     interpolated = max(a, b, c)
     if data.cost.mode == MODE_TORQUE:
         tau_p, d = _filled(record.tau_p, "PAM torque", record)
-        terms[COST_TERM_NAMES.index("effort_pam")] = data.dt * data.cost.w_pam * float(np.sum(tau_p ** 2))
+        # The measured muscle torque, not the model's, is the torque-mode effort.
+        effort = COST_TERM_NAMES.index("effort_pam")
+        terms[effort] = data.dt * data.cost.w_pam * float(np.sum(tau_p ** 2))
         interpolated = max(interpolated, d)
     return {"cost": float(np.sum(terms)),
             "cost_terms": {name: float(v) for name, v in zip(COST_TERM_NAMES, terms,
