@@ -49,7 +49,10 @@ TRANSPORTS: dict[str, dict[str, str]] = {
     "shm": {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT",
             "FASTDDS_BUILTIN_TRANSPORTS": "SHM"},
 }
-DEFAULT_TRANSPORT = "udp"
+# The project's rule is ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST for everything that starts
+# nodes, so that is the default; "udp" (the measured better choice, docs/reliability.md) is
+# opt-in with PAM_HYBRID_DDS_TRANSPORT=udp until the rule allows the profile's range.
+DEFAULT_TRANSPORT = "shm+udp"
 TRANSPORT_VARIABLE = "PAM_HYBRID_DDS_TRANSPORT"  # another of TRANSPORTS for a whole run
 _TRANSPORT_KEYS = sorted({key for env in TRANSPORTS.values() for key in env})
 
