@@ -26,8 +26,10 @@ from pam_hybrid_control.throw.cold_start import Plan
 DISCOVERY_TIMEOUT = 5.0  # s
 # Solver statuses whose plan is never streamed, with the words the refusal starts with:
 # a failed solve has no usable plan; a stalled one stopped with its regularisation
-# saturated, short of convergence, so its plan is not the optimum it claims to be.
-REFUSED_STATUSES = {"failed": "solver failed", "stalled": "solver stalled"}
+# saturated, short of convergence, so its plan is not the optimum it claims to be; a
+# cancelled or timed-out one is the best candidate so far of an unfinished cold start.
+REFUSED_STATUSES = {"failed": "solver failed", "stalled": "solver stalled",
+                    "cancelled": "planning cancelled", "deadline": "planning out of time"}
 # The summary keys (Plan.summary) an answer and the "started" event carry.
 BRIEF_KEYS = ("mode", "status", "converged", "iterations", "solve_time_s", "cost", "sum_P_MPa",
               "sum_abs_tau_m_Nm", "max_tau_p_Nm", "via_error", "final_error")
@@ -91,8 +93,9 @@ class RequestRules:
     def refusal(self, summary: dict[str, Any]) -> str:
         """Why the plan of ``summary`` (:meth:`Plan.summary`) must not be streamed, or "".
 
-        In order: the solver failed (or its cost is not finite), it stalled, the plan
-        misses the via or the final target by more than the task's tolerances.
+        In order: the solver failed (or its cost is not finite), it stalled or was
+        stopped early, the plan misses the via or the final target by more than the
+        task's tolerances.
         """
         status, cost = summary["status"], summary["cost"]
         if not math.isfinite(cost):

@@ -221,7 +221,8 @@ class PlannerNode(Node):
         if plan is not None:
             self.get_logger().info("parameters unchanged since the last plan: reusing it")
         else:
-            plan = await self._in_worker(plan_throw, params, mode, self._progress_logger())
+            plan = await self._in_worker(plan_throw, params, mode, self._progress_logger(),
+                                         cancel=self._stopping)
         summary = plan.summary()
         if self._stopping.is_set():
             return False, refused_answer(f"{SHUTDOWN_REASON}: planning stopped "

@@ -91,9 +91,11 @@ def test_a_plan_within_the_tolerances_is_streamed_whatever_its_iteration_count()
     assert RULES.refusal(summary(status="max_iterations")) == ""
 
 
-def test_a_failed_or_stalled_solve_is_refused_with_the_solvers_reason():
+def test_a_failed_stalled_or_unfinished_solve_is_refused_with_the_solvers_reason():
     assert RULES.refusal(summary(status="failed")) == "solver failed: why failed"
     assert RULES.refusal(summary(status="stalled")) == "solver stalled: why stalled"
+    assert RULES.refusal(summary(status="cancelled")) == "planning cancelled: why cancelled"
+    assert RULES.refusal(summary(status="deadline")) == "planning out of time: why deadline"
     assert RULES.refusal(summary(cost=math.nan)) == "solver failed: why converged"
     assert RULES.refusal(summary(cost=math.inf)).startswith("solver failed")
 
