@@ -333,7 +333,7 @@ class MonitorNode(Node):
 
     def close(self) -> None:
         """Finalise the open throw as stopped and wait for every record to be written
-        (called by :func:`run_node` after SIGTERM/SIGINT, the executor stopped). What DDS
+        (called by :func:`run_node` after SIGTERM/SIGINT, the executor no longer spinning). What DDS
         delivered before the signal goes into the record first."""
         for subscription in self._subscriptions_in:
             take_delivered(subscription, DRAIN_LIMIT)

@@ -79,12 +79,15 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if executor is not None:
-            executor.shutdown(timeout_sec=EXECUTOR_SHUTDOWN_TIMEOUT)
+        # close() first, while the executor still holds the node: a node may spin it once
+        # more to answer a request that the shutdown interrupted (the planner does).
         if node is not None:
             close = getattr(node, "close", None)
             if callable(close):
                 close()
+        if executor is not None:
+            executor.shutdown(timeout_sec=EXECUTOR_SHUTDOWN_TIMEOUT)
+        if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
         for sig, handler in previous.items():

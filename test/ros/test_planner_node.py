@@ -60,8 +60,6 @@ def test_a_stop_signal_while_planning_stops_the_solve_and_the_process_cleanly(
     assert "Traceback" not in log and "Exception" not in log, log[-3000:]
 
 
-@pytest.mark.xfail(strict=True, reason="needs run_node (ros/runtime.py) to call node.close() "
-                   "before the executor shuts down: only then can close() answer the call")
 def test_a_stop_signal_while_planning_answers_the_pending_call(tmp_path, node_process,
                                                                ros_client):
     planner, answer = planning(tmp_path, node_process, ros_client)
