@@ -4,12 +4,14 @@ progress line and Ctrl-C (with a stand-in for the ROS client)."""
 
 import io
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from pam_hybrid_control.analysis.tracking import ThrowPlan, ThrowTracker
-from pam_hybrid_control.tools.cli import main, split_ros_args
+from pam_hybrid_control.tools.cli import split_ros_args
 from pam_hybrid_control.tools.client import RosArgumentError, ThrowResult, namespace_arguments
 from pam_hybrid_control.tools.demo import (
     ProgressLine,
@@ -126,11 +128,14 @@ def test_namespace_becomes_an_absolute_ns_remap():
     (["throw", "--namespace", "9arm"], "--namespace"),
     (["throw", "--ros-args", "-r", "nonsense"], "--ros-args: "),
 ])
-def test_bad_ros_arguments_are_one_line_and_exit_2(args, needle, capfd):
-    assert main(args) == 2
-    err = capfd.readouterr().err  # file descriptor 2: rcl's own lines would show here
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and needle in lines[0], err
+def test_bad_ros_arguments_are_one_line_and_exit_2(args, needle):
+    # A process of its own: rcl's own lines would show on its stderr, and an rclpy context
+    # that another test of this session initialised must not change the outcome.
+    done = subprocess.run([sys.executable, "-m", "pam_hybrid_control.tools.cli", *args],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], done.stderr
 
 
 # ------------------------------------------------------- pam-hybrid throw: progress, Ctrl-C
