@@ -3,7 +3,7 @@
 Every command carries the time it is meant to take effect, ``start + k dt``,
 and is sent ``lead`` seconds before it: transport and timer jitter then no
 longer delay the feed-forward, which matters because the best plans are sharp
-(shared/MODEL.md section 6). The plant holds, at each instant, the newest
+(docs/model.md section 6). The plant holds, at each instant, the newest
 command whose stamp has come. After the last planned command the stream ends
 with the safe command (valve vented, no torque), stamped at the horizon.
 
