@@ -47,7 +47,7 @@ def test_a_namespaced_planner_takes_its_own_sections_and_lives_under_the_namespa
     }))
     proc = node_process(PLANNER_MODULE, name="planner_arm1", ros_args=[
         "--params-file", str(overlay), "-r", f"__ns:={NAMESPACE}",
-        "-r", f"{JOINT_STATES.name}:=/shared/{JOINT_STATES.name}"])
+        "-r", f"{JOINT_STATES.name}:=/remapped/{JOINT_STATES.name}"])
     # Resent until answered: the first request may reach the node before it can answer.
     response = ros_client.call_resending(
         (GetParameters, f"{NAMESPACE}/{PLANNER_NODE}/get_parameters"),
@@ -61,7 +61,7 @@ def test_a_namespaced_planner_takes_its_own_sections_and_lives_under_the_namespa
         assert prefix + service in services
     assert not any(name.startswith(f"/{PLANNER_NODE}/") for name in services)
     subscribed = wait_for_graph(ros_client, "subscriber", PLANNER_NODE, NAMESPACE,
-                                f"/shared/{JOINT_STATES.name}", proc)
+                                f"/remapped/{JOINT_STATES.name}", proc)
     assert f"{NAMESPACE}/{PAM_PRESSURE.name}" in subscribed  # relative: under the namespace
     assert f"{NAMESPACE}/{JOINT_STATES.name}" not in subscribed  # remapped away
     assert proc.running
