@@ -9,10 +9,10 @@ programming" (ICRA 2014):
   clamped controls are zero;
 * Levenberg-Marquardt regularisation ``Q_uu + mu I`` with the paper's
   quadratic increase/decrease schedule;
-* a backtracking line search on the closed-loop rollout (steps 1, 1/2, 1/4,
-  ...), accepted when the actual cost reduction is a fair fraction of the
-  expected one; it starts at the step accepted last time (doubled after a
-  first-try success), so that one or two rollouts per iteration are the rule;
+* a backtracking line search on the closed-loop rollout (halving the step),
+  accepted when the actual cost reduction is a fair fraction of the expected
+  one; it starts at the step accepted last time (longer after a first-try
+  success), so that one or two rollouts per iteration are the rule;
 * stops on relative cost change or on a small feed-forward step (the gradient
   test): ``converged``; on the iteration limit: ``max_iterations``; when no
   step reduces the cost even at the largest regularisation: ``stalled`` (a
@@ -250,6 +250,8 @@ class Options:
     accept_ratio: float = 1e-4  # actual / expected reduction
     alpha_min: float = 1e-3  # smallest line-search step tried
     alpha_shrink: float = 0.5  # a rejected step is multiplied by this
+    alpha_growth: float = 2.0  # a step accepted at once is tried this much longer next time
+    alpha_growth_good: float = 4.0  # ... or this much, if its reduction was > 1/2 the expected
 
     @classmethod
     def from_params(cls, params: Params) -> Options:
@@ -321,7 +323,6 @@ class Solver:
         self.iterations = 0
         self.status, self.reason = "", ""
         self.mu, self.mu_factor, self.alpha = options.mu_init, 1.0, 1.0
-        self.small_changes = 0  # accepted iterations in a row that changed the cost little
         self.timings = {"backward": 0.0, "forward": 0.0}
         self.rollouts = 0
         self._busy = 0.0  # time spent in iterations (for the deadline estimate)
@@ -438,21 +439,20 @@ class Solver:
         self.history.append(self.cost)
         if progress is not None:
             progress(self.iterations, self.cost, self.mu)
-        # One small change may be a short step in a bad direction; two in a row are not.
-        self.small_changes = self.small_changes + 1 if relative < o.tolerance else 0
-        if self.small_changes >= 2:
+        if relative < o.tolerance:
             self.status = "converged"
-            self.reason = f"relative cost change {relative:.2e} below tolerance twice"
+            self.reason = f"relative cost change {relative:.2e} below tolerance"
 
     def _line_search(self) -> tuple[bool, float, float]:
         """(accepted, actual reduction, step) of the closed-loop rollouts tried; the
         accepted trajectory and its linearisation are in the workspace's trial slot.
 
-        Steps alpha 1, 1/2, 1/4, ... down to alpha_min, the first that reduces the
-        cost by a fair fraction of the expected reduction -(alpha e0 + alpha^2 e1)
-        accepted (the largest such step, as a full backtracking search finds), but
-        the search starts at the step accepted last time (twice it, if that one was
-        accepted at once), so that most iterations take one or two rollouts.
+        Steps alpha, alpha/2, alpha/4, ... down to alpha_min, the first that reduces
+        the cost by a fair fraction of the expected reduction
+        -(alpha e0 + alpha^2 e1) accepted. The search starts at the step accepted
+        last time, or two (four, if the model predicted it well) times that step if
+        it was accepted at once, capped at 1: most iterations take one or two
+        rollouts, and the steps grow back quickly where the model is good.
         """
         ws, p, o = self.ws, self.problem, self.options
         slope, curvature = ws.expected[0], ws.expected[1]
@@ -465,7 +465,11 @@ class Solver:
             actual = self.cost - cost
             ratio = actual / predicted if predicted > 0 else np.sign(actual)
             if ratio > o.accept_ratio:
-                self.alpha = min(1.0, 2.0 * alpha) if alpha == first else alpha
+                if alpha == first:  # next time try further, the more so if the model held
+                    grow = o.alpha_growth_good if ratio > 0.5 else o.alpha_growth
+                    self.alpha = min(1.0, grow * alpha)
+                else:
+                    self.alpha = alpha
                 return True, actual, alpha
             alpha *= o.alpha_shrink
         return False, 0.0, alpha  # mu goes up; the next search starts where this one did

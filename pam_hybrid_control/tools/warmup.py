@@ -33,7 +33,7 @@ def kernel_calls() -> list[tuple[str, Thunk]]:
     from pam_hybrid_control.model import arm as model
     from pam_hybrid_control.model import integrators
     from pam_hybrid_control.solver import box_qp, ilqg
-    from pam_hybrid_control.throw import cost, problem
+    from pam_hybrid_control.throw import cold_start, cost, problem
 
     params = load_params()
     arm = model.arm_model_from_params(params.model_dict())
@@ -45,7 +45,7 @@ def kernel_calls() -> list[tuple[str, Thunk]]:
     states = problem.linearize(spec, controls)[0]
     substeps = int(params.plant["substeps"])
 
-    def solve() -> ilqg.Solution:  # the driver's kernels (backward pass, step size)
+    def solve() -> ilqg.Solution:  # the driver's kernels: backward_pass, _step_size
         return ilqg.solve(problem.make_problem(spec), controls,
                           ilqg.Options(max_iterations=2, tolerance=0.0, gradient_tolerance=0.0))
 
@@ -89,6 +89,8 @@ def kernel_calls() -> list[tuple[str, Thunk]]:
         ("problem.throw_rollout[cost only]",
          lambda: ilqg.rollout(problem.make_problem(spec), controls)),
         ("cost.cost_terms", lambda: cost.cost_terms(states, controls, spec.data)),
+        ("cold_start.ready_valve", lambda: cold_start.ready_valve(
+            states, controls, planner_law.width, 2.0, 0.8, spec.data)),
         ("ilqg.policy", lambda: ilqg.policy(controls, 0.0, controls, np.zeros((spec.horizon, 2, 3)),
                                             0, x, states, spec.u_min, spec.u_max)),
         ("ilqg.solve", solve),

@@ -21,6 +21,7 @@ from pam_hybrid_control.model.arm import (
     pam_torque_series,
     threshold_pressure,
 )
+from pam_hybrid_control.throw import cold_start
 from pam_hybrid_control.throw.cold_start import START_FUNCTIONS, plan_throw, ready_valve
 from pam_hybrid_control.throw.problem import linearize
 
@@ -133,3 +134,16 @@ def test_cancel_stops_a_cold_start_within_an_iteration():
     # Each solve running at that moment finishes at most its current iteration.
     assert len(stages) <= 5 + 4
     assert plan.iterations < 50
+
+
+def test_the_plan_does_not_depend_on_the_number_of_threads(monkeypatch):
+    params = apply_overrides(load_params(), {"solver.precharge_levels_mpa": [0.62, 0.66]})
+    plans = []
+    for workers in (1, 3):
+        monkeypatch.setattr(cold_start, "_workers", lambda workers=workers: workers)
+        plans.append(plan_throw(params, "torque"))
+    one, three = plans
+    assert [c.name for c in one.candidates] == [c.name for c in three.candidates]
+    assert [c.cost for c in one.candidates] == [c.cost for c in three.candidates]
+    np.testing.assert_array_equal(one.u, three.u)
+    assert one.iterations == three.iterations
