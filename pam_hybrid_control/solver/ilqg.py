@@ -101,25 +101,23 @@ def backward_pass(lin, u_ref, u_min, u_max, mu, k_ff, gains, expected):
     cost change alpha e0 + alpha^2 e1 into ``expected`` (2,). Returns -1, or the
     step whose regularised Q_uu was not positive definite on the free controls.
     """
-    horizon = u_ref.shape[0]
-    f = lin[horizon]
-    v0, v1, v2 = f[GRAD], f[GRAD + 1], f[GRAD + 2]
-    w00, w01, w02 = f[hess_index(0, 0)], f[hess_index(0, 1)], f[hess_index(0, 2)]
-    w11, w12, w22 = f[hess_index(1, 1)], f[hess_index(1, 2)], f[hess_index(2, 2)]
+    n = u_ref.shape[0]
+    v0, v1, v2 = lin[n, GRAD], lin[n, GRAD + 1], lin[n, GRAD + 2]
+    w00, w01, w02 = lin[n, hess_index(0, 0)], lin[n, hess_index(0, 1)], lin[n, hess_index(0, 2)]
+    w11, w12, w22 = lin[n, hess_index(1, 1)], lin[n, hess_index(1, 2)], lin[n, hess_index(2, 2)]
     e0, e1 = 0.0, 0.0
-    for k in range(horizon - 1, -1, -1):
-        r = lin[k]
-        a00, a01, a02 = r[DYN_A], r[DYN_A + 1], r[DYN_A + 2]
-        a10, a11, a12 = r[DYN_A + 3], r[DYN_A + 4], r[DYN_A + 5]
-        a20, a21, a22 = r[DYN_A + 6], r[DYN_A + 7], r[DYN_A + 8]
-        b00, b01, b10 = r[DYN_B], r[DYN_B + 1], r[DYN_B + 2]
-        b11, b20, b21 = r[DYN_B + 3], r[DYN_B + 4], r[DYN_B + 5]
+    for k in range(n - 1, -1, -1):
+        a00, a01, a02 = lin[k, DYN_A], lin[k, DYN_A + 1], lin[k, DYN_A + 2]
+        a10, a11, a12 = lin[k, DYN_A + 3], lin[k, DYN_A + 4], lin[k, DYN_A + 5]
+        a20, a21, a22 = lin[k, DYN_A + 6], lin[k, DYN_A + 7], lin[k, DYN_A + 8]
+        b00, b01, b10 = lin[k, DYN_B], lin[k, DYN_B + 1], lin[k, DYN_B + 2]
+        b11, b20, b21 = lin[k, DYN_B + 3], lin[k, DYN_B + 4], lin[k, DYN_B + 5]
         # Q_x = l_x + A'V_x, Q_u = l_u + B'V_x
-        qx0 = r[GRAD] + a00 * v0 + a10 * v1 + a20 * v2
-        qx1 = r[GRAD + 1] + a01 * v0 + a11 * v1 + a21 * v2
-        qx2 = r[GRAD + 2] + a02 * v0 + a12 * v1 + a22 * v2
-        qu0 = r[GRAD + 3] + b00 * v0 + b10 * v1 + b20 * v2
-        qu1 = r[GRAD + 4] + b01 * v0 + b11 * v1 + b21 * v2
+        qx0 = lin[k, GRAD] + a00 * v0 + a10 * v1 + a20 * v2
+        qx1 = lin[k, GRAD + 1] + a01 * v0 + a11 * v1 + a21 * v2
+        qx2 = lin[k, GRAD + 2] + a02 * v0 + a12 * v1 + a22 * v2
+        qu0 = lin[k, GRAD + 3] + b00 * v0 + b10 * v1 + b20 * v2
+        qu1 = lin[k, GRAD + 4] + b01 * v0 + b11 * v1 + b21 * v2
         # V_xx A and V_xx B
         p00 = w00 * a00 + w01 * a10 + w02 * a20
         p01 = w00 * a01 + w01 * a11 + w02 * a21
@@ -137,21 +135,21 @@ def backward_pass(lin, u_ref, u_min, u_max, mu, k_ff, gains, expected):
         s20 = w02 * b00 + w12 * b10 + w22 * b20
         s21 = w02 * b01 + w12 * b11 + w22 * b21
         # Q_xx = l_xx + A'V_xx A (upper triangle), Q_ux = l_ux + B'V_xx A, Q_uu = l_uu + B'V_xx B
-        q00 = r[hess_index(0, 0)] + a00 * p00 + a10 * p10 + a20 * p20
-        q01 = r[hess_index(0, 1)] + a00 * p01 + a10 * p11 + a20 * p21
-        q02 = r[hess_index(0, 2)] + a00 * p02 + a10 * p12 + a20 * p22
-        q11 = r[hess_index(1, 1)] + a01 * p01 + a11 * p11 + a21 * p21
-        q12 = r[hess_index(1, 2)] + a01 * p02 + a11 * p12 + a21 * p22
-        q22 = r[hess_index(2, 2)] + a02 * p02 + a12 * p12 + a22 * p22
-        x00 = r[hess_index(3, 0)] + b00 * p00 + b10 * p10 + b20 * p20
-        x01 = r[hess_index(3, 1)] + b00 * p01 + b10 * p11 + b20 * p21
-        x02 = r[hess_index(3, 2)] + b00 * p02 + b10 * p12 + b20 * p22
-        x10 = r[hess_index(4, 0)] + b01 * p00 + b11 * p10 + b21 * p20
-        x11 = r[hess_index(4, 1)] + b01 * p01 + b11 * p11 + b21 * p21
-        x12 = r[hess_index(4, 2)] + b01 * p02 + b11 * p12 + b21 * p22
-        h00 = r[hess_index(3, 3)] + b00 * s00 + b10 * s10 + b20 * s20
-        h01 = r[hess_index(3, 4)] + b00 * s01 + b10 * s11 + b20 * s21
-        h11 = r[hess_index(4, 4)] + b01 * s01 + b11 * s11 + b21 * s21
+        q00 = lin[k, hess_index(0, 0)] + a00 * p00 + a10 * p10 + a20 * p20
+        q01 = lin[k, hess_index(0, 1)] + a00 * p01 + a10 * p11 + a20 * p21
+        q02 = lin[k, hess_index(0, 2)] + a00 * p02 + a10 * p12 + a20 * p22
+        q11 = lin[k, hess_index(1, 1)] + a01 * p01 + a11 * p11 + a21 * p21
+        q12 = lin[k, hess_index(1, 2)] + a01 * p02 + a11 * p12 + a21 * p22
+        q22 = lin[k, hess_index(2, 2)] + a02 * p02 + a12 * p12 + a22 * p22
+        x00 = lin[k, hess_index(3, 0)] + b00 * p00 + b10 * p10 + b20 * p20
+        x01 = lin[k, hess_index(3, 1)] + b00 * p01 + b10 * p11 + b20 * p21
+        x02 = lin[k, hess_index(3, 2)] + b00 * p02 + b10 * p12 + b20 * p22
+        x10 = lin[k, hess_index(4, 0)] + b01 * p00 + b11 * p10 + b21 * p20
+        x11 = lin[k, hess_index(4, 1)] + b01 * p01 + b11 * p11 + b21 * p21
+        x12 = lin[k, hess_index(4, 2)] + b01 * p02 + b11 * p12 + b21 * p22
+        h00 = lin[k, hess_index(3, 3)] + b00 * s00 + b10 * s10 + b20 * s20
+        h01 = lin[k, hess_index(3, 4)] + b00 * s01 + b10 * s11 + b20 * s21
+        h11 = lin[k, hess_index(4, 4)] + b01 * s01 + b11 * s11 + b21 * s21
         # The step: a box QP on the regularised Q_uu, bounds relative to u_ref.
         r00, r11 = h00 + mu, h11 + mu
         k0, k1, free0, free1, ok = box_qp_2d(

@@ -69,90 +69,96 @@ class ThrowCost(NamedTuple):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _square(weight, residual, i, slope_i, j, slope_j, derivs, row):
+def _square(weight, residual, i, slope_i, j, slope_j, derivs, lin, k):
     """``weight * residual^2`` for a residual of z_i (and z_j, unless j is NO_COORDINATE)
     with slopes dr/dz_i, dr/dz_j; with ``derivs`` its gradient and Gauss-Newton
-    Hessian are added to the packed ``row``."""
+    Hessian are added to row k of the packed ``lin``."""
     if derivs:
         g = 2.0 * weight * residual
         h = 2.0 * weight
-        row[GRAD + i] += g * slope_i
-        row[hess_index(i, i)] += h * (slope_i * slope_i)
+        lin[k, GRAD + i] += g * slope_i
+        lin[k, hess_index(i, i)] += h * (slope_i * slope_i)
         if j != NO_COORDINATE:
-            row[GRAD + j] += g * slope_j
-            row[hess_index(j, j)] += h * (slope_j * slope_j)
-            row[hess_index(i, j)] += h * (slope_i * slope_j)
+            lin[k, GRAD + j] += g * slope_j
+            lin[k, hess_index(j, j)] += h * (slope_j * slope_j)
+            lin[k, hess_index(i, j)] += h * (slope_i * slope_j)
     return weight * residual * residual
 
 
+# Each term of step k, from the state (theta, theta_dot, pressure), the motor torque tau_m
+# (not used at the final state) and the problem's data; derivatives go to row k of lin.
+
+
 @njit(cache=True, nogil=True, inline="always")
-def _effort_pam(x, u, k, final, data, derivs, row):
+def _effort_pam(theta, theta_dot, pressure, tau_m, k, final, data, derivs, lin):
     c = data.cost
     weight = data.dt * c.w_pam
     if c.mode == MODE_PRESSURE:
-        return _square(weight, x[PRESSURE], PRESSURE, 1.0, NO_COORDINATE, 0.0,
-                       derivs, row)
-    tau, d_p, d_th = pam_torque(x[PRESSURE], x[THETA], data.arm, data.force)
-    return _square(weight, tau, PRESSURE, d_p, THETA, d_th, derivs, row)
+        return _square(weight, pressure, PRESSURE, 1.0, NO_COORDINATE, 0.0, derivs, lin, k)
+    tau, d_p, d_th = pam_torque(pressure, theta, data.arm, data.force)
+    return _square(weight, tau, PRESSURE, d_p, THETA, d_th, derivs, lin, k)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _effort_motor(x, u, k, final, data, derivs, row):
+def _effort_motor(theta, theta_dot, pressure, tau_m, k, final, data, derivs, lin):
     if final:  # no control at the final state
         return 0.0
-    return _square(data.dt * data.cost.w_motor, u[TAU_MOTOR], Z_TAU_MOTOR, 1.0,
-                   NO_COORDINATE, 0.0, derivs, row)
+    return _square(data.dt * data.cost.w_motor, tau_m, Z_TAU_MOTOR, 1.0, NO_COORDINATE, 0.0,
+                   derivs, lin, k)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _target(active, x, w_theta, theta, w_theta_dot, theta_dot, derivs, row):
+def _target(active, theta, theta_dot, w_theta, target_theta, w_theta_dot, target_theta_dot,
+            derivs, lin, k):
     """Squared misses of a target (theta, theta_dot), if ``active``."""
     if not active:
         return 0.0
-    return (_square(w_theta, x[THETA] - theta, THETA, 1.0, NO_COORDINATE, 0.0,
-                    derivs, row)
-            + _square(w_theta_dot, x[THETA_DOT] - theta_dot, THETA_DOT, 1.0, NO_COORDINATE, 0.0,
-                      derivs, row))
+    return (_square(w_theta, theta - target_theta, THETA, 1.0, NO_COORDINATE, 0.0,
+                    derivs, lin, k)
+            + _square(w_theta_dot, theta_dot - target_theta_dot, THETA_DOT, 1.0,
+                      NO_COORDINATE, 0.0, derivs, lin, k))
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _via(x, u, k, final, data, derivs, row):
+def _via(theta, theta_dot, pressure, tau_m, k, final, data, derivs, lin):
     c = data.cost
-    return _target(k == c.via_index, x, c.w_via_theta, c.via_theta, c.w_via_theta_dot,
-                   c.via_theta_dot, derivs, row)
+    return _target(k == c.via_index, theta, theta_dot, c.w_via_theta, c.via_theta,
+                   c.w_via_theta_dot, c.via_theta_dot, derivs, lin, k)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _final(x, u, k, final, data, derivs, row):
+def _final(theta, theta_dot, pressure, tau_m, k, final, data, derivs, lin):
     c = data.cost
-    return _target(final, x, c.w_final_theta, c.final_theta, c.w_final_theta_dot,
-                   c.final_theta_dot, derivs, row)
+    return _target(final, theta, theta_dot, c.w_final_theta, c.final_theta,
+                   c.w_final_theta_dot, c.final_theta_dot, derivs, lin, k)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _range(x, u, k, final, data, derivs, row):
+def _range(theta, theta_dot, pressure, tau_m, k, final, data, derivs, lin):
     c = data.cost
     # Signed distance [rad] outside the movable range; its slope is 1 on both sides.
-    violation = max(0.0, x[THETA] - c.theta_upper) - max(0.0, c.theta_lower - x[THETA])
+    violation = max(0.0, theta - c.theta_upper) - max(0.0, c.theta_lower - theta)
     if violation == 0.0:
         return 0.0
     return _square(data.dt * c.w_range, violation, THETA, 1.0, NO_COORDINATE, 0.0,
-                   derivs, row)
+                   derivs, lin, k)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def stage_cost(x, u, k, final, data, derivs, row):
-    """The cost terms of step k (0 <= k <= N; ``final`` at k = N, where ``u`` is
-    ignored), as a tuple in the order of COST_TERM_NAMES. With ``derivs`` the
-    step's gradient and Gauss-Newton Hessian in z = (x, u) replace those in the
-    packed ``row`` (ROW,)."""
+def stage_cost(theta, theta_dot, pressure, tau_m, k, final, data, derivs, lin):
+    """The cost terms of step k (0 <= k <= N; ``final`` at k = N, where tau_m is
+    ignored) at the state (theta, theta_dot, pressure) and motor torque tau_m, as a
+    tuple in the order of COST_TERM_NAMES. With ``derivs`` the step's gradient and
+    Gauss-Newton Hessian in z = (x, u) replace those in row k of the packed ``lin``
+    (N+1, ROW). Scalars in, no array views: this runs once per step of every rollout."""
     if derivs:
-        row[GRAD:ROW] = 0.0
-    return (_effort_pam(x, u, k, final, data, derivs, row),
-            _effort_motor(x, u, k, final, data, derivs, row),
-            _via(x, u, k, final, data, derivs, row),
-            _final(x, u, k, final, data, derivs, row),
-            _range(x, u, k, final, data, derivs, row))
+        for i in range(GRAD, ROW):
+            lin[k, i] = 0.0
+    return (_effort_pam(theta, theta_dot, pressure, tau_m, k, final, data, derivs, lin),
+            _effort_motor(theta, theta_dot, pressure, tau_m, k, final, data, derivs, lin),
+            _via(theta, theta_dot, pressure, tau_m, k, final, data, derivs, lin),
+            _final(theta, theta_dot, pressure, tau_m, k, final, data, derivs, lin),
+            _range(theta, theta_dot, pressure, tau_m, k, final, data, derivs, lin))
 
 
 @njit(cache=True, nogil=True)
@@ -161,10 +167,11 @@ def cost_terms(xs: np.ndarray, us: np.ndarray, data) -> np.ndarray:
     states (N+1, n) and controls (N, m)."""
     horizon = us.shape[0]
     terms = np.zeros(N_TERMS)
-    row = np.empty(0)
+    lin = np.empty((0, ROW))
     for k in range(horizon + 1):
         final = k == horizon
-        values = stage_cost(xs[k], us[min(k, horizon - 1)], k, final, data, False, row)
+        values = stage_cost(xs[k, THETA], xs[k, THETA_DOT], xs[k, PRESSURE],
+                            0.0 if final else us[k, TAU_MOTOR], k, final, data, False, lin)
         for i in range(N_TERMS):
             terms[i] += values[i]
     return terms

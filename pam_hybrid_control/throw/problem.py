@@ -55,21 +55,20 @@ def throw_rollout(x0, x_ref, u_ref, k_ff, gains, alpha, u_min, u_max, data, xs, 
         p_ref, tau_m = control(k, theta, theta_dot, pressure, alpha, x_ref, u_ref, k_ff, gains,
                                u_min, u_max)
         us[k, 0], us[k, 1] = p_ref, tau_m
-        row = lin[k]
-        for value in stage_cost(xs[k], us[k], k, False, data, derivs, row):
+        for value in stage_cost(theta, theta_dot, pressure, tau_m, k, False, data, derivs,
+                                lin):
             total += value
         if derivs:
             step = rk4_jacobians_scalar(theta, theta_dot, pressure, p_ref, tau_m, data.dt,
                                         data.arm, data.force)
             for i in range(N_STATE * N_STATE + N_STATE * N_INPUT):
-                row[DYN_A + i] = step[N_STATE + i]
+                lin[k, DYN_A + i] = step[N_STATE + i]
             theta, theta_dot, pressure = step[0], step[1], step[2]
         else:
             theta, theta_dot, pressure = rk4_scalar(theta, theta_dot, pressure, p_ref, tau_m,
                                                     data.dt, data.arm, data.force)
     xs[horizon, 0], xs[horizon, 1], xs[horizon, 2] = theta, theta_dot, pressure
-    for value in stage_cost(xs[horizon], us[horizon - 1], horizon, True, data, derivs,
-                            lin[horizon]):
+    for value in stage_cost(theta, theta_dot, pressure, 0.0, horizon, True, data, derivs, lin):
         total += value
     return total if math.isfinite(total) else math.inf
 

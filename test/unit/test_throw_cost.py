@@ -18,9 +18,9 @@ def data_for(mode):
 
 def evaluate(z, k, final, data):
     """(total, terms (N_TERMS,), grad (5,), hess (5, 5)) of stage_cost at z = (x, u)."""
-    row = np.full(ROW, np.nan)  # stage_cost must set every derivative it owns
-    terms = np.array(stage_cost(z[:3].copy(), z[3:].copy(), k, final, data, True, row))
-    _, _, grad, hess = unpack(row[None])
+    lin = np.full((k + 1, ROW), np.nan)  # stage_cost must set every derivative it owns
+    terms = np.array(stage_cost(z[0], z[1], z[2], z[4], k, final, data, True, lin))
+    _, _, grad, hess = unpack(lin[k:])
     return terms.sum(), terms, grad[0], hess[0]
 
 
