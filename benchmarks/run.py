@@ -7,8 +7,12 @@ the budget of an online re-planner (the cost a warm start reaches after 1, 2,
 5 and 10 iterations, the time of one iteration at N = 100, 375, 750), and the
 time per iteration of the same 3 s throw resampled at N = 375 ... 3000 steps
 (it should grow linearly in N). The compiled kernels are loaded or compiled
-first, so no compile time is counted. The machine's load average is reported:
-on a shared machine the times are only as good as it is quiet.
+first, so no compile time is counted.
+
+Times are wall-clock (what a caller waits) and, beside them, CPU time: the
+per-iteration figures are the solving thread's CPU time, and the cold start's
+CPU time is summed over its threads. On a shared machine the wall-clock times
+grow with the load (the load average is reported); the CPU times much less.
 """
 
 from __future__ import annotations
@@ -51,13 +55,21 @@ def moved_targets(params):
                                     "task.final_theta": p["task.final_theta"] + 0.01})
 
 
+def _timed(call):
+    """(result, wall s, CPU s of the process) of ``call()``."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    result = call()
+    return result, time.perf_counter() - wall, time.process_time() - cpu
+
+
 def cold_start(params, mode: str, runs: int) -> dict:
-    plans = [plan_throw(params, mode) for _ in range(runs)]
-    times = [p.solve_time_s for p in plans]
-    plan = plans[-1]
+    runs_ = [_timed(lambda: plan_throw(params, mode)) for _ in range(runs)]
+    times = [wall for _, wall, _ in runs_]
+    plan = runs_[-1][0]
     its = plan.iterations
     per_phase = {k: 1e3 * v / its for k, v in plan.timings.items()}
-    return {"median_s": statistics.median(times), "min_s": min(times), "iterations": its,
+    return {"median_s": statistics.median(times), "min_s": min(times),
+            "cpu_median_s": statistics.median(cpu for _, _, cpu in runs_), "iterations": its,
             "rollouts_per_iteration": plan.rollouts / its, "cost": plan.solution.cost,
             "status": plan.solution.status, "chosen": plan.chosen,
             "ms_per_iteration": 1e3 * statistics.median(times) / its,
@@ -66,10 +78,13 @@ def cold_start(params, mode: str, runs: int) -> dict:
 
 def warm_replan(params, mode: str, plan, runs: int) -> dict:
     moved = moved_targets(params)
-    replans = [plan_throw(moved, mode, warm_start=plan.solution) for _ in range(runs)]
-    return {"median_s": statistics.median(r.solve_time_s for r in replans),
-            "iterations": replans[-1].iterations, "cost": replans[-1].solution.cost,
-            "status": replans[-1].solution.status}
+    runs_ = [_timed(lambda: plan_throw(moved, mode, warm_start=plan.solution))
+             for _ in range(runs)]
+    replan = runs_[-1][0]
+    return {"median_s": statistics.median(wall for _, wall, _ in runs_),
+            "cpu_median_s": statistics.median(cpu for _, _, cpu in runs_),
+            "iterations": replan.iterations, "rollouts": replan.rollouts,
+            "cost": replan.solution.cost, "status": replan.solution.status}
 
 
 def budget(params, mode: str, plan, runs: int) -> dict:
@@ -95,20 +110,20 @@ def budget(params, mode: str, plan, runs: int) -> dict:
 
 
 def _ms_per_iteration(problem, warm_start, options, iterations: int, runs: int) -> float:
-    """Median over ``runs`` of the time per iteration of ``iterations`` iterations
-    that may not stop early, from a solution (its policy) or from controls."""
+    """Median over ``runs`` of the CPU time per iteration of ``iterations``
+    iterations that may not stop early, from a solution (its policy) or controls."""
     endless = dataclasses.replace(options, max_iterations=iterations, tolerance=0.0,
                                   gradient_tolerance=0.0)
     times = []
     workspace = ilqg.Workspace(problem.horizon)
     for _ in range(runs):
-        started = time.perf_counter()
+        started = time.thread_time()
         if isinstance(warm_start, ilqg.Solution):
             solution = ilqg.solve(problem, None, endless, warm_start=warm_start,
                                   workspace=workspace)
         else:
             solution = ilqg.solve(problem, warm_start, endless, workspace=workspace)
-        times.append(1e3 * (time.perf_counter() - started) / max(solution.iterations, 1))
+        times.append(1e3 * (time.thread_time() - started) / max(solution.iterations, 1))
     return statistics.median(times)
 
 
@@ -162,28 +177,32 @@ def format_report(report: dict, runs: int) -> str:
 
     row(f"cold start, median of {runs} [s]", lambda r: f"{r['cold']['median_s']:.3f}",
         "<= " + per_mode("cold_s"))
+    row("  CPU time, all threads [s]", lambda r: f"{r['cold']['cpu_median_s']:.3f}")
     row("cold start cost J", lambda r: f"{r['cold']['cost']:.4f}",
         "<= " + per_mode("cold_cost"))
     row("cold start status", lambda r: r["cold"]["status"])
     row("cold start iterations (all starts)", lambda r: f"{r['cold']['iterations']}")
     row("  rollouts per iteration", lambda r: f"{r['cold']['rollouts_per_iteration']:.2f}")
-    row("  wall ms / iteration (both cores)", lambda r: f"{r['cold']['ms_per_iteration']:.3f}")
+    row("  wall ms / iteration (all threads)", lambda r: f"{r['cold']['ms_per_iteration']:.3f}")
     for phase in ("backward", "forward"):
-        row(f"  cpu ms / iteration, {phase}",
+        row(f"  ms / iteration in {phase} passes",
             lambda r, p=phase: f"{r['cold']['phase_ms_per_iteration'][p]:.3f}")
     row("warm re-plan, targets +0.01 rad [ms]", lambda r: f"{1e3 * r['warm']['median_s']:.1f}",
         f"<= {TARGETS['warm_ms']:g}")
-    row("  iterations, cost", lambda r: f"{r['warm']['iterations']}, {r['warm']['cost']:.3f}")
+    row("  CPU time [ms]", lambda r: f"{1e3 * r['warm']['cpu_median_s']:.1f}")
+    row("  iterations, rollouts", lambda r: f"{r['warm']['iterations']}, "
+        f"{r['warm']['rollouts']}")
+    row("  cost J (moved targets)", lambda r: f"{r['warm']['cost']:.4f}")
     for k in (0, *BUDGET_ITERATIONS):
         row(f"budget: J after {k} warm iterations",
             lambda r, k=k: f"{r['budget']['cost_after_iterations'][k]:.4f}")
     for n in BUDGET_SIZES:
         target = f"<= {TARGETS['one_iteration_750_ms']:g}" if n == 750 else ""
-        row(f"budget: ms for one warm iteration, N = {n}",
+        row(f"budget: CPU ms / warm iteration, N = {n}",
             lambda r, n=n: f"{r['budget']['ms_per_iteration'][n]:.3f}", target)
     for n in SIZES:
         target = f"<= {TARGETS['ms_per_iteration_750']:g}" if n == 750 else "linear in N"
-        row(f"ms / iteration at N = {n} (from zero)",
+        row(f"CPU ms / iteration at N = {n} (from zero)",
             lambda r, n=n: f"{r['scaling_ms_per_iteration'][n]:.3f}", target)
     lines.append(f"load average {report['load_average'][0]:.1f} before, "
                  f"{report['load_average_after'][0]:.1f} after, on {report['cpus']} CPUs")

@@ -273,7 +273,7 @@ class Solution:
     iterations: int
     status: str  # one of STATUSES
     reason: str
-    timings: dict[str, float] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)  # CPU s of the solving thread
     rollouts: int = 0  # closed-loop rollouts, the initial one and every line-search trial
 
     @property
@@ -342,12 +342,12 @@ class Solver:
             x_ref[:] = 0.0
         else:
             raise ValueError("solve needs u_init or warm_start")
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         cost = p.rollout(p.x0, np.ascontiguousarray(x_ref, float),
                          np.ascontiguousarray(u_ref, float), ws.zero_k_ff,
                          np.ascontiguousarray(gains, float), 0.0, p.u_min, p.u_max, p.data,
                          ws.xs, ws.us, ws.lin, True)
-        self.timings["forward"] += time.perf_counter() - t0
+        self.timings["forward"] += time.thread_time() - t0
         self.rollouts += 1
         self.cost, self.history = cost, [cost]
         if not np.isfinite(cost):
@@ -401,7 +401,7 @@ class Solver:
         ws, p, o = self.ws, self.problem, self.options
         self.iterations += 1
         # Backward pass, raising mu until Q_uu is positive definite on the free controls.
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         while True:
             failed_at = backward_pass(ws.lin, ws.us, p.u_min, p.u_max, self.mu, ws.k_ff,
                                       ws.gains, ws.expected)
@@ -410,7 +410,7 @@ class Solver:
             self._increase()
             if self.mu > o.mu_max:
                 break
-        self.timings["backward"] += time.perf_counter() - t0
+        self.timings["backward"] += time.thread_time() - t0
         if failed_at >= 0:
             self.status = "failed"
             self.reason = f"Q_uu not positive definite at step {failed_at}"
@@ -420,9 +420,9 @@ class Solver:
             self.status = "converged"
             self.reason = f"feed-forward step {step_size:.2e} below tolerance"
             return
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         accepted, actual, alpha = self._line_search()
-        self.timings["forward"] += time.perf_counter() - t0
+        self.timings["forward"] += time.thread_time() - t0
         if not accepted:
             self._increase()
             if self.mu > o.mu_max:
