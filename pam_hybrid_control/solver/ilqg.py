@@ -9,10 +9,10 @@ programming" (ICRA 2014):
   clamped controls are zero;
 * Levenberg-Marquardt regularisation ``Q_uu + mu I`` with the paper's
   quadratic increase/decrease schedule;
-* a backtracking line search on the closed-loop rollout (steps 1, 1/2, 1/4,
-  ...), accepted when the actual cost reduction is a fair fraction of the
-  expected one; it starts at the step accepted last time (doubled after a
-  first-try success), so that one or two rollouts per iteration are the rule;
+* a backtracking line search on the closed-loop rollout (halving the step),
+  accepted when the actual cost reduction is a fair fraction of the expected
+  one; it starts at the step accepted last time (longer after a first-try
+  success), so that one or two rollouts per iteration are the rule;
 * stops on relative cost change or on a small feed-forward step (the gradient
   test): ``converged``; on the iteration limit: ``max_iterations``; when no
   step reduces the cost even at the largest regularisation: ``stalled`` (a
@@ -101,25 +101,23 @@ def backward_pass(lin, u_ref, u_min, u_max, mu, k_ff, gains, expected):
     cost change alpha e0 + alpha^2 e1 into ``expected`` (2,). Returns -1, or the
     step whose regularised Q_uu was not positive definite on the free controls.
     """
-    horizon = u_ref.shape[0]
-    f = lin[horizon]
-    v0, v1, v2 = f[GRAD], f[GRAD + 1], f[GRAD + 2]
-    w00, w01, w02 = f[hess_index(0, 0)], f[hess_index(0, 1)], f[hess_index(0, 2)]
-    w11, w12, w22 = f[hess_index(1, 1)], f[hess_index(1, 2)], f[hess_index(2, 2)]
+    n = u_ref.shape[0]
+    v0, v1, v2 = lin[n, GRAD], lin[n, GRAD + 1], lin[n, GRAD + 2]
+    w00, w01, w02 = lin[n, hess_index(0, 0)], lin[n, hess_index(0, 1)], lin[n, hess_index(0, 2)]
+    w11, w12, w22 = lin[n, hess_index(1, 1)], lin[n, hess_index(1, 2)], lin[n, hess_index(2, 2)]
     e0, e1 = 0.0, 0.0
-    for k in range(horizon - 1, -1, -1):
-        r = lin[k]
-        a00, a01, a02 = r[DYN_A], r[DYN_A + 1], r[DYN_A + 2]
-        a10, a11, a12 = r[DYN_A + 3], r[DYN_A + 4], r[DYN_A + 5]
-        a20, a21, a22 = r[DYN_A + 6], r[DYN_A + 7], r[DYN_A + 8]
-        b00, b01, b10 = r[DYN_B], r[DYN_B + 1], r[DYN_B + 2]
-        b11, b20, b21 = r[DYN_B + 3], r[DYN_B + 4], r[DYN_B + 5]
+    for k in range(n - 1, -1, -1):
+        a00, a01, a02 = lin[k, DYN_A], lin[k, DYN_A + 1], lin[k, DYN_A + 2]
+        a10, a11, a12 = lin[k, DYN_A + 3], lin[k, DYN_A + 4], lin[k, DYN_A + 5]
+        a20, a21, a22 = lin[k, DYN_A + 6], lin[k, DYN_A + 7], lin[k, DYN_A + 8]
+        b00, b01, b10 = lin[k, DYN_B], lin[k, DYN_B + 1], lin[k, DYN_B + 2]
+        b11, b20, b21 = lin[k, DYN_B + 3], lin[k, DYN_B + 4], lin[k, DYN_B + 5]
         # Q_x = l_x + A'V_x, Q_u = l_u + B'V_x
-        qx0 = r[GRAD] + a00 * v0 + a10 * v1 + a20 * v2
-        qx1 = r[GRAD + 1] + a01 * v0 + a11 * v1 + a21 * v2
-        qx2 = r[GRAD + 2] + a02 * v0 + a12 * v1 + a22 * v2
-        qu0 = r[GRAD + 3] + b00 * v0 + b10 * v1 + b20 * v2
-        qu1 = r[GRAD + 4] + b01 * v0 + b11 * v1 + b21 * v2
+        qx0 = lin[k, GRAD] + a00 * v0 + a10 * v1 + a20 * v2
+        qx1 = lin[k, GRAD + 1] + a01 * v0 + a11 * v1 + a21 * v2
+        qx2 = lin[k, GRAD + 2] + a02 * v0 + a12 * v1 + a22 * v2
+        qu0 = lin[k, GRAD + 3] + b00 * v0 + b10 * v1 + b20 * v2
+        qu1 = lin[k, GRAD + 4] + b01 * v0 + b11 * v1 + b21 * v2
         # V_xx A and V_xx B
         p00 = w00 * a00 + w01 * a10 + w02 * a20
         p01 = w00 * a01 + w01 * a11 + w02 * a21
@@ -137,21 +135,21 @@ def backward_pass(lin, u_ref, u_min, u_max, mu, k_ff, gains, expected):
         s20 = w02 * b00 + w12 * b10 + w22 * b20
         s21 = w02 * b01 + w12 * b11 + w22 * b21
         # Q_xx = l_xx + A'V_xx A (upper triangle), Q_ux = l_ux + B'V_xx A, Q_uu = l_uu + B'V_xx B
-        q00 = r[hess_index(0, 0)] + a00 * p00 + a10 * p10 + a20 * p20
-        q01 = r[hess_index(0, 1)] + a00 * p01 + a10 * p11 + a20 * p21
-        q02 = r[hess_index(0, 2)] + a00 * p02 + a10 * p12 + a20 * p22
-        q11 = r[hess_index(1, 1)] + a01 * p01 + a11 * p11 + a21 * p21
-        q12 = r[hess_index(1, 2)] + a01 * p02 + a11 * p12 + a21 * p22
-        q22 = r[hess_index(2, 2)] + a02 * p02 + a12 * p12 + a22 * p22
-        x00 = r[hess_index(3, 0)] + b00 * p00 + b10 * p10 + b20 * p20
-        x01 = r[hess_index(3, 1)] + b00 * p01 + b10 * p11 + b20 * p21
-        x02 = r[hess_index(3, 2)] + b00 * p02 + b10 * p12 + b20 * p22
-        x10 = r[hess_index(4, 0)] + b01 * p00 + b11 * p10 + b21 * p20
-        x11 = r[hess_index(4, 1)] + b01 * p01 + b11 * p11 + b21 * p21
-        x12 = r[hess_index(4, 2)] + b01 * p02 + b11 * p12 + b21 * p22
-        h00 = r[hess_index(3, 3)] + b00 * s00 + b10 * s10 + b20 * s20
-        h01 = r[hess_index(3, 4)] + b00 * s01 + b10 * s11 + b20 * s21
-        h11 = r[hess_index(4, 4)] + b01 * s01 + b11 * s11 + b21 * s21
+        q00 = lin[k, hess_index(0, 0)] + a00 * p00 + a10 * p10 + a20 * p20
+        q01 = lin[k, hess_index(0, 1)] + a00 * p01 + a10 * p11 + a20 * p21
+        q02 = lin[k, hess_index(0, 2)] + a00 * p02 + a10 * p12 + a20 * p22
+        q11 = lin[k, hess_index(1, 1)] + a01 * p01 + a11 * p11 + a21 * p21
+        q12 = lin[k, hess_index(1, 2)] + a01 * p02 + a11 * p12 + a21 * p22
+        q22 = lin[k, hess_index(2, 2)] + a02 * p02 + a12 * p12 + a22 * p22
+        x00 = lin[k, hess_index(3, 0)] + b00 * p00 + b10 * p10 + b20 * p20
+        x01 = lin[k, hess_index(3, 1)] + b00 * p01 + b10 * p11 + b20 * p21
+        x02 = lin[k, hess_index(3, 2)] + b00 * p02 + b10 * p12 + b20 * p22
+        x10 = lin[k, hess_index(4, 0)] + b01 * p00 + b11 * p10 + b21 * p20
+        x11 = lin[k, hess_index(4, 1)] + b01 * p01 + b11 * p11 + b21 * p21
+        x12 = lin[k, hess_index(4, 2)] + b01 * p02 + b11 * p12 + b21 * p22
+        h00 = lin[k, hess_index(3, 3)] + b00 * s00 + b10 * s10 + b20 * s20
+        h01 = lin[k, hess_index(3, 4)] + b00 * s01 + b10 * s11 + b20 * s21
+        h11 = lin[k, hess_index(4, 4)] + b01 * s01 + b11 * s11 + b21 * s21
         # The step: a box QP on the regularised Q_uu, bounds relative to u_ref.
         r00, r11 = h00 + mu, h11 + mu
         k0, k1, free0, free1, ok = box_qp_2d(
@@ -250,6 +248,8 @@ class Options:
     accept_ratio: float = 1e-4  # actual / expected reduction
     alpha_min: float = 1e-3  # smallest line-search step tried
     alpha_shrink: float = 0.5  # a rejected step is multiplied by this
+    alpha_growth: float = 2.0  # a step accepted at once is tried this much longer next time
+    alpha_growth_good: float = 4.0  # ... or this much, if its reduction was > 1/2 the expected
 
     @classmethod
     def from_params(cls, params: Params) -> Options:
@@ -273,7 +273,7 @@ class Solution:
     iterations: int
     status: str  # one of STATUSES
     reason: str
-    timings: dict[str, float] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)  # CPU s of the solving thread
     rollouts: int = 0  # closed-loop rollouts, the initial one and every line-search trial
 
     @property
@@ -321,7 +321,6 @@ class Solver:
         self.iterations = 0
         self.status, self.reason = "", ""
         self.mu, self.mu_factor, self.alpha = options.mu_init, 1.0, 1.0
-        self.small_changes = 0  # accepted iterations in a row that changed the cost little
         self.timings = {"backward": 0.0, "forward": 0.0}
         self.rollouts = 0
         self._busy = 0.0  # time spent in iterations (for the deadline estimate)
@@ -343,12 +342,12 @@ class Solver:
             x_ref[:] = 0.0
         else:
             raise ValueError("solve needs u_init or warm_start")
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         cost = p.rollout(p.x0, np.ascontiguousarray(x_ref, float),
                          np.ascontiguousarray(u_ref, float), ws.zero_k_ff,
                          np.ascontiguousarray(gains, float), 0.0, p.u_min, p.u_max, p.data,
                          ws.xs, ws.us, ws.lin, True)
-        self.timings["forward"] += time.perf_counter() - t0
+        self.timings["forward"] += time.thread_time() - t0
         self.rollouts += 1
         self.cost, self.history = cost, [cost]
         if not np.isfinite(cost):
@@ -402,7 +401,7 @@ class Solver:
         ws, p, o = self.ws, self.problem, self.options
         self.iterations += 1
         # Backward pass, raising mu until Q_uu is positive definite on the free controls.
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         while True:
             failed_at = backward_pass(ws.lin, ws.us, p.u_min, p.u_max, self.mu, ws.k_ff,
                                       ws.gains, ws.expected)
@@ -411,7 +410,7 @@ class Solver:
             self._increase()
             if self.mu > o.mu_max:
                 break
-        self.timings["backward"] += time.perf_counter() - t0
+        self.timings["backward"] += time.thread_time() - t0
         if failed_at >= 0:
             self.status = "failed"
             self.reason = f"Q_uu not positive definite at step {failed_at}"
@@ -421,9 +420,9 @@ class Solver:
             self.status = "converged"
             self.reason = f"feed-forward step {step_size:.2e} below tolerance"
             return
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         accepted, actual, alpha = self._line_search()
-        self.timings["forward"] += time.perf_counter() - t0
+        self.timings["forward"] += time.thread_time() - t0
         if not accepted:
             self._increase()
             if self.mu > o.mu_max:
@@ -438,21 +437,20 @@ class Solver:
         self.history.append(self.cost)
         if progress is not None:
             progress(self.iterations, self.cost, self.mu)
-        # One small change may be a short step in a bad direction; two in a row are not.
-        self.small_changes = self.small_changes + 1 if relative < o.tolerance else 0
-        if self.small_changes >= 2:
+        if relative < o.tolerance:
             self.status = "converged"
-            self.reason = f"relative cost change {relative:.2e} below tolerance twice"
+            self.reason = f"relative cost change {relative:.2e} below tolerance"
 
     def _line_search(self) -> tuple[bool, float, float]:
         """(accepted, actual reduction, step) of the closed-loop rollouts tried; the
         accepted trajectory and its linearisation are in the workspace's trial slot.
 
-        Steps alpha 1, 1/2, 1/4, ... down to alpha_min, the first that reduces the
-        cost by a fair fraction of the expected reduction -(alpha e0 + alpha^2 e1)
-        accepted (the largest such step, as a full backtracking search finds), but
-        the search starts at the step accepted last time (twice it, if that one was
-        accepted at once), so that most iterations take one or two rollouts.
+        Steps alpha, alpha/2, alpha/4, ... down to alpha_min, the first that reduces
+        the cost by a fair fraction of the expected reduction
+        -(alpha e0 + alpha^2 e1) accepted. The search starts at the step accepted
+        last time, or two (four, if the model predicted it well) times that step if
+        it was accepted at once, capped at 1: most iterations take one or two
+        rollouts, and the steps grow back quickly where the model is good.
         """
         ws, p, o = self.ws, self.problem, self.options
         slope, curvature = ws.expected[0], ws.expected[1]
@@ -465,7 +463,11 @@ class Solver:
             actual = self.cost - cost
             ratio = actual / predicted if predicted > 0 else np.sign(actual)
             if ratio > o.accept_ratio:
-                self.alpha = min(1.0, 2.0 * alpha) if alpha == first else alpha
+                if alpha == first:  # next time try further, the more so if the model held
+                    grow = o.alpha_growth_good if ratio > 0.5 else o.alpha_growth
+                    self.alpha = min(1.0, grow * alpha)
+                else:
+                    self.alpha = alpha
                 return True, actual, alpha
             alpha *= o.alpha_shrink
         return False, 0.0, alpha  # mu goes up; the next search starts where this one did
