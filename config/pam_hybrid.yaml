@@ -121,7 +121,7 @@ pam_plant:
                                    #   dips 9.5 mrad below -0.6 rad
     seed: 0                        # seed of the pressure-sensor noise RNG, re-seeded at every reset (lockstep: and at each plan's start)
     clock:                         # who owns time (docs/interfaces.md, "Simulation time")
-      mode: wall                   # lockstep: the plant publishes /clock and waits for each tick's commands during a throw
+      mode: lockstep               # lockstep: the plant publishes /clock and waits for each tick's commands during a throw
                                    #   (run planner and monitor with use_sim_time); wall: ticks on the wall clock (real-time rehearsal)
       real_time_factor: 1.0        # lockstep, no throw streaming: plant seconds per wall second (0: as fast as possible)
       wait_timeout: 1.0            # s of wall time: lockstep, a throw's tick whose commands have not come for this long

@@ -84,6 +84,12 @@ class Cluster:
                          "monitor": {"record_dir": str(self.record_dir)}}
         for name, values in (overlays or {}).items():
             self.overlays[name].update(values)
+        # Planner and monitor follow the plant's clock: sim time from a lockstep plant's
+        # /clock (the default), the wall clock beside a wall-mode plant (no /clock).
+        lockstep = self.overlays["plant"].get("clock.mode",
+                                              DEFAULTS.plant["clock.mode"]) == "lockstep"
+        for name in ("planner", "monitor"):
+            self.overlays[name].setdefault("use_sim_time", lockstep)
         self.procs: dict[str, NodeProcess] = {}
         self.starts = Counter()
         self.started_at: dict[str, float] = {}  # monotonic time of each node's last start

@@ -37,6 +37,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 SAFE_COMMAND = (0.0, 0.0)  # P_ref [MPa], tau_m [N m]
+# A command is due this little [s] before its release time: times are float seconds, whose
+# resolution at today's epoch is ~0.24 us, and a lockstep plant's /clock lands exactly on
+# a release time (missing it there stalls the plant until its wait timeout).
+RELEASE_TOLERANCE = 1e-5
 
 Step = Callable[[np.ndarray, np.ndarray], np.ndarray]  # x_k, u_k -> x_k+1 (the model)
 
@@ -185,7 +189,8 @@ class CommandStream:
     def due(self, now: float) -> list[Command]:
         """Every command not yet released whose release time (stamp - lead) has come."""
         out = []
-        last = min(self.horizon, math.floor((now + self.lead - self.start) / self.period + 1e-9))
+        last = min(self.horizon, math.floor(
+            (now + self.lead + RELEASE_TOLERANCE - self.start) / self.period))
         while self.next_index <= last:
             k = self.next_index
             p_ref, tau_m = SAFE_COMMAND if k == self.horizon else self.source(k)

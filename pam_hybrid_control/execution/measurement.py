@@ -2,8 +2,9 @@
 
 The planner node writes each joint state and pressure here as it arrives; the
 request logic and the running throw read it. Times are arguments (``received``,
-``now``: the monotonic clock [s]; stamps: the plant's clock [ns]), so that nothing
-here needs a clock but the wait.
+``now``: the node's ROS clock [s], sim time under ``use_sim_time``; stamps: the
+plant's clock [ns]), so that nothing here needs a clock but the wait, which is a
+wall-clock guard (monotonic: a plant that is not there publishes no /clock either).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 @dataclass
 class LatestMeasurement:
     """The latest measured state [rad, rad/s, MPa], each part's plant stamp [ns] (0:
-    none yet) and when it arrived [s, monotonic] (-inf: never)."""
+    none yet) and when it arrived [s, the node's clock] (-inf: never)."""
 
     theta: float = math.nan
     theta_dot: float = math.nan

@@ -73,7 +73,7 @@ class RequestRules:
         return max(self.measurement_timeout, DISCOVERY_TIMEOUT)
 
     def start_state_problem(self, measured: LatestMeasurement, now: float) -> str:
-        """Why the arm is not ready for a throw at ``now`` [s, monotonic], or "": a
+        """Why the arm is not ready for a throw at ``now`` [s, the node's clock], or "": a
         measurement older than the timeout, or a part of the state off the start."""
         age = measured.age(now)
         if age > self.measurement_timeout:
@@ -108,12 +108,13 @@ class RequestRules:
                         f"{e['theta_dot']:+.4f} rad/s (J = {cost:.3f})")
         return ""
 
-    def start_time(self, grid_ns: int, now_ns: int, period: float) -> float:
-        """The first command's time [s]: at least ``start_delay`` (and the lead time) after
-        ``now_ns``, on the plant's tick grid through ``grid_ns`` (a joint-state stamp)
-        every ``period`` [s], so that command k applies exactly at a tick instead of up to
-        one period late."""
-        delay = max(self.start_delay, self.lead_time)
+    def start_time(self, grid_ns: int, now_ns: int, period: float,
+                   delay: float | None = None) -> float:
+        """The first command's time [s]: at least ``delay`` (default: ``start_delay``, and
+        the lead time) after ``now_ns``, on the plant's tick grid through ``grid_ns`` (a
+        joint-state stamp) every ``period`` [s], so that command k applies exactly at a
+        tick instead of up to one period late."""
+        delay = max(self.start_delay if delay is None else delay, self.lead_time)
         period_ns = int(round(period * 1e9))
         earliest_ns = now_ns + int(delay * 1e9)
         ticks = max(0, -(-(earliest_ns - grid_ns) // period_ns))  # ceiling division

@@ -96,13 +96,13 @@ class RunningThrow:
         if before is not None and stamp >= self.stream.start - STAMP_SLACK:
             self.plant_problem = self.plant_problem or plant_change(before, after)
 
-    def tick(self, now: float, monotonic: float, limits: SupervisionLimits) -> Tick:
-        """The stream at ``now`` [s, the plant's clock] (``monotonic`` [s]: for the age of
-        the measurements): abort (nothing released), or the commands now due, and
-        "finished" once the final safe command is out."""
+    def tick(self, now: float, received_now: float, limits: SupervisionLimits) -> Tick:
+        """The stream at ``now`` [s, the plant's clock] (``received_now`` [s, the clock of
+        the measurements' arrival times]: for their age): abort (nothing released), or
+        the commands now due, and "finished" once the final safe command is out."""
         measured = self.measured_step()
         reason = abort_reason(
-            limits, self.stream, now, self.measured.silence(monotonic), self.plant_problem,
+            limits, self.stream, now, self.measured.silence(received_now), self.plant_problem,
             None if measured is None else (measured[0], float(measured[1][THETA])),
             self.controller.x_plan[:, THETA])
         if reason:

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.task import Future
 
@@ -47,6 +48,7 @@ from pam_hybrid_control.ros.queue import take_delivered
 from pam_hybrid_control.ros.runtime import run_node
 from pam_hybrid_control.throw.cold_start import Plan, plan_throw
 from pam_hybrid_msgs_py import (
+    CLOCK,
     DIAGNOSTICS,
     JOINT_NAME,
     JOINT_STATES,
@@ -82,6 +84,23 @@ PROGRESS_INTERVAL = 2.0
 # solve stops within one iteration once cancelled (milliseconds).
 ANSWER_TIMEOUT = 0.5
 SHUTDOWN_REASON = "planner shutting down"
+# Wall-clock guards (they stay on the wall clock under use_sim_time: a dead plant stops
+# /clock, and with it every timer and age on the ROS clock):
+# no joint state for this long [s of wall time] mid-throw ends it (plant or /clock lost) ...
+WALL_SILENCE_LIMIT = 3.0
+WATCHDOG_PERIOD = 0.1  # s of wall time between the checks
+# ... a feedback tick on sim time waits this long [s of wall time] for the sample stamped at
+# its tick (published before that tick's /clock, but on another topic) ...
+FEEDBACK_SAMPLE_WAIT = 0.5
+FEEDBACK_POLL = 2e-4  # s between the takes of that wait
+# ... and a lockstep plant confirms a plan's window within this long [s of wall time].
+WINDOW_CONFIRM_TIMEOUT = 2.0
+# A lockstep plan that reached the plant after its start is published again with a start
+# delay this many times longer, at most WINDOW_ATTEMPTS times in all (idle time at
+# real_time_factor 0 runs fast, so the delay that suffices is not known ahead).
+WINDOW_DELAY_GROWTH = 4.0
+WINDOW_ATTEMPTS = 4
+WINDOW_TOLERANCE_NS = 10_000  # stamps travel as float seconds
 
 
 class PlannerNode(Node):
@@ -98,6 +117,13 @@ class PlannerNode(Node):
         self._throw: RunningThrow | None = None
         self._stream_timer = None
         self._plant_status: dict[str, str] | None = None  # the plant's latest diagnostics
+        # The first plant status naming a plan window: (window_start_ns, stamp_ns), set by
+        # the diagnostics callback while a lockstep plan waits for its confirmation.
+        self._window_heard: tuple[int, int] | None = None
+        self._window_event = threading.Event()
+        self._joint_wall = -float("inf")  # when the latest joint state arrived [s, monotonic]
+        self._wall_clock = Clock(clock_type=ClockType.STEADY_TIME)
+        self._watchdog = None
         # The plant's reset service in this node's namespace (the plant runs beside it).
         self._reset_service = self.get_namespace().rstrip("/") + RESET.full_name
         # Set by close(): the running solve and a wait for measurements stop at once.
@@ -115,6 +141,10 @@ class PlannerNode(Node):
                                      PAM_PRESSURE.qos),
             self.create_subscription(DIAGNOSTICS.type, DIAGNOSTICS.name, self._on_plant_status,
                                      DIAGNOSTICS.qos)]
+        if self._sim_time():
+            # On sim time the stream advances with each /clock (see _begin_stream).
+            self._clock_sub = self.create_subscription(CLOCK.type, CLOCK.name, self._on_clock,
+                                                       CLOCK.qos)
         self._pub_pressure = self.create_publisher(PRESSURE_COMMAND.type, PRESSURE_COMMAND.name,
                                                    PRESSURE_COMMAND.qos)
         self._pub_motor = self.create_publisher(MOTOR_COMMAND.type, MOTOR_COMMAND.name,
@@ -138,19 +168,24 @@ class PlannerNode(Node):
             _, theta, theta_dot = parse_joint_state(msg)
         except MessageError:
             return
+        self._joint_wall = time.monotonic()
         self._measured.record_joint_state(theta, theta_dot, ns_from_time(msg.header.stamp),
-                                          time.monotonic())
+                                          self._now())
 
     def _on_pressure(self, msg: Any) -> None:
         _, pressure = parse_pressure(msg)
         self._measured.record_pressure(pressure, ns_from_time(msg.header.stamp),
-                                       time.monotonic())
+                                       self._now())
 
     def _on_plant_status(self, msg: Any) -> None:
         status = parse_plant_status(msg)
         if status is None:
             return
         previous, self._plant_status = self._plant_status, status
+        window_ns = int(status.get("window_start_ns", "0") or 0)
+        if window_ns and self._window_heard is None:
+            self._window_heard = (window_ns, ns_from_time(msg.header.stamp))
+            self._window_event.set()
         running = self._throw
         if running is not None:
             running.note_plant_status(previous, status, from_time(msg.header.stamp))
@@ -206,7 +241,7 @@ class PlannerNode(Node):
                               cancel=self._stopping)
         if self._stopping.is_set():
             return SHUTDOWN_REASON
-        return self._rules().start_state_problem(self._measured, time.monotonic())
+        return self._rules().start_state_problem(self._measured, self._now())
 
     async def _plan_and_start(self) -> tuple[bool, str]:
         problem = await self._start_state_problem()
@@ -234,11 +269,12 @@ class PlannerNode(Node):
         problem = await self._start_state_problem()  # the arm may have moved while we planned
         if problem:
             return False, problem
-        start = self._rules().start_time(self._measured.joint_stamp_ns,
-                                         self.get_clock().now().nanoseconds, plan.period)
+        start, problem = await self._publish_confirmed(plan)
+        if problem:
+            self.get_logger().warning(f"nothing streamed: {problem}")
+            return False, refused_answer(problem, summary)
         running = RunningThrow.from_values(plan, start, throw_id(datetime.now(UTC), mode),
                                            self.store.values, self._measured)
-        self._publish_plan(plan, start)
         self._pub_events.publish(event_msg(running.started_event(summary)))
         self._begin_stream(running)
         self.get_logger().info(f"throw {running.throw_id}: J = {plan.solution.cost:.4f}, "
@@ -259,6 +295,66 @@ class PlannerNode(Node):
 
     # -- publishing and streaming ---------------------------------------------
 
+    def _lockstep_plant(self) -> bool:
+        status = self._plant_status or {}
+        return status.get("clock_mode") == "lockstep"
+
+    def _sim_time(self) -> bool:
+        return bool(self.get_parameter("use_sim_time").value)
+
+    async def _publish_confirmed(self, plan: Plan) -> tuple[float, str]:
+        """Publish ``plan`` with a start on the plant's grid; (start [s], "") once it may
+        stream, or (0, why not).
+
+        A lockstep plant confirms the window at once (diagnostics stamped at the plan's
+        arrival with ``window_start_ns``). A plan that arrived after its start is
+        published again with a longer start delay (a new plan replaces the window), so
+        that no command of a throw is ever applied late for want of its window; after
+        WINDOW_ATTEMPTS the request is refused. A wall-mode plant has no windows.
+        """
+        rules = self._rules()
+        delay = max(rules.start_delay, rules.lead_time)
+        for attempt in range(1, WINDOW_ATTEMPTS + 1):
+            self._window_heard = None
+            self._window_event.clear()
+            start = rules.start_time(self._measured.joint_stamp_ns,
+                                     self.get_clock().now().nanoseconds, plan.period,
+                                     delay=delay)
+            self._publish_plan(plan, start)
+            if not self._lockstep_plant():
+                return start, ""
+            start_ns = int(round(start * 1e9))
+            heard = await self._window_confirmation(start_ns)
+            if self._stopping.is_set():
+                return 0.0, SHUTDOWN_REASON
+            if heard is None:
+                return 0.0, (f"the lockstep plant did not confirm the plan's window within "
+                             f"{WINDOW_CONFIRM_TIMEOUT:g} s of wall time")
+            if heard <= start_ns + WINDOW_TOLERANCE_NS:
+                return start, ""
+            self.get_logger().warning(
+                f"the plan reached the plant {(heard - start_ns) * 1e-9:.3f} s after its "
+                f"start (attempt {attempt}, start delay {delay:g} s): publishing it again "
+                f"with a start delay of {delay * WINDOW_DELAY_GROWTH:g} s")
+            delay *= WINDOW_DELAY_GROWTH
+        return 0.0, (f"the plan reached the lockstep plant after its start {WINDOW_ATTEMPTS} "
+                     f"times (last start delay {delay / WINDOW_DELAY_GROWTH:g} s)")
+
+    async def _window_confirmation(self, start_ns: int) -> int | None:
+        """The plant's time [ns] when the window starting at ``start_ns`` reached it, or
+        None if no status named it within WINDOW_CONFIRM_TIMEOUT."""
+        deadline = time.monotonic() + WINDOW_CONFIRM_TIMEOUT
+        while not self._stopping.is_set():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0 or not await self._in_worker(self._window_event.wait, remaining):
+                return None
+            heard = self._window_heard
+            if heard is not None and abs(heard[0] - start_ns) <= WINDOW_TOLERANCE_NS:
+                return heard[1]
+            self._window_heard = None  # an older window's status: wait for this one
+            self._window_event.clear()
+        return None
+
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
@@ -276,16 +372,58 @@ class PlannerNode(Node):
     def _begin_stream(self, running: RunningThrow) -> None:
         self._throw = running
         self._activity.executing()
-        self._stream_timer = self.create_timer(running.plan.period, self._on_stream_tick)
+        if not self._sim_time():
+            self._stream_timer = self.create_timer(running.plan.period, self._on_stream_tick)
+        # On sim time each /clock drives the stream instead (_on_clock): a timer on the ROS
+        # clock fires at its own phase, which may lie just after a tick; a lockstep plant
+        # holding /clock at that tick for its command would then never reach it.
+        self._watchdog = self.create_timer(WATCHDOG_PERIOD, self._on_watchdog,
+                                           clock=self._wall_clock)
+
+    def _on_watchdog(self) -> None:
+        """The wall-clock guard of a running throw: on sim time a dead plant stops /clock
+        and with it the stream timer, so silence is judged here on the wall clock."""
+        running = self._throw
+        silence = time.monotonic() - self._joint_wall
+        if running is not None and silence > WALL_SILENCE_LIMIT:
+            self._end_stream(running, "aborted",
+                             f"no joint state for {silence:.3f} s of wall time (plant or "
+                             f"/clock lost?)")
+
+    def _await_feedback_sample(self, running: RunningThrow, now_ns: int) -> None:
+        """On sim time, feedback computes command k+1 from the sample stamped t_k: the
+        plant publishes it before /clock t_k, but on another topic, so it may not be
+        delivered yet when /clock is. Take it (waiting at most FEEDBACK_SAMPLE_WAIT of wall
+        time) so that a feedback throw does not depend on delivery order or load."""
+        period_ns = int(round(running.plan.period * 1e9))
+        start_ns = int(round(running.start * 1e9))
+        if now_ns < start_ns - period_ns:
+            return
+        tick_ns = start_ns + (now_ns - start_ns) // period_ns * period_ns
+        deadline = time.monotonic() + FEEDBACK_SAMPLE_WAIT
+        while not self._measured.stamped_since(tick_ns) and time.monotonic() < deadline:
+            time.sleep(FEEDBACK_POLL)  # the executor is this thread: take directly
+            for sub in self._measurement_subs[:2]:
+                take_delivered(sub, MEASUREMENT_DEPTH)
+
+    def _on_clock(self, msg: Any) -> None:
+        if self._throw is not None:
+            self._stream_tick(ns_from_time(msg.clock))
 
     def _on_stream_tick(self) -> None:
+        self._stream_tick(self.get_clock().now().nanoseconds)
+
+    def _stream_tick(self, now_ns: int) -> None:
+        """Release the commands due at ``now_ns`` [ns, the ROS clock], or end the throw."""
         running = self._throw
         if running is None:
             return
         # Judge (and feed back) what has arrived, not what the executor got to yet.
         for sub in self._measurement_subs:
             take_delivered(sub, MEASUREMENT_DEPTH)
-        tick = running.tick(self._now(), time.monotonic(),
+        if running.execution.mode == "feedback" and self._sim_time():
+            self._await_feedback_sample(running, now_ns)
+        tick = running.tick(now_ns * 1e-9, self._now(),
                             SupervisionLimits.from_values(self.store.values))
         for command in tick.commands:
             self._send(command.stamp, command.p_ref, command.tau_m)
@@ -301,6 +439,10 @@ class PlannerNode(Node):
             self._stream_timer.cancel()
             self.destroy_timer(self._stream_timer)
             self._stream_timer = None
+        if self._watchdog is not None:
+            self._watchdog.cancel()
+            self.destroy_timer(self._watchdog)
+            self._watchdog = None
         now = self._now()
         if event == "aborted":
             self._send(now, *SAFE_COMMAND)
