@@ -88,22 +88,28 @@ def format_throw(result: ThrowResult) -> str:
 def start_nodes(record_dir: str, params_file: str | None, env: dict[str, str],
                 log_dir: Path, ros_args: Sequence[str] = ()) -> dict[str, subprocess.Popen]:
     """The three nodes as separate processes, output in ``log_dir``; ``ros_args`` go to
-    each of them (a namespace, remaps) after their params files."""
-    from pam_hybrid_msgs_py import MONITOR_NODE
+    each of them (a namespace, remaps) after their params files. Planner and monitor run
+    on sim time when the params file's plant is a lockstep one (it publishes /clock)."""
+    from pam_hybrid_control.config.params import load_params
+    from pam_hybrid_msgs_py import MONITOR_NODE, PLANNER_NODE
 
     log_dir.mkdir(parents=True, exist_ok=True)
+    sim_time = json.dumps(load_params(params_file).plant["clock.mode"] == "lockstep")
     # A node's own section in a params file beats `-p` (which ROS applies to all
-    # nodes as /**), so the record folder goes in a second, later params file; its
-    # key matches the monitor in any namespace.
-    overlay = log_dir / "monitor_overlay.yaml"
+    # nodes as /**), so the record folder and use_sim_time go in a second, later params
+    # file; its keys match the nodes in any namespace.
+    overlay = log_dir / "nodes_overlay.yaml"
     overlay.write_text(f"/**/{MONITOR_NODE}:\n  ros__parameters:\n"
-                       f"    record_dir: {json.dumps(str(Path(record_dir).resolve()))}\n")
+                       f"    record_dir: {json.dumps(str(Path(record_dir).resolve()))}\n"
+                       f"    use_sim_time: {sim_time}\n"
+                       f"/**/{PLANNER_NODE}:\n  ros__parameters:\n"
+                       f"    use_sim_time: {sim_time}\n")
     processes = {}
     for name, module in PROCESS_MODULES.items():
         args = [sys.executable, "-m", module, "--ros-args"]
         if params_file:
             args += ["--params-file", params_file]
-        if name == "monitor":
+        if name != "plant":
             args += ["--params-file", str(overlay)]
         args += list(ros_args)
         log = open(log_dir / f"{name}.log", "w")

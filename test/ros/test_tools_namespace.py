@@ -37,9 +37,12 @@ def namespaced_nodes(tmp_path_factory, ros_client):
     procs = {
         "plant": NodeProcess("pam_hybrid_sim.plant_node", logs, ros_args=remap),
         "planner": NodeProcess("pam_hybrid_control.ros.planner_node", logs, ros_args=[
-            *remap, *namespaced_overlay(logs, PLANNER_NODE, CHEAP_PLANNER)]),
+            *remap, *namespaced_overlay(logs, PLANNER_NODE,
+                                        {**CHEAP_PLANNER, "use_sim_time": True})]),
+        # The repo's plant is a lockstep one: planner and monitor run on its /clock.
         "monitor": NodeProcess("pam_hybrid_control.ros.monitor_node", logs, ros_args=[
-            *remap, *namespaced_overlay(logs, MONITOR_NODE, {"record_dir": str(records)})]),
+            *remap, *namespaced_overlay(logs, MONITOR_NODE, {"record_dir": str(records),
+                                                             "use_sim_time": True})]),
     }
     for proc in procs.values():
         proc.start()
