@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from mcap_ros2.reader import read_ros2_messages
 
@@ -37,13 +38,16 @@ from pam_hybrid_msgs_py import (
     parse_plant_status,
 )
 from pam_hybrid_testing.cluster import (
+    PERIOD,
     Cluster,
     plant_counters,
     request_throw,
     reset,
+    set_param,
     wait_into_throw,
     wait_summary,
 )
+from pam_hybrid_testing.load import cpu_burners
 from pam_hybrid_testing.ros_harness import RosTestClient
 
 
@@ -95,6 +99,55 @@ def test_throw_end_to_end(nodes: Cluster, ros_client: RosTestClient, mode: str) 
               for item in read_ros2_messages(bag, topics=["/" + PLAN_EVENTS.name])]
     assert events == ["started", "finished"]
     assert counts.get("/" + DIAGNOSTICS.name, 0) >= 1
+
+
+def recorded_samples(summary: dict, start: float) -> dict[str, np.ndarray]:
+    """The record's joint-state and pressure samples of the throw, by plan step: arrays of
+    step index, theta [rad], theta_dot [rad/s] and P [Pa] (the plant's clock differs
+    between throws, its step grid from the start does not)."""
+    bag = str(next((Path(summary["record_path"]) / "bag").glob("*.mcap")))
+    start_ns, period_ns = int(round(start * 1e9)), int(round(PERIOD * 1e9))
+    joints, pressures = [], []
+    for item in read_ros2_messages(bag, topics=["/" + JOINT_STATES.name,
+                                                "/" + PAM_PRESSURE.name]):
+        # The start travels as float seconds (~0.24 us resolution): round to the grid.
+        step = round((ns_from_time(item.ros_msg.header.stamp) - start_ns) / period_ns)
+        if not 0 <= step < summary["samples"]:  # idle samples around the throw vary in number
+            continue
+        if item.channel.topic == "/" + JOINT_STATES.name:
+            joints.append((step, item.ros_msg.position[0], item.ros_msg.velocity[0]))
+        else:
+            pressures.append((step, item.ros_msg.fluid_pressure))
+    joint, pressure = np.array(sorted(joints)), np.array(sorted(pressures))
+    return {"joint_step": joint[:, 0], "theta": joint[:, 1], "theta_dot": joint[:, 2],
+            "pressure_step": pressure[:, 0], "pressure": pressure[:, 1]}
+
+
+@pytest.mark.parametrize("execution", ["feedforward", "feedback"])
+def test_lockstep_throw_is_the_same_beside_cpu_burners(nodes: Cluster,
+                                                       ros_client: RosTestClient,
+                                                       execution: str) -> None:
+    """Issue 11: on the (default) lockstep plant, the same plan (cached by the planner)
+    and seed give bit-identical samples on a quiet machine and beside 3 CPU burners, in
+    feed-forward and in feedback (each feedback command from the sample of its tick)."""
+    assert plant_counters(ros_client, nodes)["clock_mode"] == "lockstep"
+    set_param(ros_client, PLANNER_NODE, "execution.mode", execution)
+    try:
+        runs = []
+        for burners in (0, 3):
+            with cpu_burners(burners):
+                answer = request_throw(ros_client, nodes, "pressure")
+                summary = wait_summary(ros_client, nodes, answer["throw_id"])
+            assert summary["complete"] is True, summary.get("incomplete_reason")
+            runs.append(recorded_samples(summary, answer["start_time"]))
+        assert answer["cached"] is True  # the second throw ran the first one's plan
+    finally:
+        set_param(ros_client, PLANNER_NODE, "execution.mode", "feedforward")
+    quiet, loaded = runs
+    assert len(quiet["theta"]) >= 750
+    assert quiet["theta"].std() > 0.1  # the arm threw
+    for key in quiet:
+        assert np.array_equal(quiet[key], loaded[key]), key
 
 
 def test_second_request_while_executing_is_refused(nodes: Cluster,
