@@ -372,11 +372,14 @@ class PlannerNode(Node):
     def _begin_stream(self, running: RunningThrow) -> None:
         self._throw = running
         self._activity.executing()
-        if not self._sim_time():
-            self._stream_timer = self.create_timer(running.plan.period, self._on_stream_tick)
-        # On sim time each /clock drives the stream instead (_on_clock): a timer on the ROS
-        # clock fires at its own phase, which may lie just after a tick; a lockstep plant
-        # holding /clock at that tick for its command would then never reach it.
+        # On sim time each /clock drives the stream (_on_clock): a timer on the ROS clock
+        # fires at its own phase, which may lie just after a tick; a lockstep plant holding
+        # /clock at that tick for its command would then never reach it. A wall-clock timer
+        # looks at the ROS clock too, in case this node's /clock reader lost a message that
+        # the time source got (both are best effort, depth 1).
+        self._stream_timer = self.create_timer(
+            running.plan.period, self._on_stream_tick,
+            clock=self._wall_clock if self._sim_time() else None)
         self._watchdog = self.create_timer(WATCHDOG_PERIOD, self._on_watchdog,
                                            clock=self._wall_clock)
 
