@@ -7,6 +7,12 @@ processes over real (localhost-only) DDS, with this process as the client. The t
 each scenario briefly (``make test``, about two minutes); ``benchmarks/soak.py`` (``make soak``)
 runs the same functions long (1000+ parameter examples per node, a 10 s command flood, 20
 planner kills, 100 throws, ...).
+
+Clock mode: every scenario here exercises the plant in ``clock.mode: wall`` (set explicitly
+below; planner and monitor then run on the wall clock): they measure real-time behaviour
+(the plant's ``command_timeout`` after a planner kill, the planner's lag check during a
+SIGSTOP pause, a command flood at wall pace), which a lockstep plant replaces by its
+``clock.wait_timeout`` of wall time.
 """
 
 from __future__ import annotations
@@ -47,7 +53,8 @@ FUZZ_EXAMPLES = 300  # per node in make test; the soak runs 1000+
 def cluster(tmp_path_factory: pytest.TempPathFactory,
             ros_client: RosTestClient) -> Iterator[Cluster]:
     nodes = Cluster(tmp_path_factory.mktemp("reliability_logs"),
-                    tmp_path_factory.mktemp("reliability_runs"))
+                    tmp_path_factory.mktemp("reliability_runs"),
+                    overlays={"plant": {"clock.mode": "wall"}})  # real-time scenarios
     with nodes.running(ros_client):
         yield nodes
 
