@@ -159,8 +159,9 @@ def test_second_request_while_executing_is_refused(nodes: Cluster,
 
 
 def test_moving_arm_is_refused(nodes: Cluster, ros_client: RosTestClient) -> None:
-    # Make the arm move: a motor command to the plant directly.
-    now = ros_client.node.get_clock().now().nanoseconds * 1e-9
+    # Make the arm move: a motor command to the plant directly, stamped at the plant's time
+    # (a lockstep plant's clock is not this client's wall clock).
+    now = from_time(ros_client.newest(JOINT_STATES).header.stamp)
     ros_client.wait_for_subscribers(MOTOR_COMMAND)
     ros_client.publish(MOTOR_COMMAND, motor_command_msg(now, 2.0))
     ros_client.wait_until(lambda: abs(ros_client.newest(JOINT_STATES).velocity[0]) > 0.05, 10.0,
