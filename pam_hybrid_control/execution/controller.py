@@ -186,11 +186,27 @@ class CommandStream:
         not due yet; -inf once every command is out)."""
         return -math.inf if self.done else now - self.stamp(self.next_index)
 
-    def due(self, now: float) -> list[Command]:
-        """Every command not yet released whose release time (stamp - lead) has come."""
+    def sample_needed(self, now: float) -> float | None:
+        """The stamp [s] of the sample that the next command, due at ``now`` [s], is fed
+        back from: the one at its release tick, but never later than the tick before
+        its own (a lockstep plant publishes the sample at t_j only once it holds the
+        commands up to t_j, so waiting for a later one would wait on itself). None when
+        no command is due at ``now``."""
+        if self.done or now + self.lead + RELEASE_TOLERANCE < self.stamp(self.next_index):
+            return None
+        k = self.next_index
+        release_tick = math.floor((k * self.period - self.lead) / self.period
+                                  + RELEASE_TOLERANCE / self.period)
+        return self.stamp(min(release_tick, k - 1))
+
+    def due(self, now: float, limit: int | None = None) -> list[Command]:
+        """Every command not yet released whose release time (stamp - lead) has come
+        (the first ``limit`` of them)."""
         out = []
         last = min(self.horizon, math.floor(
             (now + self.lead + RELEASE_TOLERANCE - self.start) / self.period))
+        if limit is not None:
+            last = min(last, self.next_index + limit - 1)
         while self.next_index <= last:
             k = self.next_index
             p_ref, tau_m = SAFE_COMMAND if k == self.horizon else self.source(k)

@@ -96,10 +96,12 @@ class RunningThrow:
         if before is not None and stamp >= self.stream.start - STAMP_SLACK:
             self.plant_problem = self.plant_problem or plant_change(before, after)
 
-    def tick(self, now: float, received_now: float, limits: SupervisionLimits) -> Tick:
+    def tick(self, now: float, received_now: float, limits: SupervisionLimits,
+             limit: int | None = None) -> Tick:
         """The stream at ``now`` [s, the plant's clock] (``received_now`` [s, the clock of
         the measurements' arrival times]: for their age): abort (nothing released), or
-        the commands now due, and "finished" once the final safe command is out."""
+        the commands now due (at most ``limit``), and "finished" once the final safe
+        command is out."""
         measured = self.measured_step()
         reason = abort_reason(
             limits, self.stream, now, self.measured.silence(received_now), self.plant_problem,
@@ -107,7 +109,7 @@ class RunningThrow:
             self.controller.x_plan[:, THETA])
         if reason:
             return Tick(end="aborted", reason=reason)
-        commands = self.stream.due(now)
+        commands = self.stream.due(now, limit)
         return Tick(commands, "finished" if self.stream.done else "")
 
     def started_event(self, summary: dict[str, Any]) -> dict[str, Any]:

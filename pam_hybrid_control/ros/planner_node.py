@@ -40,7 +40,7 @@ from pam_hybrid_control.execution.request import (
     refused_answer,
     throw_id,
 )
-from pam_hybrid_control.execution.session import RunningThrow
+from pam_hybrid_control.execution.session import RunningThrow, Tick
 from pam_hybrid_control.execution.supervision import SupervisionLimits
 from pam_hybrid_control.model.arm import P_REF, PRESSURE, TAU_MOTOR, THETA, THETA_DOT
 from pam_hybrid_control.ros.parameters import declare_node_parameters
@@ -394,18 +394,13 @@ class PlannerNode(Node):
                              f"no joint state for {silence:.3f} s of wall time (plant or "
                              f"/clock lost?)")
 
-    def _await_feedback_sample(self, running: RunningThrow, now_ns: int) -> None:
-        """On sim time, feedback computes command k+1 from the sample stamped t_k: the
-        plant publishes it before /clock t_k, but on another topic, so it may not be
-        delivered yet when /clock is. Take it (waiting at most FEEDBACK_SAMPLE_WAIT of wall
-        time) so that a feedback throw does not depend on delivery order or load."""
-        period_ns = int(round(running.plan.period * 1e9))
-        start_ns = int(round(running.start * 1e9))
-        if now_ns < start_ns - period_ns:
-            return
-        tick_ns = start_ns + (now_ns - start_ns) // period_ns * period_ns
+    def _await_feedback_sample(self, sample: float) -> None:
+        """Take the sample stamped ``sample`` [s] (CommandStream.sample_needed), waiting
+        at most FEEDBACK_SAMPLE_WAIT of wall time: a lockstep plant publishes it on
+        another topic than /clock, so it may not be delivered yet when /clock is."""
+        sample_ns = int(round(sample * 1e9)) - WINDOW_TOLERANCE_NS  # float seconds
         deadline = time.monotonic() + FEEDBACK_SAMPLE_WAIT
-        while not self._measured.stamped_since(tick_ns) and time.monotonic() < deadline:
+        while not self._measured.stamped_since(sample_ns) and time.monotonic() < deadline:
             time.sleep(FEEDBACK_POLL)  # the executor is this thread: take directly
             for sub in self._measurement_subs[:2]:
                 take_delivered(sub, MEASUREMENT_DEPTH)
@@ -425,14 +420,26 @@ class PlannerNode(Node):
         # Judge (and feed back) what has arrived, not what the executor got to yet.
         for sub in self._measurement_subs:
             take_delivered(sub, MEASUREMENT_DEPTH)
+        limits = SupervisionLimits.from_values(self.store.values)
         if running.execution.mode == "feedback" and self._sim_time():
-            self._await_feedback_sample(running, now_ns)
-        tick = running.tick(now_ns * 1e-9, self._now(),
-                            SupervisionLimits.from_values(self.store.values))
+            # One command per sample: each from the sample of its release tick, however
+            # late this node got to it (the result does not depend on the load).
+            while (sample := running.stream.sample_needed(now_ns * 1e-9)) is not None:
+                self._await_feedback_sample(sample)
+                if not self._release(running, running.tick(now_ns * 1e-9, self._now(),
+                                                           limits, limit=1)):
+                    return
+            return
+        self._release(running, running.tick(now_ns * 1e-9, self._now(), limits))
+
+    def _release(self, running: RunningThrow, tick: Tick) -> bool:
+        """Send ``tick``'s commands; end the throw if it says so. False once ended."""
         for command in tick.commands:
             self._send(command.stamp, command.p_ref, command.tau_m)
         if tick.end:
             self._end_stream(running, tick.end, tick.reason)
+            return False
+        return bool(tick.commands)
 
     def _send(self, stamp: float, p_ref: float, tau_m: float) -> None:
         self._pub_pressure.publish(pressure_msg(stamp, p_ref))

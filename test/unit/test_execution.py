@@ -111,6 +111,27 @@ def test_stream_releases_each_command_a_lead_ahead_then_the_safe_command():
     assert rest[-1].stamp == pytest.approx(10.0 + N * 0.004) and stream.done
 
 
+def test_stream_names_the_sample_each_command_is_fed_back_from():
+    """Lockstep feedback: command k comes from the sample of its release tick, never a
+    later one (the plant publishes sample t_j only once it holds the commands up to t_j),
+    one command per sample however late the sender is."""
+    stream = CommandStream(N, start=10.0, period=0.004, lead=0.004, source=lambda k: (0.0, 0.0))
+    assert stream.sample_needed(9.990) is None  # nothing due yet
+    assert stream.sample_needed(9.996) == pytest.approx(9.996)  # command 0: the tick before
+    late = 10.0121  # a sender three ticks late (lost /clock messages)
+    assert [c.index for c in stream.due(late, limit=1)] == [0]
+    assert stream.sample_needed(late) == pytest.approx(10.0)  # command 1: sample t_0
+    assert [c.index for c in stream.due(late, limit=1)] == [1]
+    assert stream.sample_needed(late) == pytest.approx(10.004)
+    zero_lead = CommandStream(N, start=10.0, period=0.004, lead=0.0, source=lambda k: (0.0, 0.0))
+    zero_lead.due(10.0)
+    # Without a lead the release tick is the command's own: the tick before it instead.
+    assert zero_lead.sample_needed(10.004) == pytest.approx(10.0)
+    assert [c.index for c in zero_lead.due(11.0, limit=2)] == [1, 2]
+    zero_lead.due(11.0)
+    assert zero_lead.done and zero_lead.sample_needed(11.0) is None
+
+
 def test_stream_never_releases_a_non_finite_command():
     stream = CommandStream(2, 0.0, 0.004, 0.0, source=lambda k: (float("nan"), 1.0))
     assert all((c.p_ref, c.tau_m) == SAFE_COMMAND for c in stream.due(1.0))
