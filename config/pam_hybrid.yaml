@@ -89,7 +89,7 @@ pam_planner:
       precharge_levels_mpa: [0.6, 0.62, 0.64, 0.66, 0.67]  # MPa, constant valve starts
       continuation_widths: [300.0, 100.0, 30.0, 10.0, 3.0]  # N, eps_F stages before the last
     execution:
-      mode: feedforward            # feedforward | feedforward_scaled (x ff_gain_*) | feedback (iLQG gains)
+      mode: feedforward            # feedforward | feedforward_scaled (x ff_gain_*) | feedback (gains below) | mpc (re-plans, docs/experiment.md)
       ff_gain_pressure: 1.0        # [-], P_ref multiplier of feedforward_scaled (paper's Fig. 6: 1.3)
       ff_gain_motor: 1.0           # [-], tau_m multiplier of feedforward_scaled (paper's Fig. 6: 1.4)
       feedback_prediction: true    # feedback predicts x over the command delay; false: plain gains
@@ -100,6 +100,13 @@ pam_planner:
         w_theta_dot: 100.0         # s/rad^2
         w_valve: 1000.0            # 1/(MPa^2 s): keeps valve corrections moderate
         w_motor: 1.0               # 1/(N^2 m^2 s)
+      mpc:                         # execution.mode mpc: shrinking-horizon re-plans from the measured state
+        rate_hz: 25.0              # re-plans per second of throw time
+        max_iterations: 5          # iLQG iterations per re-plan (warm-started)
+        deadline: 0.02             # s of wall time per re-plan; its commands apply from this far ahead (whole periods)
+        min_steps: 10              # no re-plan for fewer remaining steps
+        estimate: true             # re-plan with inertia, friction and force scale fitted online to the measured motion
+        estimate_after: 50         # samples the online estimate needs before the re-plans use it
       max_measurement_age: 0.02    # s, an older measurement: that feedback tick is feed-forward
       lead_time: 0.004             # s, commands are sent this far ahead of the time they apply at
       start_delay: 0.2             # s, first command applies this long after planning ends

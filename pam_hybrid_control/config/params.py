@@ -25,7 +25,7 @@ ALL_NODES = "/**"  # the params-file key of the section every node reads (model.
 NODE_KEYS = (ALL_NODES, PLANNER_NODE, PLANT_NODE, MONITOR_NODE)
 COST_MODES = ("pressure", "torque")
 START_FAMILIES = ("motor_only", "terminal_burst", "precharge")
-EXECUTION_MODES = ("feedforward", "feedforward_scaled", "feedback")
+EXECUTION_MODES = ("feedforward", "feedforward_scaled", "feedback", "mpc")
 MISMATCH_PRESETS = ("nominal", "mild", "hardware_like")  # the plant's named presets
 CLOCK_MODES = ("lockstep", "wall")  # the plant's clock.mode
 # The longest throw a planner may be asked for (task.horizon) [s]; the plant refuses
@@ -199,6 +199,17 @@ PLANNER_SCHEMA: dict[str, Spec] = {
                                        "weight"),
     "execution.max_measurement_age": _pos("s", "older measurements make a feedback tick fall "
                                           "back to feed-forward"),
+    "execution.mpc.rate_hz": _pos("Hz", "mpc: re-plans per second of throw time", high=1000.0),
+    "execution.mpc.max_iterations": Spec(int, "", "mpc: iLQG iterations per re-plan", low=1,
+                                         high=1000),
+    "execution.mpc.deadline": _pos("s", "mpc: wall time a re-plan may take; its commands "
+                                   "apply this far (rounded up to periods) after it starts"),
+    "execution.mpc.min_steps": Spec(int, "", "mpc: no re-plan for fewer remaining steps",
+                                    low=1, high=100000),
+    "execution.mpc.estimate": Spec(bool, "", "mpc: re-plan with inertia, friction and force "
+                                   "scale estimated online"),
+    "execution.mpc.estimate_after": Spec(int, "", "mpc: samples the online estimate needs "
+                                         "before the re-plans use it", low=1, high=100000),
     "execution.start_delay": _nonneg("s", "from the end of planning to the first command's time"),
     "execution.measurement_timeout": _pos("s", "measurement silence that refuses or aborts "
                                           "a throw"),

@@ -37,6 +37,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 SAFE_COMMAND = (0.0, 0.0)  # P_ref [MPa], tau_m [N m]
+# The modes whose commands carry the feedback correction (mpc: around the plan in force).
+FEEDBACK_MODES = ("feedback", "mpc")
 # A command is due this little [s] before its release time: times are float seconds, whose
 # resolution at today's epoch is ~0.24 us, and a lockstep plant's /clock lands exactly on
 # a release time (missing it there stalls the plant until its wait timeout).
@@ -99,6 +101,7 @@ class Controller:
 
     def __post_init__(self) -> None:
         self.sent = np.array(self.u_plan, float)  # commands as sent, for the prediction
+        self.released = 0  # commands 0 .. released - 1 have been computed (sent)
 
     @property
     def horizon(self) -> int:
@@ -112,12 +115,13 @@ class Controller:
         u = self.u_plan[k].copy()
         if cfg.mode == "feedforward_scaled":
             u *= (cfg.ff_gain_pressure, cfg.ff_gain_motor)
-        elif cfg.mode == "feedback":
+        elif cfg.mode in FEEDBACK_MODES:
             u += self._correction(k, measured)
         clipped = np.minimum(np.maximum(u, self.u_min[k]), self.u_max[k])
         if np.any(np.abs(clipped - u) > 1e-9):
             self.stats.saturations += 1
         self.sent[k] = clipped
+        self.released = max(self.released, k + 1)
         self.stats.commands += 1
         return float(clipped[0]), float(clipped[1])
 
@@ -131,9 +135,7 @@ class Controller:
             self.stats.stale_measurements += 1
             return np.zeros(2)
         if self.config.predict:
-            for i in range(j, k):  # the commands already on their way
-                x = self.step(x, self.sent[i])
-            error = x - self.x_plan[k]
+            error = self.predict(x, j, k) - self.x_plan[k]
         else:
             error = x - self.x_plan[j]
         self.stats.feedback += 1
@@ -141,6 +143,14 @@ class Controller:
         if not self.config.valve_feedback:
             correction[0] = 0.0
         return correction
+
+
+    def predict(self, x: np.ndarray, j: int, k: int) -> np.ndarray:
+        """x_k (3,) predicted from the measured x_j with the model: over the commands
+        already sent, then over the plan's for those not sent yet."""
+        for i in range(j, k):
+            x = self.step(x, self.sent[i] if i < self.released else self.u_plan[i])
+        return x
 
 
 @dataclass(frozen=True)

@@ -20,10 +20,12 @@ from pam_hybrid_control.execution.controller import (
     ExecutionConfig,
 )
 from pam_hybrid_control.execution.measurement import LatestMeasurement
+from pam_hybrid_control.execution.mpc import MpcConfig, RecedingHorizon, Replan, Replanner
 from pam_hybrid_control.execution.request import plan_brief
 from pam_hybrid_control.execution.supervision import SupervisionLimits, abort_reason, plant_change
 from pam_hybrid_control.model.arm import THETA
 from pam_hybrid_control.model.integrators import rk4_step
+from pam_hybrid_control.solver import ilqg
 from pam_hybrid_control.throw.cold_start import Plan
 
 # A plant status stamped this little before the throw's start [s] still counts as during
@@ -39,6 +41,7 @@ class Tick:
     commands: list[Command] = field(default_factory=list)
     end: str = ""
     reason: str = ""
+    events: list[dict[str, Any]] = field(default_factory=list)  # e.g. accepted re-plans
 
 
 def feedback_gains(plan: Plan, values: dict[str, Any]) -> np.ndarray:
@@ -58,7 +61,8 @@ class RunningThrow:
     ``measured`` (which the node keeps up to date)."""
 
     def __init__(self, plan: Plan, start: float, throw_id: str, execution: ExecutionConfig,
-                 gains: np.ndarray, lead_time: float, measured: LatestMeasurement) -> None:
+                 gains: np.ndarray, lead_time: float, measured: LatestMeasurement,
+                 mpc: tuple[ilqg.Options, MpcConfig, bool] | None = None) -> None:
         data = plan.spec.data
         self.plan, self.throw_id, self.execution = plan, throw_id, execution
         self.measured = measured
@@ -66,16 +70,47 @@ class RunningThrow:
             x_plan=plan.x, u_plan=plan.u, gains=gains, u_min=plan.spec.u_min,
             u_max=plan.spec.u_max, period=plan.period, config=execution,
             step=lambda x, u: rk4_step(x, u, data.dt, data.arm, data.force))
-        self.stream = CommandStream(plan.horizon, start, plan.period, lead_time,
-                                    lambda k: self.controller.command(k, self.measured_step()))
+        self.stream = CommandStream(plan.horizon, start, plan.period, lead_time, self._command)
         self.plant_problem = ""  # a change of the plant since the start that ends the throw
+        self._events: list[dict[str, Any]] = []
+        self.replanner: Replanner | None = None
+        if mpc is not None:  # (re-plan solver options, schedule, hold the stream for them)
+            options, config, hold = mpc
+            horizon = RecedingHorizon(plan.spec, plan.solution, self.controller, options,
+                                      config)
+            self.replanner = Replanner(horizon, hold, on_accepted=self._on_replan)
 
     @classmethod
     def from_values(cls, plan: Plan, start: float, throw_id: str, values: dict[str, Any],
-                    measured: LatestMeasurement) -> RunningThrow:
-        """The throw executed as the planner parameters ``values`` say."""
+                    measured: LatestMeasurement, hold: bool = False) -> RunningThrow:
+        """The throw executed as the planner parameters ``values`` say; ``hold``: the
+        plant waits for each command (lockstep), so mpc's stream waits for its re-plans
+        (see :class:`~pam_hybrid_control.execution.mpc.Replanner`)."""
+        mpc = None
+        if values["execution.mode"] == "mpc":
+            options = ilqg.Options(max_iterations=values["execution.mpc.max_iterations"],
+                                   tolerance=values["solver.tolerance"],
+                                   gradient_tolerance=values["solver.gradient_tolerance"])
+            mpc = (options, MpcConfig.from_values(values), hold)
         return cls(plan, start, throw_id, ExecutionConfig.from_values(values),
-                   feedback_gains(plan, values), values["execution.lead_time"], measured)
+                   feedback_gains(plan, values), values["execution.lead_time"], measured, mpc)
+
+    def _command(self, k: int) -> tuple[float, float]:
+        if self.replanner is not None:
+            self.replanner.before_command(k)
+        return self.controller.command(k, self.measured_step())
+
+    def _on_replan(self, replan: Replan) -> None:
+        sol = replan.solution
+        self._events.append({"event": "replan", "throw_id": self.throw_id,
+                             "step": replan.step, "time": self.stream.stamp(replan.step),
+                             "cost": sol.cost, "warm_cost": replan.warm_cost,
+                             "iterations": sol.iterations, "solve_time_s": replan.solve_time})
+
+    def close(self) -> None:
+        """Stop the re-planning worker, if any (at the throw's end)."""
+        if self.replanner is not None:
+            self.replanner.close()
 
     @property
     def start(self) -> float:
@@ -110,7 +145,10 @@ class RunningThrow:
         if reason:
             return Tick(end="aborted", reason=reason)
         commands = self.stream.due(now, limit)
-        return Tick(commands, "finished" if self.stream.done else "")
+        if self.replanner is not None:
+            self.replanner.after_release(self.stream.next_index, measured)
+        events, self._events = self._events, []
+        return Tick(commands, "finished" if self.stream.done else "", events=events)
 
     def started_event(self, summary: dict[str, Any]) -> dict[str, Any]:
         """The ``started`` event's payload; ``summary``: the plan's (Plan.summary)."""
@@ -125,8 +163,11 @@ class RunningThrow:
     def end_event(self, event: str, now: float, reason: str) -> dict[str, Any]:
         """The payload of the end ``event`` ("finished" or "aborted" with ``reason``) at
         ``now`` [s]."""
+        stats: dict[str, Any] = self.controller.stats.as_dict()
+        if self.replanner is not None:
+            stats["mpc"] = self.replanner.horizon.stats.as_dict()
         body: dict[str, Any] = {"event": event, "throw_id": self.throw_id, "end_time": now,
-                                "execution_stats": self.controller.stats.as_dict()}
+                                "execution_stats": stats}
         if reason:
             body["reason"] = reason
         return body

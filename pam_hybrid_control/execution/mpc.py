@@ -1,0 +1,376 @@
+"""Receding-horizon execution (``execution.mode: mpc``): re-plan the rest of a throw
+from the measured state while it runs (pure Python, no ROS).
+
+Every ``1 / rate_hz`` of throw time a re-plan solves the *shrinking-horizon* problem:
+the same via and final targets at the same absolute times, from step ``s`` to N, from
+the state predicted for step ``s`` (the latest measurement advanced with the model
+over the commands sent or about to be sent: the delay-aware prediction of the
+feedback law). The solve is warm-started from the plan in force shifted to ``s`` (a
+closed-loop rollout around it, so a state off the plan is pulled back towards it),
+with a fixed iteration budget and a deadline. The new controls, states and gains
+replace those of the plan from step ``s`` on, at a tick boundary, before command
+``s`` is released; between re-plans each command is corrected by the feedback law
+around the plan in force.
+
+A re-plan is *late* if command ``s`` was released before it finished, *failed* if the
+solve ended without a finite trajectory, *rejected* if its cost is above the cost of
+the plan in force from the same state (the warm start's own rollout); in each case
+the plan in force stays, and the event is counted.
+
+Against a systematic mismatch re-planning with the nominal model is not enough: every
+re-plan believes the arm will reach the targets, and the real one keeps falling short
+(docs/experiment.md). With ``execution.mpc.estimate`` the re-plans (and the delay
+prediction) use an :class:`ArmEstimate` instead: inertia, viscous friction and
+muscle force scale fitted, by regularised least squares, to the joint's measured
+acceleration over the throw so far -- the three parameters a real arm gets wrong that
+the equation of motion holds linearly.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pam_hybrid_control.execution.controller import Controller
+from pam_hybrid_control.model.arm import ArmModel, pam_torque, plant_force_law
+from pam_hybrid_control.model.integrators import rk4_step
+from pam_hybrid_control.solver import ilqg
+from pam_hybrid_control.throw.problem import ThrowSpec, make_problem
+
+# The arm estimate's prior: as much weight as this many samples of a 0.05 N m torque
+# residual per unit of relative parameter change, and its bounds (x the model's value).
+PRIOR_SAMPLES, PRIOR_TORQUE = 25.0, 0.05
+ESTIMATE_BOUNDS = (0.5, 2.0)
+# A re-plan's cost may exceed the warm start's by this relative margin (rounding) and
+# still count as no worse.
+COST_SLACK = 1e-9
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    """The re-planning schedule and budget (``execution.mpc.*``; defaults live in
+    config/pam_hybrid.yaml only)."""
+
+    rate_hz: float  # re-plans per second of throw time
+    max_iterations: int  # iLQG iterations per re-plan
+    deadline: float  # s of wall time a re-plan may take before its commands apply
+    min_steps: int  # no re-plan for fewer remaining steps than this
+    estimate: bool  # re-plan with the online ArmEstimate
+    estimate_after: int  # samples the estimate needs before it is used
+
+    @classmethod
+    def from_values(cls, values: dict[str, Any]) -> MpcConfig:
+        return cls(rate_hz=values["execution.mpc.rate_hz"],
+                   max_iterations=values["execution.mpc.max_iterations"],
+                   deadline=values["execution.mpc.deadline"],
+                   min_steps=values["execution.mpc.min_steps"],
+                   estimate=values["execution.mpc.estimate"],
+                   estimate_after=values["execution.mpc.estimate_after"])
+
+    def every(self, period: float) -> int:
+        """Steps between re-plans at control period ``period`` [s] (at least 1)."""
+        return max(1, int(round(1.0 / (self.rate_hz * period))))
+
+    def lookahead(self, period: float) -> int:
+        """Steps between a re-plan's start and the step its commands apply from: the
+        deadline rounded up to whole periods (at least 1)."""
+        return max(1, math.ceil(self.deadline / period - 1e-9))
+
+
+@dataclass
+class MpcStats:
+    """What the re-planning did during one throw; solve times in s of wall time."""
+
+    started: int = 0
+    accepted: int = 0
+    late: int = 0
+    failed: int = 0
+    rejected: int = 0
+    solve_times: list[float] = field(default_factory=list)
+    iterations: list[int] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready: the counts and the median / max of solve time and iterations."""
+        times, iters = np.array(self.solve_times), np.array(self.iterations)
+        return {"replans": self.started, "accepted": self.accepted, "late": self.late,
+                "failed": self.failed, "rejected": self.rejected,
+                "solve_time_s": {"median": float(np.median(times)) if times.size else None,
+                                 "max": float(times.max()) if times.size else None},
+                "iterations": {"median": float(np.median(iters)) if iters.size else None,
+                               "max": int(iters.max()) if iters.size else None}}
+
+
+@dataclass(frozen=True)
+class Replan:
+    """One finished re-plan: the rest of the throw from step ``step``."""
+
+    step: int
+    solution: ilqg.Solution  # horizon N - step
+    warm_cost: float  # the plan in force, from the same predicted state
+    solve_time: float  # s of wall time
+
+    @property
+    def problem(self) -> str:
+        """Why the plan in force should stay ("" if this one may replace it)."""
+        sol = self.solution
+        if sol.status == "failed" or not np.isfinite(sol.cost) \
+                or not np.all(np.isfinite(sol.u)):
+            return f"failed: {sol.reason}"
+        if sol.cost > self.warm_cost * (1.0 + COST_SLACK) + COST_SLACK:
+            return f"rejected: cost {sol.cost:.6g} above the plan in force's {self.warm_cost:.6g}"
+        return ""
+
+
+class ArmEstimate:
+    """Inertia, viscous friction and PAM force scale of the real arm, relative to the
+    model's ``arm``, from consecutive measured samples (pure, O(1) per sample).
+
+    The equation of motion ``I a = s tau_p(P, theta) + tau_m - b theta_dot - c(theta_dot)
+    + g sin(theta)`` is linear in (I, s, b): each period gives one row, with ``a`` the
+    mean acceleration over it and the other terms at its mid-point. The prior pulls the
+    estimate towards the model (PRIOR_SAMPLES, PRIOR_TORQUE) and it is bounded to
+    ESTIMATE_BOUNDS times the model's values.
+    """
+
+    def __init__(self, arm: ArmModel, period: float) -> None:
+        self.arm, self.period = arm, period
+        self._law = plant_force_law(arm)
+        weight = PRIOR_SAMPLES * PRIOR_TORQUE ** 2
+        self._normal = np.eye(3) * weight
+        self._rhs = np.ones(3) * weight  # prior: every relative parameter 1
+        self.samples = 0
+        self._last: tuple[int, np.ndarray, float] | None = None
+
+    def add(self, step: int, x: np.ndarray, tau_m: float) -> None:
+        """The measured state x (3,) at ``step`` and the motor torque [N m] applied from
+        it on; a row is added when the previous step's sample is known."""
+        x = np.asarray(x, float)
+        last, self._last = self._last, (step, x.copy(), float(tau_m))
+        if last is None or last[0] != step - 1 or not np.all(np.isfinite(x)):
+            return
+        arm, (_, x0, tau0) = self.arm, last
+        lower, upper = arm.theta_lower, arm.theta_upper
+        if not (lower <= x0[0] <= upper and lower <= x[0] <= upper):
+            return  # at a hard stop the equation of motion does not hold
+        accel = (x[1] - x0[1]) / self.period
+        mid = 0.5 * (x0 + x)
+        tau_p = 0.5 * (pam_torque(x0[2], x0[0], arm, self._law)[0]
+                       + pam_torque(x[2], x[0], arm, self._law)[0])
+        coulomb = arm.coulomb_friction * math.tanh(mid[1] / 0.01) if arm.coulomb_friction \
+            else 0.0
+        row = np.array([arm.inertia * accel, -tau_p, arm.friction * mid[1]])
+        target = tau0 - coulomb + arm.gravity_torque * math.sin(mid[0])
+        self._normal += np.outer(row, row)
+        self._rhs += row * target
+        self.samples += 1
+
+    def relative(self) -> np.ndarray:
+        """(inertia, force, friction) scales against the model's, bounded."""
+        return np.clip(np.linalg.solve(self._normal, self._rhs), *ESTIMATE_BOUNDS)
+
+    def model(self) -> ArmModel:
+        """The model's arm with the estimated inertia, friction and force scale."""
+        inertia, force, friction = self.relative()
+        arm = self.arm
+        return arm._replace(inertia=arm.inertia * inertia, friction=arm.friction * friction,
+                            force_scale=arm.force_scale * force)
+
+
+def solve_rest(spec: ThrowSpec, plan: ilqg.Solution, step: int, x_start: np.ndarray,
+               options: ilqg.Options, max_iterations: int, deadline: float | None = None,
+               cancel: threading.Event | None = None) -> Replan:
+    """Re-plan the throw ``spec`` from step ``step`` and state ``x_start`` (3,),
+    warm-started from ``plan`` (the full-horizon solution in force) shifted to ``step``;
+    at most ``max_iterations`` iterations and until ``deadline`` (time.monotonic())."""
+    began = time.monotonic()
+    rest = spec.shifted(step, x_start)
+    solver = ilqg.Solver(make_problem(rest), options)
+    solver.start(warm_start=ilqg.shift(plan, step))
+    warm_cost = solver.cost
+    solution = solver.run(max_iterations=max_iterations, deadline=deadline, cancel=cancel)
+    return Replan(step, solution, warm_cost, time.monotonic() - began)
+
+
+class RecedingHorizon:
+    """The plan in force of one mpc throw, and its re-plans.
+
+    ``plan``: the throw's full-horizon solution (x (N+1, 3), u (N, 2), gains
+    (N, 2, 3)); the controller streams it (its x_plan / u_plan / gains are this
+    object's arrays, updated in place at each accepted re-plan).
+    """
+
+    def __init__(self, spec: ThrowSpec, plan: ilqg.Solution, controller: Controller,
+                 options: ilqg.Options, config: MpcConfig) -> None:
+        self.spec, self.options, self.config = spec, options, config
+        self.controller = controller
+        self.plan = ilqg.Solution(plan.x.copy(), plan.u.copy(), plan.k_ff.copy(),
+                                  plan.gains.copy(), plan.cost, [plan.cost], 0, plan.status,
+                                  plan.reason)
+        controller.x_plan, controller.u_plan = self.plan.x, self.plan.u
+        controller.gains = self.plan.gains
+        self.stats = MpcStats()
+        self.accepted_steps: list[int] = []
+        self.estimate = ArmEstimate(spec.data.arm, spec.data.dt)
+        self.estimated_arm: ArmModel | None = None  # in use by the re-plans, once ready
+        period = spec.data.dt
+        self.every, self.lookahead = config.every(period), config.lookahead(period)
+
+    @property
+    def horizon(self) -> int:
+        return self.spec.horizon
+
+    def replan_step(self, next_index: int, last_step: int = -1) -> int | None:
+        """The step a re-plan started now should apply from, when the stream's next
+        command is ``next_index`` and the latest re-plan was for ``last_step``: the first
+        multiple of ``every`` after both that is at most ``lookahead`` steps ahead (a
+        re-plan starts ``lookahead`` steps before its step); None if none is due now or
+        too few steps would remain."""
+        step = max(next_index + 1, last_step + 1)
+        step = -(-step // self.every) * self.every
+        if step - next_index > self.lookahead or self.horizon - step < self.config.min_steps:
+            return None
+        return step
+
+    def start_state(self, step: int, measured: tuple[int, np.ndarray] | None
+                    ) -> np.ndarray | None:
+        """The state predicted for ``step`` from ``measured`` = (j, x_j): the model over
+        the commands sent and the plan's after them (None without a finite measurement)."""
+        if measured is None or not np.all(np.isfinite(measured[1])):
+            return None
+        j, x = measured
+        j = min(max(j, 0), step)
+        return self.controller.predict(x, j, step)
+
+    def solve(self, step: int, x_start: np.ndarray, deadline: float | None = None,
+              cancel: threading.Event | None = None) -> Replan:
+        """A re-plan from ``step`` (counts as started); safe to run in a worker thread
+        (it reads the plan in force, which only :meth:`install` changes, between the
+        re-plans it starts)."""
+        self.stats.started += 1
+        return solve_rest(self._model_spec(), self.plan, step, x_start, self.options,
+                          self.config.max_iterations, deadline, cancel)
+
+    def observe(self, step: int, x: np.ndarray) -> None:
+        """A measured state x (3,) at ``step``, for the arm estimate (with the motor
+        command sent for that step). Call from the stream, in step order."""
+        if not self.config.estimate or not 0 <= step < self.horizon:
+            return
+        self.estimate.add(step, x, float(self.controller.sent[step][1]))
+        if self.estimate.samples >= self.config.estimate_after:
+            arm = self.estimate.model()
+            data = self.spec.data
+            self.estimated_arm = arm
+            self.controller.step = lambda x, u: rk4_step(x, u, data.dt, arm, data.force)
+
+    def _model_spec(self) -> ThrowSpec:
+        arm = self.estimated_arm
+        if arm is None:
+            return self.spec
+        return self.spec._replace(data=self.spec.data._replace(arm=arm))
+
+    def install(self, replan: Replan, next_index: int) -> str:
+        """Put ``replan`` in force if it may still apply (its step not yet released,
+        given the stream's ``next_index``); "" if installed, else why not (counted)."""
+        stats = self.stats
+        stats.solve_times.append(replan.solve_time)
+        stats.iterations.append(replan.solution.iterations)
+        if next_index > replan.step:
+            stats.late += 1
+            return f"late: command {replan.step} was released before the re-plan finished"
+        problem = replan.problem
+        if problem:
+            if problem.startswith("failed"):
+                stats.failed += 1
+            else:
+                stats.rejected += 1
+            return problem
+        s, sol = replan.step, replan.solution
+        self.plan.x[s:], self.plan.u[s:] = sol.x, sol.u
+        self.plan.k_ff[s:], self.plan.gains[s:] = sol.k_ff, sol.gains
+        self.plan.cost = sol.cost
+        stats.accepted += 1
+        self.accepted_steps.append(s)
+        return ""
+
+
+class Replanner:
+    """Runs the re-plans of a :class:`RecedingHorizon` beside the stream, one at a time,
+    in a worker thread of its own (the solver's kernels release the GIL).
+
+    The stream calls :meth:`before_command` before it computes each command and
+    :meth:`after_release` after each tick. ``hold``: a lockstep plant's time stands
+    still while it waits for the commands, so the stream waits (at most
+    ``hold_limit`` s of wall time) for a re-plan due at its step, and the re-plans have
+    no wall-clock deadline: the throw then does not depend on the machine's load.
+    Otherwise (a plant on the wall clock) the stream never waits: a re-plan that is not
+    done when its step is released is late.
+    """
+
+    def __init__(self, horizon: RecedingHorizon, hold: bool, hold_limit: float = 1.0,
+                 on_accepted: Any = None) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.horizon, self.hold, self.hold_limit = horizon, hold, hold_limit
+        self.on_accepted = on_accepted  # called with each Replan put in force
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mpc")
+        self._running: tuple[int, Any] | None = None  # (step, Future[Replan])
+        self._cancel = threading.Event()
+        self._last_step = -1  # the latest step a re-plan was started for
+        self._observed = -1
+        self.last_problem = ""  # why the latest finished re-plan was not put in force
+
+    def before_command(self, k: int) -> None:
+        """Command ``k`` is about to be computed: put a finished re-plan in force (or,
+        holding, the one due at ``k`` once it finishes)."""
+        if self._running is None:
+            return
+        step, future = self._running
+        if not future.done() and self.hold and step <= k:
+            try:
+                future.result(timeout=self.hold_limit)
+            except Exception:  # noqa: BLE001 - judged below, from the future itself
+                pass
+        if future.done():
+            self._running = None
+            self._finish(future, k)
+
+    def _finish(self, future: Any, next_index: int) -> None:
+        try:
+            replan = future.result()
+        except Exception as err:  # noqa: BLE001 - a failed solve keeps the plan in force
+            self.horizon.stats.failed += 1
+            self.last_problem = f"failed: {type(err).__name__}: {err}"
+            return
+        self.last_problem = self.horizon.install(replan, next_index)
+        if not self.last_problem and self.on_accepted is not None:
+            self.on_accepted(replan)
+
+    def after_release(self, next_index: int, measured: tuple[int, np.ndarray] | None) -> None:
+        """The stream's next command is ``next_index`` and the latest measurement is
+        ``measured`` (step, x): feed the estimate; start the next re-plan if one is due."""
+        rh = self.horizon
+        if measured is not None and measured[0] > self._observed:
+            self._observed = measured[0]
+            rh.observe(*measured)
+        if self._running is not None:
+            return
+        step = rh.replan_step(next_index, self._last_step)
+        if step is None:
+            return
+        x_start = rh.start_state(step, measured)
+        if x_start is None:
+            return
+        self._last_step = step
+        deadline = None if self.hold else time.monotonic() + rh.config.deadline
+        self._running = (step, self._pool.submit(rh.solve, step, x_start, deadline,
+                                                 self._cancel))
+
+    def close(self) -> None:
+        """Stop a running re-plan and the worker (its result is discarded)."""
+        self._cancel.set()
+        self._pool.shutdown(wait=False, cancel_futures=True)
