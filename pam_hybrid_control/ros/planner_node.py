@@ -29,7 +29,7 @@ from rclpy.node import Node
 from rclpy.task import Future
 
 from pam_hybrid_control.config import params as P
-from pam_hybrid_control.execution.controller import SAFE_COMMAND
+from pam_hybrid_control.execution.controller import FEEDBACK_MODES, SAFE_COMMAND
 from pam_hybrid_control.execution.measurement import LatestMeasurement
 from pam_hybrid_control.execution.request import (
     PlanCache,
@@ -275,7 +275,8 @@ class PlannerNode(Node):
             self.get_logger().warning(f"nothing streamed: {problem}")
             return False, refused_answer(problem, summary)
         running = RunningThrow.from_values(plan, start, throw_id(datetime.now(UTC), mode),
-                                           self.store.values, self._measured)
+                                           self.store.values, self._measured,
+                                           hold=self._lockstep_plant())
         self._pub_events.publish(event_msg(running.started_event(summary)))
         self._begin_stream(running)
         self.get_logger().info(f"throw {running.throw_id}: J = {plan.solution.cost:.4f}, "
@@ -421,7 +422,7 @@ class PlannerNode(Node):
         for sub in self._measurement_subs:
             take_delivered(sub, MEASUREMENT_DEPTH)
         limits = SupervisionLimits.from_values(self.store.values)
-        if running.execution.mode == "feedback" and self._sim_time():
+        if running.execution.mode in FEEDBACK_MODES and self._sim_time():
             # One command per sample: each from the sample of its release tick, however
             # late this node got to it (the result does not depend on the load).
             while (sample := running.stream.sample_needed(now_ns * 1e-9)) is not None:
@@ -433,9 +434,12 @@ class PlannerNode(Node):
         self._release(running, running.tick(now_ns * 1e-9, self._now(), limits))
 
     def _release(self, running: RunningThrow, tick: Tick) -> bool:
-        """Send ``tick``'s commands; end the throw if it says so. False once ended."""
+        """Send ``tick``'s commands and events; end the throw if it says so. False once
+        ended."""
         for command in tick.commands:
             self._send(command.stamp, command.p_ref, command.tau_m)
+        for event in tick.events:  # accepted re-plans: the monitor records them
+            self._pub_events.publish(event_msg(event))
         if tick.end:
             self._end_stream(running, tick.end, tick.reason)
             return False
@@ -454,6 +458,7 @@ class PlannerNode(Node):
             self._watchdog.cancel()
             self.destroy_timer(self._watchdog)
             self._watchdog = None
+        running.close()  # an mpc re-plan still running is dropped
         now = self._now()
         if event == "aborted":
             self._send(now, *SAFE_COMMAND)

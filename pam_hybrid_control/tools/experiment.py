@@ -6,7 +6,7 @@ mismatch. This runner starts the plant, planner and monitor as ``pam-hybrid
 demo`` does and throws, through the real nodes and their parameter services,
 every cell of the matrix
 
-    execution {feedforward, feedforward_scaled, feedback} x plant preset
+    execution {feedforward, feedforward_scaled, feedback, mpc} x plant preset
     {nominal, hardware_like} x cost mode {pressure, torque}
 
 (``--preset`` also takes ``mild``), ``trials`` times each (trial ``i`` runs with
@@ -59,7 +59,7 @@ from pam_hybrid_control.recording.files import atomic_write, atomic_write_with, 
 from pam_hybrid_control.recording.record import record_name
 from pam_hybrid_msgs_py.wire import PLANNER_NODE, PLANT_NODE, json_safe, to_json
 
-EXECUTIONS = ("feedforward", "feedforward_scaled", "feedback", "feedback_plain")
+EXECUTIONS = ("feedforward", "feedforward_scaled", "feedback", "feedback_plain", "mpc")
 DEFAULT_EXECUTIONS = ("feedforward", "feedforward_scaled", "feedback")
 PRESETS = MISMATCH_PRESETS
 DEFAULT_PRESETS = ("nominal", "hardware_like")
@@ -80,7 +80,8 @@ _EXECUTION_STATS = {"feedback_saturations": "saturations",
 # Per-throw numbers averaged over trials (nested: via/final errors).
 _NUMERIC = ("mean_abs_error_theta_rad", "max_abs_error_theta_rad", "sum_P_MPa",
             "sum_abs_tau_m_Nm", "saturations", "feedback_saturations", "stale_fallbacks",
-            "command_timeouts", "plan_cost", "realized_cost")
+            "command_timeouts", "plan_cost", "realized_cost", "mpc_replans", "mpc_accepted",
+            "mpc_solve_ms_median")
 _ERRORS = (("via_error", "theta"), ("via_error", "theta_dot"), ("final_error", "theta"),
            ("final_error", "theta_dot"))
 
@@ -195,10 +196,20 @@ def trial_result(mode: str, preset: str, execution: str, trial: int, seed: int,
     stats = summary.get("execution_stats") or finished.get("execution_stats") or {}
     for key, name in _EXECUTION_STATS.items():
         result[key] = stats.get(name)
+    mpc = stats.get("mpc")
+    if isinstance(mpc, dict):  # the re-plans: done, accepted, late, failed, rejected, times
+        result["mpc"] = mpc
+        result["mpc_replans"], result["mpc_accepted"] = mpc.get("replans"), mpc.get("accepted")
+        result["mpc_solve_ms_median"] = _milliseconds((mpc.get("solve_time_s") or {})
+                                                      .get("median"))
     result["record"] = record if record is not None else summary.get("record_path")
     result["targets"] = _targets(summary)
     result["plan_cost"] = answer.get("cost")
     return json_safe(result)
+
+
+def _milliseconds(seconds: Any) -> float | None:
+    return None if seconds is None else 1e3 * float(seconds)
 
 
 def refused_result(mode: str, preset: str, execution: str, trial: int, seed: int,
@@ -490,6 +501,12 @@ TABLE_COLUMNS = (
            short="stale\nticks"),
     Column("command_timeouts", "command timeouts", lambda r: r.get("command_timeouts"),
            _counter),
+    Column("mpc_accepted", "re-plans accepted", lambda r: r.get("mpc_accepted"), _counter,
+           short="re-plans\naccepted"),
+    Column("mpc_replans", "re-plans", lambda r: r.get("mpc_replans"), _counter,
+           short="re-plans"),
+    Column("mpc_solve_ms_median", "re-plan median [ms]", lambda r: r.get("mpc_solve_ms_median"),
+           _num(".1f"), short="re-plan\n[ms]"),
     Column("refused_trials", "refused", lambda r: r.get("refused_trials"), _counter),
     Column("complete", "complete", lambda r: r["complete"], lambda v: "yes" if v else "NO",
            short="done"),
@@ -631,7 +648,8 @@ def json_rows(rows: Sequence[dict[str, Any]]) -> str:
 # --------------------------------------------------------------------------------- figure
 
 EXECUTION_STYLES = {"feedforward": ("tab:blue", "-"), "feedforward_scaled": ("tab:green", "--"),
-                    "feedback": ("tab:purple", "-"), "feedback_plain": ("tab:orange", ":")}
+                    "feedback": ("tab:purple", "-"), "feedback_plain": ("tab:orange", ":"),
+                    "mpc": ("tab:red", "-")}
 
 
 def read_tracking_csv(path: str | os.PathLike[str]) -> dict[str, list[float]]:
