@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -181,16 +182,16 @@ class ArmEstimate:
                             force_scale=arm.force_scale * force)
 
 
-def solve_rest(spec: ThrowSpec, plan: ilqg.Solution, step: int, x_start: np.ndarray,
+def solve_rest(spec: ThrowSpec, warm_start: ilqg.Solution, step: int, x_start: np.ndarray,
                options: ilqg.Options, max_iterations: int, deadline: float | None = None,
                cancel: threading.Event | None = None) -> Replan:
     """Re-plan the throw ``spec`` from step ``step`` and state ``x_start`` (3,),
-    warm-started from ``plan`` (the full-horizon solution in force) shifted to ``step``;
+    warm-started from ``warm_start`` (the plan in force, already shifted to ``step``);
     at most ``max_iterations`` iterations and until ``deadline`` (time.monotonic())."""
     began = time.monotonic()
     rest = spec.shifted(step, x_start)
     solver = ilqg.Solver(make_problem(rest), options)
-    solver.start(warm_start=ilqg.shift(plan, step))
+    solver.start(warm_start=warm_start)
     warm_cost = solver.cost
     solution = solver.run(max_iterations=max_iterations, deadline=deadline, cancel=cancel)
     return Replan(step, solution, warm_cost, time.monotonic() - began)
@@ -246,14 +247,19 @@ class RecedingHorizon:
         j = min(max(j, 0), step)
         return self.controller.predict(x, j, step)
 
-    def solve(self, step: int, x_start: np.ndarray, deadline: float | None = None,
-              cancel: threading.Event | None = None) -> Replan:
-        """A re-plan from ``step`` (counts as started); safe to run in a worker thread
-        (it reads the plan in force, which only :meth:`install` changes, between the
-        re-plans it starts)."""
+    def request(self, step: int, x_start: np.ndarray) -> Callable[..., Replan]:
+        """A re-plan from ``step`` (counted as started), as a call ``(deadline=None,
+        cancel=None) -> Replan`` that may run in another thread: the model and the
+        warm start are taken now, so that what the stream does meanwhile (the estimate,
+        an install) cannot change it."""
         self.stats.started += 1
-        return solve_rest(self._model_spec(), self.plan, step, x_start, self.options,
-                          self.config.max_iterations, deadline, cancel)
+        spec, warm = self._model_spec(), ilqg.shift(self.plan, step)
+        options, budget = self.options, self.config.max_iterations
+
+        def run(deadline: float | None = None, cancel: threading.Event | None = None
+                ) -> Replan:
+            return solve_rest(spec, warm, step, x_start, options, budget, deadline, cancel)
+        return run
 
     def observe(self, step: int, x: np.ndarray) -> None:
         """A measured state x (3,) at ``step``, for the arm estimate (with the motor
@@ -367,7 +373,7 @@ class Replanner:
             return
         self._last_step = step
         deadline = None if self.hold else time.monotonic() + rh.config.deadline
-        self._running = (step, self._pool.submit(rh.solve, step, x_start, deadline,
+        self._running = (step, self._pool.submit(rh.request(step, x_start), deadline,
                                                  self._cancel))
 
     def close(self) -> None:
