@@ -1,0 +1,143 @@
+"""Receding-horizon execution without ROS: the schedule, the shift and warm start, the
+swap at a tick boundary, the online arm estimate, and whole throws on a mismatched
+plant (pam_hybrid_testing.closed_loop runs the plant and the planner's execution code
+tick by tick in one process, as lockstep does over DDS)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pam_hybrid_control.config.params import load_params
+from pam_hybrid_control.execution.controller import Controller, ExecutionConfig
+from pam_hybrid_control.execution.mpc import (
+    ArmEstimate,
+    MpcConfig,
+    RecedingHorizon,
+    Replan,
+)
+from pam_hybrid_control.model.integrators import rk4_step
+from pam_hybrid_control.solver import ilqg
+from pam_hybrid_control.throw.cold_start import plan_throw
+from pam_hybrid_sim.plant import Plant
+from pam_hybrid_testing.closed_loop import run_closed_loop
+
+PARAMS = load_params()
+
+
+@pytest.fixture(scope="module")
+def plan():
+    return plan_throw(PARAMS, "pressure")
+
+
+def horizon_for(plan, **config) -> RecedingHorizon:
+    values = dict(PARAMS.planner, **{"execution.mode": "mpc"})
+    data = plan.spec.data
+    controller = Controller(plan.x.copy(), plan.u.copy(), plan.gains.copy(), plan.spec.u_min,
+                            plan.spec.u_max, lambda x, u: rk4_step(x, u, data.dt, data.arm,
+                                                                   data.force),
+                            plan.period, ExecutionConfig.from_values(values))
+    mpc = dataclasses.replace(MpcConfig.from_values(values), **config)
+    options = ilqg.Options(max_iterations=mpc.max_iterations, tolerance=0.0,
+                           gradient_tolerance=0.0)
+    return RecedingHorizon(plan.spec, plan.solution, controller, options, mpc)
+
+
+def test_schedule_every_period_and_lookahead(plan) -> None:
+    rh = horizon_for(plan, rate_hz=25.0, deadline=0.02, min_steps=10)
+    assert (rh.every, rh.lookahead) == (10, 5)
+    assert rh.replan_step(0) is None  # step 10 is 10 ahead: later
+    assert rh.replan_step(5) == 10
+    assert rh.replan_step(6) == 10  # a late start still aims at the next boundary
+    assert rh.replan_step(6, last_step=10) is None  # ... once
+    assert rh.replan_step(15, last_step=10) == 20
+    assert rh.replan_step(735) == 740 and rh.replan_step(736, last_step=740) is None
+
+
+def test_replan_from_the_plan_itself_changes_nothing_and_costs_no_more(plan) -> None:
+    rh = horizon_for(plan, max_iterations=3)
+    step = 200
+    replan = rh.request(step, plan.x[step].copy())()
+    assert replan.problem == ""
+    assert replan.solution.u.shape == (plan.horizon - step, 2)
+    assert replan.solution.cost <= replan.warm_cost * (1 + 1e-9)
+    # From the plan's own state the warm start is the plan: the re-plan stays on it.
+    assert np.max(np.abs(replan.solution.x[:, 0] - plan.x[step:, 0])) < 5e-3
+
+
+def test_install_swaps_the_rest_at_a_tick_boundary_or_counts_it_late(plan) -> None:
+    rh = horizon_for(plan)
+    step = 300
+    x_off = plan.x[step] + np.array([0.02, 0.1, 0.0])  # the arm is off the plan
+    replan = rh.request(step, x_off)()
+    before = rh.plan.u.copy()
+    assert rh.install(replan, next_index=step + 1).startswith("late")
+    assert np.array_equal(rh.plan.u, before) and rh.stats.late == 1
+    assert rh.install(replan, next_index=step) == ""
+    assert np.array_equal(rh.plan.u[:step], before[:step])  # what was sent stays
+    assert np.array_equal(rh.plan.u[step:], replan.solution.u)
+    assert np.array_equal(rh.controller.u_plan[step:], replan.solution.u)  # streamed from here
+    assert rh.plan.x[step, 0] == pytest.approx(x_off[0])
+    assert rh.stats.accepted == 1 and rh.accepted_steps == [step]
+
+
+def test_a_worse_or_failed_replan_leaves_the_plan_in_force(plan) -> None:
+    rh = horizon_for(plan)
+    replan = rh.request(100, plan.x[100].copy())()
+    worse = Replan(100, dataclasses.replace(replan.solution, cost=replan.warm_cost * 2),
+                   replan.warm_cost, 0.001)
+    failed = Replan(100, dataclasses.replace(replan.solution, cost=np.inf, status="failed",
+                                             reason="initial rollout is not finite"),
+                    replan.warm_cost, 0.001)
+    before = rh.plan.u.copy()
+    assert rh.install(worse, 100).startswith("rejected")
+    assert rh.install(failed, 100).startswith("failed")
+    assert np.array_equal(rh.plan.u, before)
+    assert (rh.stats.rejected, rh.stats.failed, rh.stats.accepted) == (1, 1, 0)
+
+
+def test_the_arm_estimate_recovers_inertia_friction_and_force_scale(plan) -> None:
+    """From the plant's own samples of a feed-forward throw on a mismatched arm."""
+    plant_section = dict(PARAMS.plant, **{"mismatch.preset": "custom",
+                                          "mismatch.inertia_scale": 1.15,
+                                          "mismatch.friction_scale": 1.4,
+                                          "mismatch.force_scale": 0.9,
+                                          "mismatch.pressure_noise_pa": 2000.0})
+    plant = Plant.from_params(PARAMS.with_section("pam_plant", plant_section))
+    estimate = ArmEstimate(plan.spec.data.arm, plan.period)
+    t0 = plant.time_ns
+    for k in range(plan.horizon):
+        stamp = t0 + k * plant.config.period_ns
+        plant.command_pressure(None, plan.u[k, 0], stamp_ns=stamp)
+        plant.command_torque(None, plan.u[k, 1], stamp_ns=stamp)
+        sample = plant.settle()
+        estimate.add(k, np.array([sample.theta, sample.theta_dot, sample.pressure]),
+                     plan.u[k, 1])
+        plant.tick()
+    inertia, force, friction = estimate.relative()
+    assert estimate.samples > 600
+    assert inertia == pytest.approx(1.15, abs=0.02)
+    assert friction == pytest.approx(1.4, abs=0.05)
+    assert force == pytest.approx(0.9, abs=0.02)
+
+
+@pytest.mark.parametrize("mode", ["pressure"])
+def test_mpc_reaches_the_targets_on_the_mild_plant_where_feedback_misses(mode: str) -> None:
+    """Issue 12's mild targets (via 10 mrad / 0.1 rad/s, final 15 mrad / 0.3 rad/s,
+    sum P within 1.5 x the plan's), deterministic, with every re-plan accepted."""
+    plan = plan_throw(PARAMS, mode)
+    mpc = run_closed_loop(PARAMS, plan, {"execution.mode": "mpc"}, "mild")
+    again = run_closed_loop(PARAMS, plan, {"execution.mode": "mpc"}, "mild")
+    feedback = run_closed_loop(PARAMS, plan, {"execution.mode": "feedback"}, "mild")
+    errors = mpc.errors(plan)
+    assert abs(errors["via_theta"]) <= 0.010 and abs(errors["via_theta_dot"]) <= 0.1
+    assert abs(errors["final_theta"]) <= 0.015 and abs(errors["final_theta_dot"]) <= 0.3
+    assert mpc.states[:-1, 2].sum() <= 1.5 * plan.x[:-1, 2].sum()
+    assert abs(feedback.errors(plan)["via_theta"]) > 0.03  # what mpc is for
+    stats = mpc.end_event["execution_stats"]["mpc"]
+    assert stats["replans"] >= 70 and stats["accepted"] == stats["replans"]
+    assert stats["late"] == stats["failed"] == stats["rejected"] == 0
+    assert np.array_equal(mpc.states, again.states)  # re-plans in a thread, same throw
+    assert mpc.end_event["event"] == "finished"
