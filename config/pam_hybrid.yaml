@@ -102,7 +102,7 @@ pam_planner:
         w_motor: 1.0               # 1/(N^2 m^2 s)
       mpc:                         # execution.mode mpc: shrinking-horizon re-plans from the measured state
         rate_hz: 25.0              # re-plans per second of throw time
-        max_iterations: 5          # iLQG iterations per re-plan (warm-started)
+        max_iterations: 10         # iLQG iterations per re-plan (warm-started; 5 missed the torque-mode mild release by 24 mrad)
         deadline: 0.02             # s of wall time per re-plan; its commands apply from this far ahead (whole periods)
         min_steps: 10              # no re-plan for fewer remaining steps
         estimate: true             # re-plan with inertia, friction and force scale fitted online to the measured motion

@@ -47,6 +47,23 @@ from pam_hybrid_control.throw.problem import ThrowSpec, make_problem
 # residual per unit of relative parameter change, and its bounds (x the model's value).
 PRIOR_SAMPLES, PRIOR_TORQUE = 25.0, 0.05
 ESTIMATE_BOUNDS = (0.5, 2.0)
+# Weight of a new pressure measurement in the filtered pressure (a correction time of
+# 1 / gain periods, 0.2 s). On `mild` (2 kPa of noise) the fitted force scale was 0.76
+# from the raw pressure, 0.87 at gain 0.1, 0.93 at 0.03, 0.94 at 0.01 (truth 0.95).
+PRESSURE_GAIN = 0.02
+# Periods whose mean muscle torque lies in (0, this) [N m] are left out of the fit: at
+# the dead zone's edge (where the pressure plan holds the valve ready) a little noise on
+# the pressure switches the modelled torque on and off while the real one stays off.
+# Periods across the edge (the torque on at one end, off at the other) are left out too:
+# one RK4 step does not resolve the clamp's kink (a 2 % force error at the nominal
+# throw's final vent, which cost it 47 % of its J).
+EDGE_TORQUE = 1.0
+# A fitted scale is used only if it lies this many standard errors and this far
+# (relative) from 1: the nominal plant's fit is off by 5e-4 in force (the filtered
+# pressure), and re-planning with that cost its throw 40 % of J (the final velocity).
+SIGNIFICANCE, DEADBAND = 3.0, 0.01
+STEP = 1e-4  # relative step of the fit's finite differences
+RECENTER = 25  # samples between re-linearisations of the fit
 # A re-plan's cost may exceed the warm start's by this relative margin (rounding) and
 # still count as no worse.
 COST_SLACK = 1e-9
@@ -132,51 +149,117 @@ class ArmEstimate:
     model's ``arm``, from consecutive measured samples (pure, O(1) per sample).
 
     The equation of motion ``I a = s tau_p(P, theta) + tau_m - b theta_dot - c(theta_dot)
-    + g sin(theta)`` is linear in (I, s, b): each period gives one row, with ``a`` the
-    mean acceleration over it and the other terms at its mid-point. The prior pulls the
-    estimate towards the model (PRIOR_SAMPLES, PRIOR_TORQUE) and it is bounded to
-    ESTIMATE_BOUNDS times the model's values.
+    + g sin(theta)`` holds (I, s, b) almost linearly over one period. Each period gives
+    one row of the linear regression of the relative deviations d (I = (1 + d_I)
+    I_model, ...): the measured velocity at its end minus the model's own step from the
+    measured state at its start, against that step's sensitivities to d (finite
+    differences), in N m. The prior pulls d towards 0 (PRIOR_SAMPLES, PRIOR_TORQUE); the
+    scales are bounded to ESTIMATE_BOUNDS.
+
+    The muscle torque comes from a filtered pressure (the valve lag's prediction from
+    P_ref, pulled towards each measurement by PRESSURE_GAIN): the fit is very
+    sensitive to the pressure's noise (see PRESSURE_GAIN); periods at the dead zone's
+    edge (0 < tau_p < EDGE_TORQUE) are left out.
     """
 
     def __init__(self, arm: ArmModel, period: float) -> None:
         self.arm, self.period = arm, period
         self._law = plant_force_law(arm)
-        weight = PRIOR_SAMPLES * PRIOR_TORQUE ** 2
-        self._normal = np.eye(3) * weight
-        self._rhs = np.ones(3) * weight  # prior: every relative parameter 1
+        # The fit is of the relative deviations d (scale = 1 + d); the prior: d = 0.
+        self._normal = np.eye(3) * PRIOR_SAMPLES * PRIOR_TORQUE ** 2
+        self._rhs = np.zeros(3)
+        self._target_squares = 0.0
+        self._linearisation = self._linearised(np.zeros(3))
         self.samples = 0
-        self._last: tuple[int, np.ndarray, float] | None = None
+        self._last: tuple[int, np.ndarray, tuple[float, float]] | None = None
 
-    def add(self, step: int, x: np.ndarray, tau_m: float) -> None:
-        """The measured state x (3,) at ``step`` and the motor torque [N m] applied from
-        it on; a row is added when the previous step's sample is known."""
-        x = np.asarray(x, float)
-        last, self._last = self._last, (step, x.copy(), float(tau_m))
-        if last is None or last[0] != step - 1 or not np.all(np.isfinite(x)):
+    def add(self, step: int, x: np.ndarray, u: np.ndarray) -> None:
+        """The measured state x (3,) at ``step`` and the command u = (P_ref [MPa], tau_m
+        [N m]) applied from it on; a row is added when the previous step's sample is
+        known."""
+        x = np.array(x, float)
+        if not np.all(np.isfinite(x)):
+            self._last = None
             return
-        arm, (_, x0, tau0) = self.arm, last
+        last = self._last
+        if last is not None and last[0] == step - 1:
+            x[2] = self._filtered_pressure(last, x[2])
+            self._add_row(last, x)
+        self._last = (step, x, (float(u[0]), float(u[1])))
+
+    def _filtered_pressure(self, last: tuple[int, np.ndarray, tuple[float, float]],
+                           measured: float) -> float:
+        _, x0, (p_ref, _) = last
+        arm = self.arm
+        t_c = arm.tau_fill if p_ref > x0[2] else arm.tau_vent
+        predicted = p_ref + (x0[2] - p_ref) * math.exp(-self.period / t_c)
+        return predicted + PRESSURE_GAIN * (measured - predicted)
+
+    def _add_row(self, last: tuple[int, np.ndarray, tuple[float, float]],
+                 x: np.ndarray) -> None:
+        arm, (_, x0, u0) = self.arm, last
         lower, upper = arm.theta_lower, arm.theta_upper
         if not (lower <= x0[0] <= upper and lower <= x[0] <= upper):
             return  # at a hard stop the equation of motion does not hold
-        accel = (x[1] - x0[1]) / self.period
-        mid = 0.5 * (x0 + x)
-        tau_p = 0.5 * (pam_torque(x0[2], x0[0], arm, self._law)[0]
-                       + pam_torque(x[2], x[0], arm, self._law)[0])
-        coulomb = arm.coulomb_friction * math.tanh(mid[1] / 0.01) if arm.coulomb_friction \
-            else 0.0
-        row = np.array([arm.inertia * accel, -tau_p, arm.friction * mid[1]])
-        target = tau0 - coulomb + arm.gravity_torque * math.sin(mid[0])
+        tau_p0 = pam_torque(x0[2], x0[0], arm, self._law)[0]
+        tau_p1 = pam_torque(x[2], x[0], arm, self._law)[0]
+        if 0.0 < 0.5 * (tau_p0 + tau_p1) < EDGE_TORQUE or (tau_p0 > 0.0) != (tau_p1 > 0.0):
+            return  # at the dead zone's edge, or across it (the clamp's kink)
+        # The model's own step from x0 and its sensitivity to each relative deviation
+        # (finite differences of the same step): the discretisation cancels, so a right
+        # model fits exactly (d = 0).
+        u = np.array(u0)
+        center, varied = self._linearisation
+        velocity = rk4_step(x0, u, self.period, varied[0], self._law)[1]
+        row = np.empty(3)
+        for i in range(3):
+            row[i] = (rk4_step(x0, u, self.period, varied[i + 1], self._law)[1]
+                      - velocity) / STEP
+        scale = arm.inertia / self.period  # rows and residual in N m
+        row *= scale
+        # Linearised about the current estimate (Gauss-Newton, re-centred every
+        # RECENTER samples): the step is not linear in the inertia.
+        residual = scale * (x[1] - velocity) + row @ center
         self._normal += np.outer(row, row)
-        self._rhs += row * target
+        self._rhs += row * residual
+        self._target_squares += residual * residual
         self.samples += 1
+        if self.samples % RECENTER == 0:
+            self._linearisation = self._linearised(self.relative() - 1.0)
+
+    def _linearised(self, d: np.ndarray) -> tuple[np.ndarray, tuple[ArmModel, ...]]:
+        """The arm at deviations d, and with each deviation raised by STEP."""
+        def arm_at(d_i: float, d_s: float, d_b: float) -> ArmModel:
+            arm = self.arm
+            return arm._replace(inertia=arm.inertia * (1 + d_i),
+                                force_scale=arm.force_scale * (1 + d_s),
+                                friction=arm.friction * (1 + d_b))
+        arms = [arm_at(*d)]
+        for i in range(3):
+            raised = d.copy()
+            raised[i] += STEP
+            arms.append(arm_at(*raised))
+        return d.copy(), tuple(arms)
 
     def relative(self) -> np.ndarray:
         """(inertia, force, friction) scales against the model's, bounded."""
-        return np.clip(np.linalg.solve(self._normal, self._rhs), *ESTIMATE_BOUNDS)
+        return np.clip(1.0 + np.linalg.solve(self._normal, self._rhs), *ESTIMATE_BOUNDS)
+
+    def significant(self) -> np.ndarray:
+        """:meth:`relative`, with each scale that lies within SIGNIFICANCE standard
+        errors or DEADBAND of the model's (1) set to 1: a model that is right stays as
+        it is."""
+        d = np.linalg.solve(self._normal, self._rhs)
+        dof = max(self.samples - 3, 1)
+        residual = self._target_squares - 2.0 * d @ self._rhs + d @ self._normal @ d
+        std = np.sqrt(max(residual, 0.0) / dof * np.diag(np.linalg.inv(self._normal)))
+        keep = np.abs(d) > np.maximum(SIGNIFICANCE * std, DEADBAND)
+        return np.where(keep, np.clip(1.0 + d, *ESTIMATE_BOUNDS), 1.0)
 
     def model(self) -> ArmModel:
-        """The model's arm with the estimated inertia, friction and force scale."""
-        inertia, force, friction = self.relative()
+        """The model's arm with the significantly estimated inertia, friction and force
+        scale (see :meth:`significant`)."""
+        inertia, force, friction = self.significant()
         arm = self.arm
         return arm._replace(inertia=arm.inertia * inertia, friction=arm.friction * friction,
                             force_scale=arm.force_scale * force)
@@ -266,7 +349,7 @@ class RecedingHorizon:
         command sent for that step). Call from the stream, in step order."""
         if not self.config.estimate or not 0 <= step < self.horizon:
             return
-        self.estimate.add(step, x, float(self.controller.sent[step][1]))
+        self.estimate.add(step, x, self.controller.sent[step])
         if self.estimate.samples >= self.config.estimate_after:
             arm = self.estimate.model()
             data = self.spec.data
