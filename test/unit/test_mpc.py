@@ -123,7 +123,7 @@ def test_the_arm_estimate_recovers_inertia_friction_and_force_scale(plan) -> Non
     assert force == pytest.approx(0.9, abs=0.03)  # 0.92: the filtered pressure lags a little
 
 
-@pytest.mark.parametrize("mode", ["pressure"])
+@pytest.mark.parametrize("mode", ["pressure", "torque"])
 def test_mpc_reaches_the_targets_on_the_mild_plant_where_feedback_misses(mode: str) -> None:
     """Issue 12's mild targets (via 10 mrad / 0.1 rad/s, final 15 mrad / 0.3 rad/s,
     sum P within 1.5 x the plan's), deterministic, with every re-plan accepted."""
@@ -135,7 +135,8 @@ def test_mpc_reaches_the_targets_on_the_mild_plant_where_feedback_misses(mode: s
     assert abs(errors["via_theta"]) <= 0.010 and abs(errors["via_theta_dot"]) <= 0.1
     assert abs(errors["final_theta"]) <= 0.015 and abs(errors["final_theta_dot"]) <= 0.3
     assert mpc.states[:-1, 2].sum() <= 1.5 * plan.x[:-1, 2].sum()
-    assert abs(feedback.errors(plan)["via_theta"]) > 0.03  # what mpc is for
+    missed = feedback.errors(plan)  # what mpc is for: feedback misses (mild, 13-45 mrad)
+    assert abs(missed["via_theta"]) > max(0.01, 3 * abs(errors["via_theta"]))
     stats = mpc.end_event["execution_stats"]["mpc"]
     assert stats["replans"] >= 70 and stats["accepted"] == stats["replans"]
     assert stats["late"] == stats["failed"] == stats["rejected"] == 0
