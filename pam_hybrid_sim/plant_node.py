@@ -164,6 +164,11 @@ class PlantNode(Node):
     def plant(self) -> Plant:
         return self._plant
 
+    def stop_summary(self) -> str:
+        """What :func:`run_node` logs after "pam_plant stopped"."""
+        return (f"after {self._plant.counters.ticks} ticks (plant time "
+                f"{self._plant.time:.3f} s)")
+
     def _wall_ns(self) -> int:
         return self._wall.now().nanoseconds
 

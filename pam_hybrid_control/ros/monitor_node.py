@@ -172,6 +172,7 @@ class MonitorNode(Node):
         data_group = MutuallyExclusiveCallbackGroup()
         self._last_summary: dict[str, Any] | None = None
         self._record_error_logged = False
+        self._records_written = 0  # by the writer thread; read once it has ended
         self._jobs: queue.Queue[ClosedThrow | None] = queue.Queue()
         self._error_pub = self.create_publisher(TRACKING_ERROR.type, TRACKING_ERROR.name,
                                                 TRACKING_ERROR.qos)
@@ -304,6 +305,7 @@ class MonitorNode(Node):
         if path is not None:
             summary = dict(record.written_summary or summary)
             self.get_logger().info(f"record written: {path}")
+            self._records_written += 1
         else:
             summary = dict(summary, record_path=None, record_error=record.error)
         with self._lock:
@@ -345,8 +347,10 @@ class MonitorNode(Node):
             self.get_logger().warning(
                 f"monitor stopped with a record still being written (not done in "
                 f"{WRITER_JOIN_TIMEOUT:g} s); records in {self._record_dir()}")
-        else:
-            self.get_logger().info(f"monitor stopped; records in {self._record_dir()}")
+
+    def stop_summary(self) -> str:
+        """What :func:`run_node` logs after "pam_monitor stopped"."""
+        return f"after {self._records_written} records; records in {self._record_dir()}"
 
     @property
     def last_summary(self) -> dict[str, Any] | None:

@@ -115,6 +115,7 @@ class PlannerNode(Node):
         self._measured = LatestMeasurement()
         self._cache = PlanCache()
         self._throw: RunningThrow | None = None
+        self._throws_streamed = 0
         self._stream_timer = None
         self._plant_status: dict[str, str] | None = None  # the plant's latest diagnostics
         # The first plant status naming a plan window: (window_start_ns, stamp_ns), set by
@@ -372,6 +373,7 @@ class PlannerNode(Node):
 
     def _begin_stream(self, running: RunningThrow) -> None:
         self._throw = running
+        self._throws_streamed += 1
         self._activity.executing()
         # On sim time each /clock drives the stream (_on_clock): a timer on the ROS clock
         # fires at its own phase, which may lie just after a tick; a lockstep plant holding
@@ -487,6 +489,10 @@ class PlannerNode(Node):
         if running is not None:
             self._end_stream(running, "aborted", SHUTDOWN_REASON)
         self._worker.shutdown(wait=False, cancel_futures=True)
+
+    def stop_summary(self) -> str:
+        """What :func:`run_node` logs after "pam_planner stopped"."""
+        return f"after {self._throws_streamed} throws streamed"
 
     def _close_handback(self) -> None:
         with self._handback_lock:

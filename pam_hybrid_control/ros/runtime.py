@@ -42,7 +42,9 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
     the arguments or parameters are bad (no traceback). ``name`` is used in the
     message when the node could not even be created (default: the factory's
     ``NODE_NAME`` attribute or its name). A node may define ``close()``: it is
-    called before the node is destroyed.
+    called before the node is destroyed. Every node that was built logs one line
+    when it stops, ``<node> stopped``, followed by its ``stop_summary()`` if it has one
+    (e.g. ``pam_plant stopped after 1250 ticks``).
     """
     label = name or getattr(node_factory, "NODE_NAME", None) or getattr(
         node_factory, "__name__", "node")
@@ -88,11 +90,19 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
         if executor is not None:
             executor.shutdown(timeout_sec=EXECUTOR_SHUTDOWN_TIMEOUT)
         if node is not None:
+            node.get_logger().info(stop_line(node))
             node.destroy_node()
         rclpy.try_shutdown()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     raise SystemExit(code)
+
+
+def stop_line(node: Node) -> str:
+    """The line a node logs as it stops: its name and its ``stop_summary()`` if any."""
+    summary = getattr(node, "stop_summary", None)
+    text = summary() if callable(summary) else ""
+    return f"{node.get_name()} stopped" + (f" {text}" if text else "")
 
 
 def _fail(label: str, reason: str) -> NoReturn:

@@ -265,7 +265,8 @@ def test_a_throw_is_tracked_summarised_and_recorded(ros_client, node_process, tm
     assert typed.header.stamp.sec + typed.header.stamp.nanosec * 1e-9 == pytest.approx(start)
 
     assert monitor.stop() == 0
-    assert f"monitor stopped; records in {root.resolve()}" in monitor.log_text()
+    assert f"pam_monitor stopped after 1 records; records in {root.resolve()}" \
+        in monitor.log_text()
 
 
 @pytest.fixture

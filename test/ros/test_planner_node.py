@@ -58,6 +58,7 @@ def test_a_stop_signal_while_planning_stops_the_solve_and_the_process_cleanly(
     assert planner.wait(EXIT_TIMEOUT) == 0
     log = planner.log_text()
     assert "Traceback" not in log and "Exception" not in log, log[-3000:]
+    assert "pam_planner stopped after 0 throws streamed" in log, log[-3000:]
 
 
 def test_a_stop_signal_while_planning_answers_the_pending_call(tmp_path, node_process,

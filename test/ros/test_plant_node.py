@@ -7,7 +7,9 @@ import dataclasses
 import errno
 import math
 import os
+import re
 import resource
+import signal
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -262,10 +264,14 @@ def test_the_plant_locks_its_memory_on_request_only(
     assert _locked_kb(plant) == 0
 
 
-def test_sigterm_stops_the_node_cleanly(plant: NodeProcess) -> None:
-    assert plant.stop() == 0
+def test_sigint_stops_the_node_cleanly_and_says_so(plant: NodeProcess) -> None:
+    assert plant.proc is not None
+    plant.proc.send_signal(signal.SIGINT)
+    assert plant.wait() == 0
     log = plant.log_text()
     assert "Traceback" not in log and "never retrieved" not in log
+    assert re.search(r"pam_plant stopped after [1-9]\d* ticks \(plant time \d+\.\d{3} s\)",
+                     log), log[-2000:]
 
 
 # ------------------------------------------------------------------------------- lockstep
