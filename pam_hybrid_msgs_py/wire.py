@@ -14,7 +14,7 @@ from typing import Any
 __all__ = [
     "PACKAGE", "PLANNER_NODE", "PLANT_NODE", "MONITOR_NODE", "NODE_NAMES", "JOINT_NAME",
     "PAM_CHANNELS", "PA_PER_MPA", "pa_from_mpa", "mpa_from_pa", "STAMP_TOLERANCE_NS",
-    "command_due", "json_safe", "to_json",
+    "command_due", "json_safe", "to_json", "PROGRESS_EVENT", "CANCELLED",
 ]
 
 PACKAGE = "pam_hybrid"
@@ -27,6 +27,11 @@ JOINT_NAME = "pam_joint"
 PAM_CHANNELS = ("pam_pressure", "pam_pressure_command", "pam_torque")
 
 PA_PER_MPA = 1.0e6
+
+# plan/events: the event of a solve under way (no throw id yet), and the reason of a
+# throw stopped by the planner's ~/cancel (an "aborted" event's reason, the answer).
+PROGRESS_EVENT = "progress"
+CANCELLED = "cancelled"
 
 # A command stamped t applies at the first plant tick at or after t. Stamps travel as
 # float seconds in some places (plans, tests), so a stamp up to this much after a tick

@@ -18,6 +18,8 @@ unless named ``_ns``; a received message's ``received_ns`` is on that clock too.
   throw that was over before the monitor heard of it. A clock at 0 is not set yet (a
   ROS clock on sim time before its first ``/clock``): a started event heard then waits,
   and is judged once the clock is set.
+- **Progress.** The planner's ``progress`` events (a solve under way, no throw id) are
+  ignored: they open, close and join no record.
 - **Superseded.** A started event while a throw is open closes that one as aborted.
 - **Closing.** ``finished``: once the last plan step has a sample and, if the plant
   reports diagnostics, one stamped at or after the horizon is in (so that the counters
@@ -57,7 +59,7 @@ from pam_hybrid_control.analysis.tracking import (
     same_step,
 )
 from pam_hybrid_control.recording.record import ThrowRecord
-from pam_hybrid_msgs_py.wire import PAM_CHANNELS, mpa_from_pa
+from pam_hybrid_msgs_py.wire import PAM_CHANNELS, PROGRESS_EVENT, mpa_from_pa
 
 __all__ = ["Role", "Received", "MalformedMessage", "UndecodableMessage", "ClosedThrow",
            "ThrowLifecycle", "PLAN_WAIT", "FLUSH_PERIOD", "WARNING_INTERVAL",
@@ -401,6 +403,8 @@ class ThrowLifecycle:
                 self._take(item, now)
             return
         kind, throw_id = event.get("event"), str(event.get("throw_id"))
+        if kind == PROGRESS_EVENT:
+            return
         throw = self._throw
         if kind == "started":
             self._on_started(item, event, throw_id, now)

@@ -31,6 +31,7 @@ from rclpy.task import Future
 from pam_hybrid_control.config import params as P
 from pam_hybrid_control.execution.controller import SAFE_COMMAND
 from pam_hybrid_control.execution.measurement import LatestMeasurement
+from pam_hybrid_control.execution.progress import PlanningProgress
 from pam_hybrid_control.execution.request import (
     PlanCache,
     PlannerActivity,
@@ -78,8 +79,6 @@ from pam_hybrid_msgs_py import (
 
 # Bound on the measurements taken per topic before a stream tick judges them.
 MEASUREMENT_DEPTH = 1000
-# Progress of a long solve is logged at most this often [s].
-PROGRESS_INTERVAL = 2.0
 # How long close() lets a pending request be answered before the node goes [s]: the
 # solve stops within one iteration once cancelled (milliseconds).
 ANSWER_TIMEOUT = 0.5
@@ -257,8 +256,12 @@ class PlannerNode(Node):
         if plan is not None:
             self.get_logger().info("parameters unchanged since the last plan: reusing it")
         else:
-            plan = await self._in_worker(plan_throw, params, mode, self._progress_logger(),
+            progress = PlanningProgress(lambda e: self._pub_events.publish(event_msg(e)),
+                                        self.get_logger().info)
+            plan = await self._in_worker(plan_throw, params, mode, progress,
                                          cancel=self._stopping)
+            for line in progress.family_lines(plan):
+                self.get_logger().info(line)
         summary = plan.summary()
         if self._stopping.is_set():
             return False, refused_answer(f"{SHUTDOWN_REASON}: planning stopped "
@@ -283,17 +286,6 @@ class PlannerNode(Node):
                                f"{running.execution.mode}, streaming from t = {start:.3f}")
         return True, accepted_answer(summary, running.throw_id, start, running.execution.mode,
                                      cached)
-
-    def _progress_logger(self) -> Any:
-        """A progress callback of plan_throw that logs every PROGRESS_INTERVAL s."""
-        last_log = [time.monotonic()]
-
-        def progress(stage: str, iteration: int, cost: float) -> None:
-            if time.monotonic() - last_log[0] > PROGRESS_INTERVAL:
-                last_log[0] = time.monotonic()
-                self.get_logger().info(f"  {stage}: iteration {iteration}, J = {cost:.4f}")
-
-        return progress
 
     # -- publishing and streaming ---------------------------------------------
 

@@ -20,14 +20,13 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
-from pam_hybrid_msgs_py.wire import PLANNER_NODE
+from pam_hybrid_msgs_py.wire import PLANNER_NODE, PROGRESS_EVENT
 
 CLIENT_NODE = "pam_hybrid_client"
 START_ATTEMPTS = 3  # reset + plan_throw tries when the planner refuses the start state
 POLL_INTERVAL = 0.2  # s, between two looks at the monitor's summary while a throw runs
 CALL_TIMEOUT = 30.0  # s, for the quick services (reset, last_summary, parameters)
 CANCEL_TIMEOUT = 5.0  # s, to find the planner's cancel service and hear its answer
-PROGRESS_EVENT = "progress"  # the planner's progress while it plans, on plan/events
 
 
 class RosArgumentError(ValueError):

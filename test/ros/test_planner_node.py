@@ -1,8 +1,9 @@
-"""The planner node's own process: a stop signal while it plans.
+"""The planner node's own process: its progress while it plans, and a stop signal then.
 
-SIGTERM or SIGINT during a long solve must stop the solve at once, answer the pending
-``plan_throw`` call with success=false and the reason, and end the process cleanly
-(exit code 0, no traceback), instead of finishing the solve first.
+A solve reports its progress on plan/events before the throw starts. SIGTERM or SIGINT
+during a long solve must stop the solve at once, answer the pending ``plan_throw`` call
+with success=false and the reason, and end the process cleanly (exit code 0, no
+traceback), instead of finishing the solve first.
 """
 
 import json
@@ -11,7 +12,9 @@ import signal
 import pytest
 import yaml
 
-from pam_hybrid_msgs_py import JOINT_STATES, PLAN_THROW, RESET
+from pam_hybrid_control.config.params import load_params
+from pam_hybrid_msgs_py import JOINT_STATES, PLAN_EVENTS, PLAN_THROW, RESET, parse_event
+from pam_hybrid_testing.cluster import FAST_PLANNER, PLAN_TIMEOUT
 
 # A torque-mode solve that only ends when it runs out of descent: tolerances far below
 # what the default plans stop at, so the request is still planning when the signal comes
@@ -31,17 +34,55 @@ def overlay(folder, node, values):
     return ["--params-file", str(path)]
 
 
+def at_rest(ros_client, plant, planner):
+    """Wait for both services, reset the arm and wait until it rests; the plan_throw
+    client."""
+    ros_client.wait_for_service(RESET, timeout=120.0, process=plant)
+    proxy = ros_client.wait_for_service(PLAN_THROW, timeout=120.0, process=planner)
+    assert ros_client.call(RESET).success
+    ros_client.wait_until(lambda: ros_client.newest(JOINT_STATES).velocity[0] == 0.0, 10.0,
+                          "the arm at rest after reset")
+    return proxy
+
+
+def test_a_torque_plan_reports_its_progress_before_the_throw_starts(tmp_path, node_process,
+                                                                    ros_client):
+    events = ros_client.subscribe(PLAN_EVENTS)
+    plant = node_process("pam_hybrid_sim.plant_node")
+    planner = node_process("pam_hybrid_control.ros.planner_node", ros_args=overlay(
+        tmp_path, "pam_planner", {**FAST_PLANNER, "task.mode": "torque", "use_sim_time": True}))
+    at_rest(ros_client, plant, planner)
+    mark = events.total
+    response = ros_client.call(PLAN_THROW, timeout=PLAN_TIMEOUT, process=planner)
+    assert response.success, response.message
+    throw_id = json.loads(response.message)["throw_id"]
+
+    def heard():
+        return [parse_event(m) for m in events.since(mark)]
+
+    ros_client.wait_until(lambda: any(e["event"] == "started" for e in heard()), 30.0,
+                          "the started event", planner)
+    got = heard()
+    before = got[:[e["event"] for e in got].index("started")]
+    assert before and {e["event"] for e in before} == {"progress"}
+    assert {e["throw_id"] for e in before} == {""}
+    starts = set(load_params().planner["solver.starts.torque"])
+    assert {e["start"] for e in before} <= starts
+    elapsed = [e["elapsed_s"] for e in before]
+    assert elapsed == sorted(elapsed) and all(isinstance(e["iteration"], int) for e in before)
+    assert got[len(before)]["throw_id"] == throw_id
+    log = planner.log_text()
+    for family in starts:  # one summary line per start family
+        assert log.count(f"start {family}: ") == 1, log[-3000:]
+
+
 def planning(tmp_path, node_process, ros_client):
     """Plant and planner running, a plan_throw call pending on an endless solve under way;
     the planner process and the call's future."""
     plant = node_process("pam_hybrid_sim.plant_node")
     planner = node_process("pam_hybrid_control.ros.planner_node",
                            ros_args=overlay(tmp_path, "pam_planner", ENDLESS_PLANNER))
-    ros_client.wait_for_service(RESET, timeout=120.0, process=plant)
-    proxy = ros_client.wait_for_service(PLAN_THROW, timeout=120.0, process=planner)
-    assert ros_client.call(RESET).success
-    ros_client.wait_until(lambda: ros_client.newest(JOINT_STATES).velocity[0] == 0.0, 10.0,
-                          "the arm at rest after reset")
+    proxy = at_rest(ros_client, plant, planner)
     answer = proxy.call_async(PLAN_THROW.type.Request())
     # The solve logs its progress every 2 s: it is under way.
     ros_client.wait_until(lambda: ": iteration " in planner.log_text(), 120.0,

@@ -249,6 +249,27 @@ def test_a_new_throw_supersedes_the_open_one():
     assert monitor.lifecycle.open_throw_id == "t2" and len(monitor.records) == 2
 
 
+def test_progress_events_open_close_and_join_no_record():
+    monitor = Monitor()
+    progress = {"event": "progress", "throw_id": "", "stage": "motor_only",
+                "start": "motor_only", "iteration": 3, "cost": 9.1, "elapsed_s": 0.5}
+    monitor.send(Role.PLAN_EVENTS, progress, START - 0.5, "progress:idle")
+    monitor.plan(START - 0.2)
+    monitor.event("started", START - 0.1)
+    assert monitor.records[0].labels == ["reference:t1", "pam:t1", "started:t1"]
+    for k in range(N + 1):
+        monitor.joint(k, START + k * PERIOD)
+        monitor.send(Role.PLAN_EVENTS, dict(progress, iteration=k), START + k * PERIOD,
+                     f"progress:{k}")
+    monitor.lifecycle.on_timer(END + 1.0)
+    assert monitor.lifecycle.open_throw_id == "t1" and not monitor.closed  # no finished yet
+    assert not [label for label in monitor.records[0].labels if label.startswith("progress")]
+    monitor.event("finished", END + 1.0)
+    monitor.lifecycle.on_timer(END + 1.2)
+    summary, = monitor.summaries()
+    assert summary["end_reason"] == "finished" and len(monitor.records) == 1
+
+
 def test_replayed_started_events_of_handled_throws_are_ignored():
     monitor = Monitor()
     monitor.run_throw(START)
