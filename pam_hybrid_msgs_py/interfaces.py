@@ -25,8 +25,8 @@ __all__ = [
     "PACKAGE", "PLANNER_NODE", "PLANT_NODE", "MONITOR_NODE", "JOINT_NAME",
     "PAM_CHANNELS", "Topic", "Service", "JOINT_STATES", "PAM_PRESSURE",
     "PRESSURE_COMMAND", "MOTOR_COMMAND", "PLAN_REFERENCE", "PLAN_PAM", "PLAN_EVENTS",
-    "TRACKING_ERROR", "TRACKING_SUMMARY", "DIAGNOSTICS", "CLOCK", "PLAN_THROW", "RESET",
-    "LAST_SUMMARY", "parameter_service", "STREAM_QOS", "CLOCK_QOS",
+    "TRACKING_ERROR", "TRACKING_SUMMARY", "DIAGNOSTICS", "CLOCK", "PLAN_THROW", "CANCEL",
+    "RESET", "LAST_SUMMARY", "parameter_service", "STREAM_QOS", "CLOCK_QOS",
     "PLAN_QOS", "EVENT_QOS", "SERVICE_QOS", "RECORDER_DEPTH", "recorder_qos", "TOPICS",
     "MessageError", "pa_from_mpa",
     "mpa_from_pa", "to_time", "from_time", "ns_from_time", "time_from_ns", "to_duration",
@@ -129,7 +129,8 @@ PLAN_PAM = Topic("plan/pam", JointTrajectory, PLAN_QOS,
                  "channels pam_pressure Pa, pam_pressure_command Pa, pam_torque N m "
                  "in positions; header.stamp = execution start")
 PLAN_EVENTS = Topic("plan/events", String, EVENT_QOS,
-                    "JSON: throw id, event (started, finished, aborted), plan summary")
+                    "JSON: throw id, event (progress while planning, started, finished, "
+                    "aborted), plan summary")
 TRACKING_ERROR = Topic("tracking/error", JointState, STREAM_QOS,
                        "position rad, velocity rad/s: measured minus planned")
 DIAGNOSTICS = Topic("diagnostics", DiagnosticArray, EVENT_QOS,
@@ -155,6 +156,10 @@ TOPICS = (JOINT_STATES, PAM_PRESSURE, PRESSURE_COMMAND, MOTOR_COMMAND, PLAN_REFE
           PLAN_PAM, PLAN_EVENTS, TRACKING_ERROR, DIAGNOSTICS)
 
 PLAN_THROW = Service("~/plan_throw", Trigger, PLANNER_NODE)
+# Stops the throw in progress: its solve (the pending plan_throw is answered
+# success=false, "cancelled") or its stream (safe command, "aborted" event, reason
+# "cancelled"); success=false "nothing to cancel" while idle.
+CANCEL = Service("~/cancel", Trigger, PLANNER_NODE)
 RESET = Service("~/reset", Trigger, PLANT_NODE)
 LAST_SUMMARY = Service("~/last_summary", Trigger, MONITOR_NODE)
 

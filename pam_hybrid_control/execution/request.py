@@ -150,13 +150,17 @@ class PlanCache:
 
 class PlannerActivity:
     """What the planner is doing: nothing, planning or executing (thread-safe). One
-    throw at a time: a request while another is planned or executed is refused."""
+    throw at a time: a request while another is planned or executed is refused.
+
+    Each claim comes with a fresh :attr:`stop` event: the request's waits and its solve
+    stop once it is set (by :meth:`cancel` while planning, or by the node's shutdown)."""
 
     IDLE, PLANNING, EXECUTING = "", "planning", "executing"
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._state = self.IDLE
+        self.stop = threading.Event()
 
     @property
     def state(self) -> str:
@@ -168,7 +172,16 @@ class PlannerActivity:
             if self._state != self.IDLE:
                 return f"busy: a throw is {self._state}; try again when it ends"
             self._state = self.PLANNING
+            self.stop = threading.Event()
             return ""
+
+    def cancel(self) -> str:
+        """Cancel the throw in progress; what it was doing: PLANNING (its :attr:`stop`
+        is set now), EXECUTING (the caller ends the stream) or IDLE (nothing to cancel)."""
+        with self._lock:
+            if self._state == self.PLANNING:
+                self.stop.set()
+            return self._state
 
     def executing(self) -> None:
         """The planned throw is being streamed."""

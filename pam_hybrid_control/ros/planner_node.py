@@ -4,7 +4,12 @@ Service ``~/plan_throw`` (std_srvs/Trigger): checks that the arm rests at the
 start state, plans with the current parameters (pure library:
 :func:`pam_hybrid_control.throw.cold_start.plan_throw`), publishes the plan, then
 streams time-stamped P_ref and tau_m commands from the plan's start time and
-ends with the safe command. The answer's message is one JSON object.
+ends with the safe command. The answer's message is one JSON object. While it
+plans, progress events go out on ``plan/events`` (``execution.progress``).
+
+Service ``~/cancel`` (std_srvs/Trigger): stops the throw in progress, planning (the
+pending ``plan_throw`` is answered success=false, "cancelled") or streaming (safe
+command, ``aborted`` event with reason "cancelled").
 
 Every decision lives in :mod:`pam_hybrid_control.execution` (no ROS): the request's
 rules, the plan cache and the start grid in ``request``, the measurement record in
@@ -49,6 +54,8 @@ from pam_hybrid_control.ros.queue import take_delivered
 from pam_hybrid_control.ros.runtime import run_node
 from pam_hybrid_control.throw.cold_start import Plan, plan_throw
 from pam_hybrid_msgs_py import (
+    CANCEL,
+    CANCELLED,
     CLOCK,
     DIAGNOSTICS,
     JOINT_NAME,
@@ -158,6 +165,7 @@ class PlannerNode(Node):
         # exclusive) group stays free for measurements, timers, and a second request.
         self.create_service(PLAN_THROW.type, PLAN_THROW.name, self._on_plan_throw,
                             qos_profile=SERVICE_QOS, callback_group=ReentrantCallbackGroup())
+        self.create_service(CANCEL.type, CANCEL.name, self._on_cancel, qos_profile=SERVICE_QOS)
         self.get_logger().info(f"ready: call {PLAN_THROW.full_name} "
                                f"(mode {self.store.get('task.mode')})")
 
@@ -238,10 +246,8 @@ class PlannerNode(Node):
         since_ns = self.get_clock().now().nanoseconds
         timeout = self._rules().measurement_wait(self._measured)
         await self._in_worker(self._measured.wait_stamped_since, since_ns, timeout,
-                              cancel=self._stopping)
-        if self._stopping.is_set():
-            return SHUTDOWN_REASON
-        return self._rules().start_state_problem(self._measured, self._now())
+                              cancel=self._activity.stop)
+        return self._stop_reason() or self._rules().start_state_problem(self._measured, self._now())
 
     async def _plan_and_start(self) -> tuple[bool, str]:
         problem = await self._start_state_problem()
@@ -259,13 +265,13 @@ class PlannerNode(Node):
             progress = PlanningProgress(lambda e: self._pub_events.publish(event_msg(e)),
                                         self.get_logger().info)
             plan = await self._in_worker(plan_throw, params, mode, progress,
-                                         cancel=self._stopping)
+                                         cancel=self._activity.stop)
             for line in progress.family_lines(plan):
                 self.get_logger().info(line)
         summary = plan.summary()
-        if self._stopping.is_set():
-            return False, refused_answer(f"{SHUTDOWN_REASON}: planning stopped "
-                                         f"({summary['reason']})", summary)
+        if stop := self._stop_reason():
+            return False, refused_answer(f"{stop}: planning stopped ({summary['reason']})",
+                                         summary)
         refusal = self._rules().refusal(summary)
         if refusal:
             self.get_logger().warning(f"plan refused, nothing streamed: {refusal}")
@@ -286,6 +292,26 @@ class PlannerNode(Node):
                                f"{running.execution.mode}, streaming from t = {start:.3f}")
         return True, accepted_answer(summary, running.throw_id, start, running.execution.mode,
                                      cached)
+
+    def _stop_reason(self) -> str:
+        """Why the pending request stops now (shutdown, or ~/cancel), or ""."""
+        if self._stopping.is_set():
+            return SHUTDOWN_REASON
+        return CANCELLED if self._activity.stop.is_set() else ""
+
+    def _on_cancel(self, request: Any, response: Any) -> Any:
+        state, running = self._activity.cancel(), self._throw
+        response.success = True
+        if state == PlannerActivity.PLANNING:
+            response.message = (f"{CANCELLED} while planning: the pending "
+                                f"{PLAN_THROW.name} call is answered success=false")
+        elif running is not None:
+            self._end_stream(running, "aborted", CANCELLED)
+            response.message = f"throw {running.throw_id} {CANCELLED} while streaming"
+        else:
+            response.success, response.message = False, "nothing to cancel"
+        self.get_logger().info(f"{CANCEL.name}: {response.message}")
+        return response
 
     # -- publishing and streaming ---------------------------------------------
 
@@ -319,8 +345,8 @@ class PlannerNode(Node):
                 return start, ""
             start_ns = int(round(start * 1e9))
             heard = await self._window_confirmation(start_ns)
-            if self._stopping.is_set():
-                return 0.0, SHUTDOWN_REASON
+            if stop := self._stop_reason():
+                return 0.0, stop
             if heard is None:
                 return 0.0, (f"the lockstep plant did not confirm the plan's window within "
                              f"{WINDOW_CONFIRM_TIMEOUT:g} s of wall time")
@@ -338,7 +364,7 @@ class PlannerNode(Node):
         """The plant's time [ns] when the window starting at ``start_ns`` reached it, or
         None if no status named it within WINDOW_CONFIRM_TIMEOUT."""
         deadline = time.monotonic() + WINDOW_CONFIRM_TIMEOUT
-        while not self._stopping.is_set():
+        while not self._stop_reason():
             remaining = deadline - time.monotonic()
             if remaining <= 0 or not await self._in_worker(self._window_event.wait, remaining):
                 return None
@@ -466,6 +492,7 @@ class PlannerNode(Node):
         if not answerable:
             self._close_handback()  # before the cancel: the solve then ends unheard
         self._stopping.set()
+        self._activity.stop.set()
         self._measured.wake()
         answered = self._answered
         if answered is not None and not answered.done():

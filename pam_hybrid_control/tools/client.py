@@ -124,19 +124,6 @@ def _no_check() -> None:
     pass
 
 
-def _cancel_service() -> Any:
-    """The planner's ``~/cancel`` (std_srvs/Trigger) as pam_hybrid_msgs_py names it or,
-    until it does, under the name and type beside ``plan_throw``."""
-    import pam_hybrid_msgs_py
-
-    try:
-        return pam_hybrid_msgs_py.CANCEL
-    except AttributeError:
-        from pam_hybrid_msgs_py import PLAN_THROW, Service
-
-        return Service("~/cancel", PLAN_THROW.type, PLAN_THROW.node)
-
-
 class ThrowClient:
     """An rclpy node that talks to the planner, plant and monitor.
 
@@ -151,6 +138,7 @@ class ThrowClient:
         import rclpy
 
         from pam_hybrid_msgs_py import (
+            CANCEL,
             DIAGNOSTICS,
             JOINT_STATES,
             LAST_SUMMARY,
@@ -165,7 +153,7 @@ class ThrowClient:
         self.plan_throw = self._client(PLAN_THROW)
         self.reset = self._client(RESET)
         self.last_summary = self._client(LAST_SUMMARY)
-        self.cancel = self._client(_cancel_service())
+        self.cancel = self._client(CANCEL)
         self.on_progress: Callable[[dict[str, Any]], None] | None = None
         self._planning = False  # a plan_throw call waits for its answer
         self._parameter_clients: dict[str, Any] = {}

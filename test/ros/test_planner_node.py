@@ -1,6 +1,7 @@
 """The planner node's own process: its progress while it plans, and a stop signal then.
 
-A solve reports its progress on plan/events before the throw starts. SIGTERM or SIGINT
+A solve reports its progress on plan/events before the throw starts. ``~/cancel`` stops
+a throw while it plans or while it streams. SIGTERM or SIGINT
 during a long solve must stop the solve at once, answer the pending ``plan_throw`` call
 with success=false and the reason, and end the process cleanly (exit code 0, no
 traceback), instead of finishing the solve first.
@@ -13,8 +14,25 @@ import pytest
 import yaml
 
 from pam_hybrid_control.config.params import load_params
-from pam_hybrid_msgs_py import JOINT_STATES, PLAN_EVENTS, PLAN_THROW, RESET, parse_event
-from pam_hybrid_testing.cluster import FAST_PLANNER, PLAN_TIMEOUT
+from pam_hybrid_msgs_py import (
+    CANCEL,
+    DIAGNOSTICS,
+    JOINT_STATES,
+    PLAN_EVENTS,
+    PLAN_THROW,
+    RESET,
+    from_time,
+    parse_event,
+    parse_plant_status,
+)
+from pam_hybrid_testing.cluster import (
+    FAST_PLANNER,
+    PLAN_TIMEOUT,
+    Cluster,
+    request_throw,
+    wait_event,
+    wait_summary,
+)
 
 # A torque-mode solve that only ends when it runs out of descent: tolerances far below
 # what the default plans stop at, so the request is still planning when the signal comes
@@ -113,3 +131,40 @@ def test_a_stop_signal_while_planning_answers_the_pending_call(tmp_path, node_pr
     reply = json.loads(response.message)
     assert reply["error"].startswith("planner shutting down: planning stopped"), reply
     assert reply["mode"] == "torque"
+
+
+def test_a_cancel_while_planning_stops_the_solve_and_answers_the_pending_call(
+        tmp_path, node_process, ros_client):
+    planner, answer = planning(tmp_path, node_process, ros_client)
+    response = ros_client.call(CANCEL, process=planner)
+    assert response.success and response.message.startswith("cancelled while planning")
+    ros_client.wait_until(answer.done, EXIT_TIMEOUT, "the answer of the pending call", planner)
+    assert not answer.result().success
+    reply = json.loads(answer.result().message)
+    assert reply["error"] == "cancelled: planning stopped (cancelled by the caller)", reply
+    assert reply["status"] == "cancelled" and planner.running
+    idle = ros_client.call(CANCEL, process=planner)
+    assert (idle.success, idle.message) == (False, "nothing to cancel")
+
+
+def test_a_cancel_while_streaming_makes_the_plant_safe_and_the_record_incomplete(
+        tmp_path, ros_client):
+    with Cluster(tmp_path / "logs", tmp_path / "records").running(ros_client) as nodes:
+        answer = request_throw(ros_client, nodes, "pressure")
+        response = ros_client.call(CANCEL, process=nodes.procs["planner"])
+        assert response.success, response.message
+        assert response.message == f"throw {answer['throw_id']} cancelled while streaming"
+        aborted = wait_event(ros_client, answer["throw_id"], ("aborted", "finished"),
+                             process=nodes.procs["planner"])
+        assert aborted["event"] == "aborted" and aborted["reason"] == "cancelled"
+        summary = wait_summary(ros_client, nodes, answer["throw_id"])
+        assert summary["complete"] is False and summary["aborted_reason"] == "cancelled"
+        # The plant holds the safe command (P_ref = 0, tau_m = 0) from the cancel on.
+        [status] = ros_client.wait_for_messages(
+            DIAGNOSTICS, 1, process=nodes.procs["plant"],
+            predicate=lambda m: parse_plant_status(m) is not None
+            and from_time(m.header.stamp) >= aborted["end_time"])
+        held = parse_plant_status(status)
+        assert (held["held_p_ref_pa"], held["held_tau_m_nm"]) == ("0.0", "0.0"), held
+        idle = ros_client.call(CANCEL, process=nodes.procs["planner"])
+        assert (idle.success, idle.message) == (False, "nothing to cancel")

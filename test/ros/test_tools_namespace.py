@@ -106,10 +106,11 @@ def test_throw_with_ros_args_namespace_reaches_the_namespaced_nodes(namespaced_n
     assert summary["complete"]
 
 
-def test_ctrl_c_mid_throw_exits_130_and_tells_the_planner_if_it_serves_cancel(
+def test_ctrl_c_mid_throw_exits_130_and_the_planner_cancels_the_throw(
         namespaced_nodes, ros_client):
     """SIGINT while the throw streams: the tool leaves its real ROS wait, asks the
-    namespaced planner's cancel service (or says it could not) in one line, exits 130."""
+    namespaced planner's cancel service, says so in one line and exits 130; the planner
+    aborts the throw with the reason "cancelled"."""
     procs, _ = namespaced_nodes
     # Volatile: not the kept events of earlier throws, whose "started" would come at once.
     qos = copy.copy(PLAN_EVENTS.qos)
@@ -131,11 +132,14 @@ def test_ctrl_c_mid_throw_exits_130_and_tells_the_planner_if_it_serves_cancel(
         if throw.poll() is None:
             throw.kill()
             throw.communicate()
-    cancel = f"{NAMESPACE}/{PLANNER_NODE}/cancel"
-    served = cancel in dict(ros_client.node.get_service_names_and_types())
-    told = ("the planner cancelled the throw" if served
-            else f"the planner could not be told to cancel (no service {cancel})")
     assert throw.returncode == 130, err[-3000:]
     lines = [line for line in err.splitlines() if not line.startswith("planning: ")]
+    told = "the planner cancelled the throw (throw "
     assert len(lines) == 1 and lines[0].startswith(f"pam-hybrid: interrupted; {told}"), err
+    assert lines[0].endswith(" cancelled while streaming)"), err
     assert out == ""
+    aborted = ros_client.wait_until(
+        lambda: [json.loads(m.data) for m in ros_client.subscribe(events).items
+                 if json.loads(m.data).get("event") == "aborted"], 30.0, "the aborted event",
+        procs["planner"])
+    assert [event["reason"] for event in aborted] == ["cancelled"]

@@ -192,3 +192,16 @@ def test_one_throw_at_a_time():
     assert activity.claim() == "busy: a throw is executing; try again when it ends"
     activity.release()
     assert activity.claim() == "" and activity.state == "planning"
+
+
+def test_a_cancel_stops_only_the_request_planning_now():
+    activity = PlannerActivity()
+    assert activity.cancel() == PlannerActivity.IDLE and not activity.stop.is_set()
+    activity.claim()
+    first = activity.stop
+    assert activity.cancel() == PlannerActivity.PLANNING and first.is_set()
+    activity.release()
+    activity.claim()  # the next request starts uncancelled
+    assert not activity.stop.is_set() and first.is_set()
+    activity.executing()
+    assert activity.cancel() == PlannerActivity.EXECUTING and not activity.stop.is_set()
