@@ -20,6 +20,15 @@ stamps; whoever reconstructs what the plant applied uses the same rule). A sampl
 stamped ``t`` reports the state at ``t`` and the inputs held from ``t`` on, so
 it lines up with the plan's ``(x_k, u_k)``.
 
+Unstamped commands. A command stamped 0 (sec = nanosec = 0: what ``ros2 topic pub``
+sends) applies at the next tick: it is stamped with the plant's time one period on as
+it arrives (:data:`UNSTAMPED`). A lockstep plant refuses one whose tick lies inside a
+throw's window (:meth:`Lockstep.unstamped_problem`): it would stand in for the
+throw's own command of that tick.
+
+Dropped commands. A command never applied is counted under its reason
+(:data:`DROP_REASONS`: ``dropped_<reason>``) and in the total ``rejected_commands``.
+
 Late commands. A command that arrives after the tick it was due at has been
 simulated (the node takes it at a later tick) is counted in ``late_commands``, with
 the worst lateness since the last reset in :attr:`Plant.max_command_lateness_ns`.
@@ -60,11 +69,18 @@ from pam_hybrid_control.model.arm import (
 from pam_hybrid_control.model.integrators import rk4_step
 from pam_hybrid_msgs_py.wire import STAMP_TOLERANCE_NS, command_due, mpa_from_pa
 
-__all__ = ["PlantConfig", "Mismatch", "Sample", "Counters", "Plant", "MAX_COMMAND_LEAD_NS",
-           "CLOCK_JUMP_LAG_NS", "plant_arm", "check_start_state", "CLOCK_MODES", "LOCKSTEP",
-           "WALL", "TICK", "WAIT", "TIME_OUT", "Step", "Window", "Lockstep", "PACE_CATCH_UP_NS"]
+__all__ = ["UNSTAMPED", "DROP_REASONS", "MALFORMED", "NON_FINITE", "STAMPED_AHEAD", "STALE",
+           "UNSTAMPED_IN_WINDOW", "PlantConfig", "Mismatch", "Sample", "Counters", "Plant",
+           "MAX_COMMAND_LEAD_NS", "CLOCK_JUMP_LAG_NS", "plant_arm", "check_start_state",
+           "CLOCK_MODES", "LOCKSTEP", "WALL", "TICK", "WAIT", "TIME_OUT", "Step", "Window",
+           "Lockstep", "PACE_CATCH_UP_NS"]
 
 NS_PER_S = 1_000_000_000
+# The stamp of a hand-published command (a zero header stamp): apply at the next tick.
+UNSTAMPED = 0
+# Why a command is dropped, each counted as ``dropped_<reason>`` (and in rejected_commands).
+MALFORMED, NON_FINITE, STAMPED_AHEAD, STALE, UNSTAMPED_IN_WINDOW = DROP_REASONS = (
+    "malformed", "non_finite", "stamped_ahead", "stale", "unstamped_in_window")
 # A command stamped further ahead than this is refused: silence is measured from the
 # newest stamp (a plan may be sent ahead as a whole), so one command stamped years
 # ahead, by a sender with a wrong clock, would otherwise disable the command timeout.
@@ -202,7 +218,12 @@ class Counters:
     """What went wrong so far (cumulative over resets, so differences over a throw work)."""
 
     saturations: int = 0  # commands clipped to their limits
-    rejected_commands: int = 0  # non-finite or malformed commands, never integrated
+    rejected_commands: int = 0  # commands never applied: the sum of the dropped_* below
+    dropped_malformed: int = 0  # not a command of this joint (wrong joint, no effort)
+    dropped_non_finite: int = 0  # value or stamp NaN / inf
+    dropped_stamped_ahead: int = 0  # stamped further ahead than MAX_COMMAND_LEAD_NS
+    dropped_stale: int = 0  # stamped before the current safe state began
+    dropped_unstamped_in_window: int = 0  # lockstep: stamp 0 for a tick of a throw's window
     command_timeouts: int = 0  # times the command stream went silent mid-throw
     ticks: int = 0  # control periods simulated
     clock_jumps: int = 0  # times the plant fell too far behind and skipped time (lost ticks)
@@ -396,10 +417,18 @@ class Plant:
         return self._command(TAU_CHANNEL, _to_ns(stamp, stamp_ns), tau_m,
                              -self._config.tau_max, self._config.tau_max)
 
-    def reject(self, reason: str) -> None:
-        """Count a command that could not even be parsed (a malformed message), and why."""
+    def reject(self, reason: str, kind: str = MALFORMED) -> None:
+        """Count a dropped command under ``kind`` (one of :data:`DROP_REASONS`; default: a
+        message that could not even be parsed), and why (``reason``)."""
         self.counters.rejected_commands += 1
+        key = f"dropped_{kind}"
+        setattr(self.counters, key, getattr(self.counters, key) + 1)
         self.last_rejection = reason
+
+    @property
+    def next_tick_ns(self) -> int:
+        """The time [ns] of the next tick: the stamp an unstamped command gets."""
+        return self.time_ns + self._period_ns
 
     def reseed(self) -> None:
         """Restart the measurement noise from ``seed`` (as a reset does), keeping the state:
@@ -418,19 +447,18 @@ class Plant:
         except (TypeError, ValueError):
             value = math.nan
         if stamp_ns is None or not math.isfinite(value):
-            self.counters.rejected_commands += 1
-            self.last_rejection = f"not finite ({value!r})"
+            self.reject(f"not finite ({value!r})", NON_FINITE)
             return False
+        if stamp_ns == UNSTAMPED:
+            stamp_ns = self.next_tick_ns
         if stamp_ns - self.time_ns > MAX_COMMAND_LEAD_NS:
-            self.counters.rejected_commands += 1
-            self.last_rejection = (f"stamped {(stamp_ns - self.time_ns) / NS_PER_S:.3g} s ahead "
-                                   f"(at most {MAX_COMMAND_LEAD_NS / NS_PER_S:g} s)")
+            self.reject(f"stamped {(stamp_ns - self.time_ns) / NS_PER_S:.3g} s ahead "
+                        f"(at most {MAX_COMMAND_LEAD_NS / NS_PER_S:g} s)", STAMPED_AHEAD)
             return False
         if self.counters.safe_state and stamp_ns < self._safe_since_ns:
             # Delivered after the timeout it should have prevented: stale, and no
-            # sign that a new throw started. Never applied, so counted as rejected.
-            self.counters.rejected_commands += 1
-            self.last_rejection = "stamped before the safe state began"
+            # sign that a new throw started. Never applied, so counted as dropped.
+            self.reject("stamped before the safe state began", STALE)
             self._events.append("ignored a command stamped before the safe state began")
             return False
         if value < low or value > high:
@@ -516,7 +544,8 @@ class Plant:
         silence = self.time_ns - self._last_activity_ns
         if silence < self._config.command_timeout_ns:
             return
-        self._end_stream(f"no command for {silence / NS_PER_S:.3f} s during a throw (timeout "
+        # Said without claiming a throw: one hand-published command times out the same way.
+        self._end_stream(f"no command for {silence / NS_PER_S:.3f} s (command_timeout "
                          f"{self._config.command_timeout:g} s)")
 
     def time_out(self, waited_ns: int) -> bool:
@@ -526,9 +555,9 @@ class Plant:
         end, e.g. a stream that ended with it). Returns True if the safe state began."""
         before = self.counters.command_timeouts
         self._select()  # what came for earlier ticks (late) says whether the stream ended safe
-        self._end_stream(f"no command for the tick at t = {self.time:.3f} s after waiting "
-                         f"{waited_ns / NS_PER_S:.3f} s of wall time (lockstep, wait timeout "
-                         f"{self._config.wait_timeout:g} s)")
+        self._end_stream(f"no command for the tick at t = {self.time:.3f} s of the throw's "
+                         f"window after waiting {waited_ns / NS_PER_S:.3f} s of wall time "
+                         f"(lockstep, wait timeout {self._config.wait_timeout:g} s)")
         return self.counters.command_timeouts > before
 
     def _end_stream(self, why: str) -> None:
@@ -679,6 +708,16 @@ class Lockstep:
         waited = wall_ns - self._waiting[1]
         self._waiting = None
         return Step(TIME_OUT, waited_ns=waited)
+
+    def unstamped_problem(self, plant: Plant) -> str:
+        """Why an unstamped command (stamp 0) that reaches ``plant`` now is dropped, or "":
+        the tick it would apply at is one of the throw's window, whose commands the plant
+        waits for (it would stand in for the throw's own command of that tick)."""
+        stamp_ns = plant.next_tick_ns
+        if self._window is not None and self._window.holds(stamp_ns):
+            return (f"stamp 0 (apply at the next tick, t = {stamp_ns / NS_PER_S:.3f} s) inside "
+                    f"the throw's window: only the throw's own stamped commands apply there")
+        return ""
 
     def abandon(self, newest: tuple[int | None, int | None]) -> None:
         """After a TIME_OUT: pace on through the window until a command newer than

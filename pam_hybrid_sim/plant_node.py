@@ -62,8 +62,11 @@ from pam_hybrid_msgs_py import (
 )
 from pam_hybrid_sim.plant import (
     LOCKSTEP,
+    MALFORMED,
     NS_PER_S,
     TICK,
+    UNSTAMPED,
+    UNSTAMPED_IN_WINDOW,
     Lockstep,
     Mismatch,
     Plant,
@@ -245,13 +248,26 @@ class PlantNode(Node):
         self._take_delivered_commands()
         take_delivered(self._plan_sub, 1)
 
+    def _command_stamp_ns(self, msg) -> int | None:
+        """The stamp [ns] of a command message (0: at the next tick), or None if the
+        lockstep plant drops it as unstamped inside a throw's window (counted)."""
+        stamp_ns = ns_from_time(msg.header.stamp)
+        if stamp_ns == UNSTAMPED and self._lockstep is not None:
+            problem = self._lockstep.unstamped_problem(self._plant)
+            if problem:
+                self._reject(f"a command with {problem}", UNSTAMPED_IN_WINDOW)
+                return None
+        return stamp_ns
+
     def _on_pressure_command(self, msg) -> None:
         try:
             _, p_ref = parse_pressure(msg)
         except (MessageError, TypeError, ValueError) as err:
             self._reject(f"malformed pressure command: {err}")
             return
-        if not self._plant.command_pressure(None, p_ref, stamp_ns=ns_from_time(msg.header.stamp)):
+        if (stamp_ns := self._command_stamp_ns(msg)) is None:
+            return
+        if not self._plant.command_pressure(None, p_ref, stamp_ns=stamp_ns):
             self.get_logger().warning(f"rejected a pressure command ({p_ref!r} MPa): "
                                       f"{self._plant.last_rejection}", throttle_duration_sec=1.0)
         self._after_command()
@@ -262,7 +278,9 @@ class PlantNode(Node):
         except (MessageError, TypeError, ValueError) as err:
             self._reject(f"malformed motor command: {err}")
             return
-        if not self._plant.command_torque(None, tau_m, stamp_ns=ns_from_time(msg.header.stamp)):
+        if (stamp_ns := self._command_stamp_ns(msg)) is None:
+            return
+        if not self._plant.command_torque(None, tau_m, stamp_ns=stamp_ns):
             self.get_logger().warning(f"rejected a motor command ({tau_m!r} N m): "
                                       f"{self._plant.last_rejection}", throttle_duration_sec=1.0)
         self._after_command()
@@ -294,8 +312,8 @@ class PlantNode(Node):
         self._after_change(force=True)
         self._run_lockstep()
 
-    def _reject(self, why: str) -> None:
-        self._plant.reject(why)
+    def _reject(self, why: str, kind: str = MALFORMED) -> None:
+        self._plant.reject(why, kind)
         self.get_logger().warning(f"rejected {why}", throttle_duration_sec=1.0)
         self._after_change()
 
@@ -379,7 +397,7 @@ class PlantNode(Node):
             status.message = "safe state after a command timeout (P_ref = 0, tau_m = 0)"
         else:
             status.level = DiagnosticStatus.OK
-            status.message = "running a throw" if plant.throw_active else "idle"
+            status.message = "commands in force" if plant.throw_active else "idle"
         window = self._lockstep.window if self._lockstep is not None else None
         values = {**counters, "instance": self._instance, "clock_mode": self._clock_mode,
                   "real_time_factor": plant.config.real_time_factor,

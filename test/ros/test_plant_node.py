@@ -168,6 +168,41 @@ def test_non_finite_and_malformed_commands_are_rejected(at_rest: NodeProcess,
         assert (m.position[0], m.velocity[0], m.effort[0]) == (0.0, 0.0, 0.0)
 
 
+def test_an_unstamped_command_moves_the_arm_and_a_stale_one_is_counted_as_dropped(
+        at_rest: NodeProcess, ros_client: RosTestClient) -> None:
+    before = fresh_diagnostics(ros_client, at_rest)
+    said = at_rest.log_text().count("no command for")
+    unstamped = motor_command_msg(0.0, 1.0)  # stamp 0, as `ros2 topic pub` sends it
+    assert (unstamped.header.stamp.sec, unstamped.header.stamp.nanosec) == (0, 0)
+    ros_client.publish(MOTOR_COMMAND, unstamped)
+    [first] = ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest,
+                                           predicate=lambda m: m.effort[0] == 1.0)
+    ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest,
+                                 predicate=lambda m: m.position[0] > 0.0)
+    # Alone, it times out 0.1 s later: the safe state, said without claiming a throw.
+    [diag] = ros_client.wait_for_messages(
+        DIAGNOSTICS, 1, process=at_rest,
+        predicate=lambda m: diag_values(m)["safe_state"] == "true")
+    values = diag_values(diag)
+    for key in ("rejected_commands", "late_commands", "dropped_stale", "dropped_malformed"):
+        assert values[key] == before[key], key
+    assert int(values["safe_since_ns"]) == ns(first.header.stamp) + TIMEOUT_NS
+    ros_client.wait_until(lambda: at_rest.log_text().count("no command for") > said, 10.0,
+                          "the timeout's log line", at_rest)
+    line = at_rest.log_text().split("no command for")[-1].splitlines()[0]
+    assert line.startswith(" 0.100 s (command_timeout 0.1 s): safe state"), line
+    assert "throw" not in line
+    # Stamped before the safe state began: stale, dropped and counted under its reason.
+    send(ros_client, int(values["safe_since_ns"]) - DT_NS, tau_m=1.0)
+    [diag] = ros_client.wait_for_messages(
+        DIAGNOSTICS, 1, process=at_rest,
+        predicate=lambda m: diag_values(m)["dropped_stale"] != values["dropped_stale"])
+    after = diag_values(diag)
+    assert int(after["dropped_stale"]) == int(values["dropped_stale"]) + 1
+    assert int(after["rejected_commands"]) == int(values["rejected_commands"]) + 1
+    assert after["safe_state"] == "true"
+
+
 def test_bad_parameter_is_rejected_with_its_name(at_rest: NodeProcess,
                                                  ros_client: RosTestClient) -> None:
     for name, value in [("mismatch.inertia_scale", -1.0), ("substeps", "four"),
@@ -457,6 +492,30 @@ def test_lockstep_plant_waits_for_the_command_stream(
     assert after["late_commands"] == before["late_commands"]
     assert after["command_timeouts"] == before["command_timeouts"]
     assert after["safe_state"] == "false" and after["max_command_lateness_ns"] == "0"
+
+
+def test_lockstep_plant_applies_an_unstamped_command_when_idle_but_not_in_a_window(
+        lockstep: NodeProcess, ros_client: RosTestClient, clock: LatestClock) -> None:
+    assert ros_client.call(LS_RESET, process=lockstep).success
+    before = ls_diagnostics(ros_client, lockstep, clock.now(lockstep))
+    ros_client.publish(LS_MOTOR_COMMAND, motor_command_msg(0.0, 0.5))  # stamp 0
+    ros_client.wait_for_messages(LS_JOINT_STATES, 1, process=lockstep,
+                                 predicate=lambda m: m.effort[0] == 0.5)
+    idle = ls_diagnostics(ros_client, lockstep, 0, lambda v: v["safe_state"] == "true")
+    for key in ("rejected_commands", "late_commands"):
+        assert idle[key] == before[key], key
+    # Inside a window the plant waits for the throw's own commands: an unstamped one
+    # must not stand in for them, so it is dropped, and the clock waits on.
+    with ls_parameters(ros_client, {"clock.wait_timeout": 60.0}):
+        start, confirmed = ls_plan(ros_client, clock, lockstep, 50, 20)
+        clock.wait(lockstep, start)
+        ros_client.publish(LS_MOTOR_COMMAND, motor_command_msg(0.0, 0.5))
+        key = "dropped_unstamped_in_window"
+        values = ls_diagnostics(ros_client, lockstep, 0,
+                                lambda v: int(v[key]) == int(confirmed[key]) + 1)
+        assert int(values["rejected_commands"]) == int(confirmed["rejected_commands"]) + 1
+        assert clock.now(lockstep) == start
+        assert ros_client.call(LS_RESET, process=lockstep).success  # ends the window
 
 
 def test_lockstep_stream_that_stops_goes_safe_after_the_wall_timeout_and_time_goes_on(

@@ -17,10 +17,12 @@ from pam_hybrid_control.model.integrators import rk4_step
 from pam_hybrid_msgs_py.wire import STAMP_TOLERANCE_NS, command_due
 from pam_hybrid_sim.plant import (
     CLOCK_JUMP_LAG_NS,
+    DROP_REASONS,
     MAX_COMMAND_LEAD_NS,
     NS_PER_S,
     PACE_CATCH_UP_NS,
     TICK,
+    UNSTAMPED,
     WAIT,
     Lockstep,
     Mismatch,
@@ -243,6 +245,60 @@ def test_non_finite_commands_are_rejected_and_never_integrated(base: P.Params,
     dirty.reject("wrong joint name")
     assert dirty.counters.rejected_commands == 3 * 39 + 1
     assert dirty.last_rejection == "wrong joint name"
+
+
+def dropped(plant: Plant) -> dict[str, int]:
+    counts = plant.counters.as_dict()
+    return {reason: counts[f"dropped_{reason}"] for reason in DROP_REASONS}
+
+
+def test_every_dropped_command_is_counted_under_its_reason_and_in_the_total(
+        base: P.Params) -> None:
+    plant = make_plant(base)
+    assert not plant.command_torque(None, float("nan"), stamp_ns=T0)
+    assert not plant.command_torque(None, 0.5, stamp_ns=T0 + MAX_COMMAND_LEAD_NS + 1)
+    plant.reject("wrong joint name")
+    plant.command_torque(None, 0.5, stamp_ns=T0 + dt_ns(plant))
+    while not plant.counters.safe_state:  # the command timeout
+        plant.tick()
+    assert not plant.command_torque(None, 0.5, stamp_ns=T0)
+    assert dropped(plant) == {"malformed": 1, "non_finite": 1, "stamped_ahead": 1,
+                              "stale": 1, "unstamped_in_window": 0}
+    assert plant.counters.rejected_commands == 4
+
+
+def test_an_unstamped_command_applies_at_the_next_tick_and_is_not_late(base: P.Params) -> None:
+    plant = make_plant(base)
+    for _ in range(3):
+        plant.tick()
+    assert plant.command_torque(None, 0.7, stamp_ns=UNSTAMPED)
+    assert plant.held == (0.0, 0.0)  # not in the sample already published
+    sample = plant.tick()
+    assert sample.stamp_ns == T0 + 4 * dt_ns(plant) and sample.tau_m == 0.7
+    assert plant.counters.late_commands == 0 and plant.counters.rejected_commands == 0
+    # Alone, it times out like any stream, and the message claims no throw.
+    while not plant.counters.safe_state:
+        plant.tick()
+    [event] = plant.pop_events()
+    assert event.startswith("no command for 0.100 s (command_timeout 0.1 s): safe state")
+    # Another one after the safe state is a new command, not a stale one.
+    assert plant.command_torque(None, 0.2, stamp_ns=UNSTAMPED) and not plant.counters.safe_state
+
+
+def test_a_lockstep_plant_refuses_an_unstamped_command_inside_a_window_only(
+        base: P.Params) -> None:
+    plant = make_plant(base, **{"clock.mode": "lockstep"})
+    lockstep = Lockstep(plant.config)
+    assert lockstep.unstamped_problem(plant) == ""  # no window
+    period = dt_ns(plant)
+    lockstep.expect(Window(T0 + 10 * period, T0 + 20 * period))
+    assert lockstep.unstamped_problem(plant) == ""  # its next tick comes before the window
+    for _ in range(9):
+        plant.tick()
+    assert "inside the throw's window" in lockstep.unstamped_problem(plant)
+    for _ in range(11):
+        plant.tick()
+    assert lockstep.unstamped_problem(plant) == ""  # after the window
 
 
 def test_out_of_range_commands_are_saturated_and_counted(base: P.Params) -> None:
