@@ -304,13 +304,14 @@ class PlannerNode(Node):
         response.success = True
         if state == PlannerActivity.PLANNING:
             response.message = (f"{CANCELLED} while planning: the pending "
-                                f"{PLAN_THROW.name} call is answered success=false")
+                                f"{self.resolve_service_name(PLAN_THROW.name)} call is "
+                                "answered success=false")
         elif running is not None:
             self._end_stream(running, "aborted", CANCELLED)
             response.message = f"throw {running.throw_id} {CANCELLED} while streaming"
         else:
             response.success, response.message = False, "nothing to cancel"
-        self.get_logger().info(f"{CANCEL.name}: {response.message}")
+        self.get_logger().info(f"{self.resolve_service_name(CANCEL.name)}: {response.message}")
         return response
 
     # -- publishing and streaming ---------------------------------------------

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import fields
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,6 +25,7 @@ from pam_hybrid_sim.plant import (
     TICK,
     UNSTAMPED,
     WAIT,
+    Counters,
     Lockstep,
     Mismatch,
     Plant,
@@ -910,3 +912,8 @@ def test_a_window_too_far_ahead_or_backwards_is_refused(base: P.Params) -> None:
         now)
     plant.reject_plan("plan without points")
     assert plant.counters.rejected_plans == 1 and plant.last_rejection == "plan without points"
+
+
+def test_docs_list_every_counter_of_the_plant() -> None:
+    text = (Path(__file__).resolve().parents[2] / "docs" / "interfaces.md").read_text()
+    assert [f.name for f in fields(Counters) if f"`{f.name}`" not in text] == []
