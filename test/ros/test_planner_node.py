@@ -12,6 +12,7 @@ import signal
 
 import pytest
 import yaml
+from rcl_interfaces.srv import GetParameters
 
 from pam_hybrid_control.config.params import load_params
 from pam_hybrid_msgs_py import (
@@ -20,14 +21,13 @@ from pam_hybrid_msgs_py import (
     JOINT_STATES,
     PLAN_EVENTS,
     PLAN_THROW,
+    PLANNER_NODE,
     RESET,
     from_time,
     parse_event,
     parse_plant_status,
 )
 from pam_hybrid_testing.cluster import (
-    FAST_PLANNER,
-    PLAN_TIMEOUT,
     Cluster,
     request_throw,
     wait_event,
@@ -54,44 +54,17 @@ def overlay(folder, node, values):
 
 def at_rest(ros_client, plant, planner):
     """Wait for both services, reset the arm and wait until it rests; the plan_throw
-    client."""
+    client. The planner must answer first (resent until it does): a planner of an earlier
+    test may still be listed, and a request matched only to it is never answered."""
+    ros_client.call_resending((GetParameters, f"/{PLANNER_NODE}/get_parameters"),
+                              lambda: GetParameters.Request(names=["task.mode"]), 120.0,
+                              planner)
     ros_client.wait_for_service(RESET, timeout=120.0, process=plant)
     proxy = ros_client.wait_for_service(PLAN_THROW, timeout=120.0, process=planner)
     assert ros_client.call(RESET).success
     ros_client.wait_until(lambda: ros_client.newest(JOINT_STATES).velocity[0] == 0.0, 10.0,
                           "the arm at rest after reset")
     return proxy
-
-
-def test_a_torque_plan_reports_its_progress_before_the_throw_starts(tmp_path, node_process,
-                                                                    ros_client):
-    events = ros_client.subscribe(PLAN_EVENTS)
-    plant = node_process("pam_hybrid_sim.plant_node")
-    planner = node_process("pam_hybrid_control.ros.planner_node", ros_args=overlay(
-        tmp_path, "pam_planner", {**FAST_PLANNER, "task.mode": "torque", "use_sim_time": True}))
-    at_rest(ros_client, plant, planner)
-    mark = events.total
-    response = ros_client.call(PLAN_THROW, timeout=PLAN_TIMEOUT, process=planner)
-    assert response.success, response.message
-    throw_id = json.loads(response.message)["throw_id"]
-
-    def heard():
-        return [parse_event(m) for m in events.since(mark)]
-
-    ros_client.wait_until(lambda: any(e["event"] == "started" for e in heard()), 30.0,
-                          "the started event", planner)
-    got = heard()
-    before = got[:[e["event"] for e in got].index("started")]
-    assert before and {e["event"] for e in before} == {"progress"}
-    assert {e["throw_id"] for e in before} == {""}
-    starts = set(load_params().planner["solver.starts.torque"])
-    assert {e["start"] for e in before} <= starts
-    elapsed = [e["elapsed_s"] for e in before]
-    assert elapsed == sorted(elapsed) and all(isinstance(e["iteration"], int) for e in before)
-    assert got[len(before)]["throw_id"] == throw_id
-    log = planner.log_text()
-    for family in starts:  # one summary line per start family
-        assert log.count(f"start {family}: ") == 1, log[-3000:]
 
 
 def planning(tmp_path, node_process, ros_client):
@@ -168,3 +141,27 @@ def test_a_cancel_while_streaming_makes_the_plant_safe_and_the_record_incomplete
         assert (held["held_p_ref_pa"], held["held_tau_m_nm"]) == ("0.0", "0.0"), held
         idle = ros_client.call(CANCEL, process=nodes.procs["planner"])
         assert (idle.success, idle.message) == (False, "nothing to cancel")
+
+
+def test_a_torque_plan_reports_its_progress_before_the_throw_starts(tmp_path, ros_client):
+    events = ros_client.subscribe(PLAN_EVENTS)
+    with Cluster(tmp_path / "logs", tmp_path / "records").running(ros_client) as nodes:
+        mark = events.total
+        throw_id = request_throw(ros_client, nodes, "torque")["throw_id"]
+        wait_event(ros_client, throw_id, ("started",), process=nodes.procs["planner"])
+        got = [parse_event(m) for m in events.since(mark)]
+        before = got[:[e["event"] for e in got].index("started")]
+        assert got[len(before)]["throw_id"] == throw_id
+        assert before and {e["event"] for e in before} == {"progress"}
+        assert {e["throw_id"] for e in before} == {""}
+        starts = set(load_params().planner["solver.starts.torque"])
+        assert {e["start"] for e in before} <= starts
+        elapsed = [e["elapsed_s"] for e in before]
+        assert elapsed == sorted(elapsed) and all(isinstance(e["iteration"], int) for e in before)
+        planner = nodes.procs["planner"]
+        # One summary line per start family, logged before the throw started.
+        lines = ros_client.wait_until(
+            lambda: [line for line in planner.log_text().splitlines() if "]: start " in line]
+            or None, 10.0, "the start families' lines", planner)
+        assert sorted(line.split("]: start ")[1].split(":")[0] for line in lines) == \
+            sorted(starts), lines
