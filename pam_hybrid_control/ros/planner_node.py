@@ -4,7 +4,12 @@ Service ``~/plan_throw`` (std_srvs/Trigger): checks that the arm rests at the
 start state, plans with the current parameters (pure library:
 :func:`pam_hybrid_control.throw.cold_start.plan_throw`), publishes the plan, then
 streams time-stamped P_ref and tau_m commands from the plan's start time and
-ends with the safe command. The answer's message is one JSON object.
+ends with the safe command. The answer's message is one JSON object. While it
+plans, progress events go out on ``plan/events`` (``execution.progress``).
+
+Service ``~/cancel`` (std_srvs/Trigger): stops the throw in progress, planning (the
+pending ``plan_throw`` is answered success=false, "cancelled") or streaming (safe
+command, ``aborted`` event with reason "cancelled").
 
 Every decision lives in :mod:`pam_hybrid_control.execution` (no ROS): the request's
 rules, the plan cache and the start grid in ``request``, the measurement record in
@@ -31,6 +36,7 @@ from rclpy.task import Future
 from pam_hybrid_control.config import params as P
 from pam_hybrid_control.execution.controller import FEEDBACK_MODES, SAFE_COMMAND
 from pam_hybrid_control.execution.measurement import LatestMeasurement
+from pam_hybrid_control.execution.progress import PlanningProgress
 from pam_hybrid_control.execution.request import (
     PlanCache,
     PlannerActivity,
@@ -48,6 +54,8 @@ from pam_hybrid_control.ros.queue import take_delivered
 from pam_hybrid_control.ros.runtime import run_node
 from pam_hybrid_control.throw.cold_start import Plan, plan_throw
 from pam_hybrid_msgs_py import (
+    CANCEL,
+    CANCELLED,
     CLOCK,
     DIAGNOSTICS,
     JOINT_NAME,
@@ -78,8 +86,6 @@ from pam_hybrid_msgs_py import (
 
 # Bound on the measurements taken per topic before a stream tick judges them.
 MEASUREMENT_DEPTH = 1000
-# Progress of a long solve is logged at most this often [s].
-PROGRESS_INTERVAL = 2.0
 # How long close() lets a pending request be answered before the node goes [s]: the
 # solve stops within one iteration once cancelled (milliseconds).
 ANSWER_TIMEOUT = 0.5
@@ -115,6 +121,7 @@ class PlannerNode(Node):
         self._measured = LatestMeasurement()
         self._cache = PlanCache()
         self._throw: RunningThrow | None = None
+        self._throws_streamed = 0
         self._stream_timer = None
         self._plant_status: dict[str, str] | None = None  # the plant's latest diagnostics
         # The first plant status naming a plan window: (window_start_ns, stamp_ns), set by
@@ -158,6 +165,7 @@ class PlannerNode(Node):
         # exclusive) group stays free for measurements, timers, and a second request.
         self.create_service(PLAN_THROW.type, PLAN_THROW.name, self._on_plan_throw,
                             qos_profile=SERVICE_QOS, callback_group=ReentrantCallbackGroup())
+        self.create_service(CANCEL.type, CANCEL.name, self._on_cancel, qos_profile=SERVICE_QOS)
         self.get_logger().info(f"ready: call {PLAN_THROW.full_name} "
                                f"(mode {self.store.get('task.mode')})")
 
@@ -238,10 +246,8 @@ class PlannerNode(Node):
         since_ns = self.get_clock().now().nanoseconds
         timeout = self._rules().measurement_wait(self._measured)
         await self._in_worker(self._measured.wait_stamped_since, since_ns, timeout,
-                              cancel=self._stopping)
-        if self._stopping.is_set():
-            return SHUTDOWN_REASON
-        return self._rules().start_state_problem(self._measured, self._now())
+                              cancel=self._activity.stop)
+        return self._stop_reason() or self._rules().start_state_problem(self._measured, self._now())
 
     async def _plan_and_start(self) -> tuple[bool, str]:
         problem = await self._start_state_problem()
@@ -256,12 +262,16 @@ class PlannerNode(Node):
         if plan is not None:
             self.get_logger().info("parameters unchanged since the last plan: reusing it")
         else:
-            plan = await self._in_worker(plan_throw, params, mode, self._progress_logger(),
-                                         cancel=self._stopping)
+            progress = PlanningProgress(lambda e: self._pub_events.publish(event_msg(e)),
+                                        self.get_logger().info)
+            plan = await self._in_worker(plan_throw, params, mode, progress,
+                                         cancel=self._activity.stop)
+            for line in progress.family_lines(plan):
+                self.get_logger().info(line)
         summary = plan.summary()
-        if self._stopping.is_set():
-            return False, refused_answer(f"{SHUTDOWN_REASON}: planning stopped "
-                                         f"({summary['reason']})", summary)
+        if stop := self._stop_reason():
+            return False, refused_answer(f"{stop}: planning stopped ({summary['reason']})",
+                                         summary)
         refusal = self._rules().refusal(summary)
         if refusal:
             self.get_logger().warning(f"plan refused, nothing streamed: {refusal}")
@@ -284,16 +294,26 @@ class PlannerNode(Node):
         return True, accepted_answer(summary, running.throw_id, start, running.execution.mode,
                                      cached)
 
-    def _progress_logger(self) -> Any:
-        """A progress callback of plan_throw that logs every PROGRESS_INTERVAL s."""
-        last_log = [time.monotonic()]
+    def _stop_reason(self) -> str:
+        """Why the pending request stops now (shutdown, or ~/cancel), or ""."""
+        if self._stopping.is_set():
+            return SHUTDOWN_REASON
+        return CANCELLED if self._activity.stop.is_set() else ""
 
-        def progress(stage: str, iteration: int, cost: float) -> None:
-            if time.monotonic() - last_log[0] > PROGRESS_INTERVAL:
-                last_log[0] = time.monotonic()
-                self.get_logger().info(f"  {stage}: iteration {iteration}, J = {cost:.4f}")
-
-        return progress
+    def _on_cancel(self, request: Any, response: Any) -> Any:
+        state, running = self._activity.cancel(), self._throw
+        response.success = True
+        if state == PlannerActivity.PLANNING:
+            response.message = (f"{CANCELLED} while planning: the pending "
+                                f"{self.resolve_service_name(PLAN_THROW.name)} call is "
+                                "answered success=false")
+        elif running is not None:
+            self._end_stream(running, "aborted", CANCELLED)
+            response.message = f"throw {running.throw_id} {CANCELLED} while streaming"
+        else:
+            response.success, response.message = False, "nothing to cancel"
+        self.get_logger().info(f"{self.resolve_service_name(CANCEL.name)}: {response.message}")
+        return response
 
     # -- publishing and streaming ---------------------------------------------
 
@@ -327,8 +347,8 @@ class PlannerNode(Node):
                 return start, ""
             start_ns = int(round(start * 1e9))
             heard = await self._window_confirmation(start_ns)
-            if self._stopping.is_set():
-                return 0.0, SHUTDOWN_REASON
+            if stop := self._stop_reason():
+                return 0.0, stop
             if heard is None:
                 return 0.0, (f"the lockstep plant did not confirm the plan's window within "
                              f"{WINDOW_CONFIRM_TIMEOUT:g} s of wall time")
@@ -346,7 +366,7 @@ class PlannerNode(Node):
         """The plant's time [ns] when the window starting at ``start_ns`` reached it, or
         None if no status named it within WINDOW_CONFIRM_TIMEOUT."""
         deadline = time.monotonic() + WINDOW_CONFIRM_TIMEOUT
-        while not self._stopping.is_set():
+        while not self._stop_reason():
             remaining = deadline - time.monotonic()
             if remaining <= 0 or not await self._in_worker(self._window_event.wait, remaining):
                 return None
@@ -373,6 +393,7 @@ class PlannerNode(Node):
 
     def _begin_stream(self, running: RunningThrow) -> None:
         self._throw = running
+        self._throws_streamed += 1
         self._activity.executing()
         # On sim time each /clock drives the stream (_on_clock): a timer on the ROS clock
         # fires at its own phase, which may lie just after a tick; a lockstep plant holding
@@ -477,6 +498,7 @@ class PlannerNode(Node):
         if not answerable:
             self._close_handback()  # before the cancel: the solve then ends unheard
         self._stopping.set()
+        self._activity.stop.set()
         self._measured.wake()
         answered = self._answered
         if answered is not None and not answered.done():
@@ -492,6 +514,10 @@ class PlannerNode(Node):
         if running is not None:
             self._end_stream(running, "aborted", SHUTDOWN_REASON)
         self._worker.shutdown(wait=False, cancel_futures=True)
+
+    def stop_summary(self) -> str:
+        """What :func:`run_node` logs after "pam_planner stopped"."""
+        return f"after {self._throws_streamed} throws streamed"
 
     def _close_handback(self) -> None:
         with self._handback_lock:

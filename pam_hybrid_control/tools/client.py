@@ -20,14 +20,13 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
-from pam_hybrid_msgs_py.wire import PLANNER_NODE
+from pam_hybrid_msgs_py.wire import PLANNER_NODE, PROGRESS_EVENT
 
 CLIENT_NODE = "pam_hybrid_client"
 START_ATTEMPTS = 3  # reset + plan_throw tries when the planner refuses the start state
 POLL_INTERVAL = 0.2  # s, between two looks at the monitor's summary while a throw runs
 CALL_TIMEOUT = 30.0  # s, for the quick services (reset, last_summary, parameters)
 CANCEL_TIMEOUT = 5.0  # s, to find the planner's cancel service and hear its answer
-PROGRESS_EVENT = "progress"  # the planner's progress while it plans, on plan/events
 
 
 class RosArgumentError(ValueError):
@@ -125,19 +124,6 @@ def _no_check() -> None:
     pass
 
 
-def _cancel_service() -> Any:
-    """The planner's ``~/cancel`` (std_srvs/Trigger) as pam_hybrid_msgs_py names it or,
-    until it does, under the name and type beside ``plan_throw``."""
-    import pam_hybrid_msgs_py
-
-    try:
-        return pam_hybrid_msgs_py.CANCEL
-    except AttributeError:
-        from pam_hybrid_msgs_py import PLAN_THROW, Service
-
-        return Service("~/cancel", PLAN_THROW.type, PLAN_THROW.node)
-
-
 class ThrowClient:
     """An rclpy node that talks to the planner, plant and monitor.
 
@@ -152,6 +138,7 @@ class ThrowClient:
         import rclpy
 
         from pam_hybrid_msgs_py import (
+            CANCEL,
             DIAGNOSTICS,
             JOINT_STATES,
             LAST_SUMMARY,
@@ -166,7 +153,7 @@ class ThrowClient:
         self.plan_throw = self._client(PLAN_THROW)
         self.reset = self._client(RESET)
         self.last_summary = self._client(LAST_SUMMARY)
-        self.cancel = self._client(_cancel_service())
+        self.cancel = self._client(CANCEL)
         self.on_progress: Callable[[dict[str, Any]], None] | None = None
         self._planning = False  # a plan_throw call waits for its answer
         self._parameter_clients: dict[str, Any] = {}
