@@ -20,11 +20,12 @@ stamps; whoever reconstructs what the plant applied uses the same rule). A sampl
 stamped ``t`` reports the state at ``t`` and the inputs held from ``t`` on, so
 it lines up with the plan's ``(x_k, u_k)``.
 
-Unstamped commands. A command stamped 0 (sec = nanosec = 0: what ``ros2 topic pub``
-sends) applies at the next tick: it is stamped with the plant's time one period on as
-it arrives (:data:`UNSTAMPED`). A lockstep plant refuses one whose tick lies inside a
-throw's window (:meth:`Lockstep.unstamped_problem`): it would stand in for the
-throw's own command of that tick.
+Unstamped commands. On the wire a command stamped 0 (sec = nanosec = 0: what ``ros2
+topic pub`` sends) applies at the next tick: the node stamps it with
+:attr:`Plant.next_tick_ns` as it arrives (:data:`UNSTAMPED`; the Plant itself takes any
+time, 0 included). A lockstep plant refuses one whose tick lies inside a throw's window
+(:meth:`Lockstep.unstamped_problem`): it would stand in for the throw's own command of
+that tick.
 
 Dropped commands. A command never applied is counted under its reason
 (:data:`DROP_REASONS`: ``dropped_<reason>``) and in the total ``rejected_commands``.
@@ -449,8 +450,6 @@ class Plant:
         if stamp_ns is None or not math.isfinite(value):
             self.reject(f"not finite ({value!r})", NON_FINITE)
             return False
-        if stamp_ns == UNSTAMPED:
-            stamp_ns = self.next_tick_ns
         if stamp_ns - self.time_ns > MAX_COMMAND_LEAD_NS:
             self.reject(f"stamped {(stamp_ns - self.time_ns) / NS_PER_S:.3g} s ahead "
                         f"(at most {MAX_COMMAND_LEAD_NS / NS_PER_S:g} s)", STAMPED_AHEAD)

@@ -249,15 +249,18 @@ class PlantNode(Node):
         take_delivered(self._plan_sub, 1)
 
     def _command_stamp_ns(self, msg) -> int | None:
-        """The stamp [ns] of a command message (0: at the next tick), or None if the
-        lockstep plant drops it as unstamped inside a throw's window (counted)."""
+        """The stamp [ns] of a command message (a zero stamp: the next tick's time), or
+        None if the lockstep plant drops it as unstamped inside a throw's window
+        (counted). The rule is the wire's: the Plant itself takes any time, 0 included."""
         stamp_ns = ns_from_time(msg.header.stamp)
-        if stamp_ns == UNSTAMPED and self._lockstep is not None:
+        if stamp_ns != UNSTAMPED:
+            return stamp_ns
+        if self._lockstep is not None:
             problem = self._lockstep.unstamped_problem(self._plant)
             if problem:
                 self._reject(f"a command with {problem}", UNSTAMPED_IN_WINDOW)
                 return None
-        return stamp_ns
+        return self._plant.next_tick_ns
 
     def _on_pressure_command(self, msg) -> None:
         try:

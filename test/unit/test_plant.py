@@ -270,10 +270,12 @@ def test_every_dropped_command_is_counted_under_its_reason_and_in_the_total(
 
 
 def test_an_unstamped_command_applies_at_the_next_tick_and_is_not_late(base: P.Params) -> None:
+    """The node's rule for a zero stamp: stamped with the plant's next tick on arrival."""
     plant = make_plant(base)
     for _ in range(3):
         plant.tick()
-    assert plant.command_torque(None, 0.7, stamp_ns=UNSTAMPED)
+    assert UNSTAMPED == 0
+    assert plant.command_torque(None, 0.7, stamp_ns=plant.next_tick_ns)
     assert plant.held == (0.0, 0.0)  # not in the sample already published
     sample = plant.tick()
     assert sample.stamp_ns == T0 + 4 * dt_ns(plant) and sample.tau_m == 0.7
@@ -284,7 +286,8 @@ def test_an_unstamped_command_applies_at_the_next_tick_and_is_not_late(base: P.P
     [event] = plant.pop_events()
     assert event.startswith("no command for 0.100 s (command_timeout 0.1 s): safe state")
     # Another one after the safe state is a new command, not a stale one.
-    assert plant.command_torque(None, 0.2, stamp_ns=UNSTAMPED) and not plant.counters.safe_state
+    assert plant.command_torque(None, 0.2, stamp_ns=plant.next_tick_ns)
+    assert not plant.counters.safe_state
 
 
 def test_a_lockstep_plant_refuses_an_unstamped_command_inside_a_window_only(
