@@ -100,6 +100,7 @@ pam_planner:
         w_theta_dot: 100.0         # s/rad^2
         w_valve: 1000.0            # 1/(MPa^2 s): keeps valve corrections moderate
         w_motor: 1.0               # 1/(N^2 m^2 s)
+      pressure_filter_gain: 0.02   # feedback and mpc see the valve model's pressure, corrected by this much of each measurement (1: raw; docs/experiment.md)
       mpc:                         # execution.mode mpc: shrinking-horizon re-plans from the measured state
         rate_hz: 25.0              # re-plans per second of throw time
         max_iterations: 10         # iLQG iterations per re-plan (warm-started; 5 missed the torque-mode mild release by 24 mrad)

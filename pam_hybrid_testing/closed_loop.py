@@ -43,13 +43,17 @@ class ClosedLoopResult:
 
 
 def run_closed_loop(params: Params, plan: Plan, execution: dict[str, Any],
-                    preset: str = "nominal") -> ClosedLoopResult:
+                    preset: str = "nominal", plant_params: Params | None = None
+                    ) -> ClosedLoopResult:
     """Execute ``plan`` on the plant ``preset`` with the planner parameters ``params``
     overridden by ``execution`` ({"execution.mode": "mpc", ...}): each command sent
-    lead_time ahead, fed back from the sample of its release tick (lockstep)."""
+    lead_time ahead, fed back from the sample of its release tick (lockstep).
+    ``plant_params``: the plant's own parameters when the planner's model differs (a
+    fitted model; default ``params``): the preset is relative to their model."""
     values = dict(params.planner, **execution)
-    plant = Plant.from_params(params.with_section(
-        "pam_plant", dict(params.plant, **{"mismatch.preset": preset})))
+    base = plant_params or params
+    plant = Plant.from_params(base.with_section(
+        "pam_plant", dict(base.plant, **{"mismatch.preset": preset})))
     period_ns = plant.config.period_ns
     start_ns = plant.time_ns + 10 * period_ns
     measured = LatestMeasurement()

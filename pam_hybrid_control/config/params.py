@@ -199,6 +199,9 @@ PLANNER_SCHEMA: dict[str, Spec] = {
                                        "weight"),
     "execution.max_measurement_age": _pos("s", "older measurements make a feedback tick fall "
                                           "back to feed-forward"),
+    "execution.pressure_filter_gain": _pos("", "weight of a pressure measurement in the "
+                                           "pressure that feedback and mpc use (1: raw)",
+                                           high=1.0),
     "execution.mpc.rate_hz": _pos("Hz", "mpc: re-plans per second of throw time", high=1000.0),
     "execution.mpc.max_iterations": Spec(int, "", "mpc: iLQG iterations per re-plan", low=1,
                                          high=1000),

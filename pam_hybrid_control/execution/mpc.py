@@ -47,10 +47,6 @@ from pam_hybrid_control.throw.problem import ThrowSpec, make_problem
 # residual per unit of relative parameter change, and its bounds (x the model's value).
 PRIOR_SAMPLES, PRIOR_TORQUE = 25.0, 0.05
 ESTIMATE_BOUNDS = (0.5, 2.0)
-# Weight of a new pressure measurement in the filtered pressure (a correction time of
-# 1 / gain periods, 0.2 s). On `mild` (2 kPa of noise) the fitted force scale was 0.76
-# from the raw pressure, 0.87 at gain 0.1, 0.93 at 0.03, 0.94 at 0.01 (truth 0.95).
-PRESSURE_GAIN = 0.02
 # Periods whose mean muscle torque lies in (0, this) [N m] are left out of the fit: at
 # the dead zone's edge (where the pressure plan holds the valve ready) a little noise on
 # the pressure switches the modelled torque on and off while the real one stays off.
@@ -156,10 +152,10 @@ class ArmEstimate:
     differences), in N m. The prior pulls d towards 0 (PRIOR_SAMPLES, PRIOR_TORQUE); the
     scales are bounded to ESTIMATE_BOUNDS.
 
-    The muscle torque comes from a filtered pressure (the valve lag's prediction from
-    P_ref, pulled towards each measurement by PRESSURE_GAIN): the fit is very
-    sensitive to the pressure's noise (see PRESSURE_GAIN); periods at the dead zone's
-    edge (0 < tau_p < EDGE_TORQUE) are left out.
+    The fit is very sensitive to the pressure's noise: give it the observer's pressure
+    (:mod:`pam_hybrid_control.execution.observer`; on `mild`, 2 kPa of noise, the raw
+    pressure gave a force scale of 0.76 for the true 0.95). Periods at the dead zone's
+    edge (0 < tau_p < EDGE_TORQUE) or across it are left out.
     """
 
     def __init__(self, arm: ArmModel, period: float) -> None:
@@ -183,17 +179,8 @@ class ArmEstimate:
             return
         last = self._last
         if last is not None and last[0] == step - 1:
-            x[2] = self._filtered_pressure(last, x[2])
             self._add_row(last, x)
         self._last = (step, x, (float(u[0]), float(u[1])))
-
-    def _filtered_pressure(self, last: tuple[int, np.ndarray, tuple[float, float]],
-                           measured: float) -> float:
-        _, x0, (p_ref, _) = last
-        arm = self.arm
-        t_c = arm.tau_fill if p_ref > x0[2] else arm.tau_vent
-        predicted = p_ref + (x0[2] - p_ref) * math.exp(-self.period / t_c)
-        return predicted + PRESSURE_GAIN * (measured - predicted)
 
     def _add_row(self, last: tuple[int, np.ndarray, tuple[float, float]],
                  x: np.ndarray) -> None:

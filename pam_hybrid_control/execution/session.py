@@ -21,9 +21,10 @@ from pam_hybrid_control.execution.controller import (
 )
 from pam_hybrid_control.execution.measurement import LatestMeasurement
 from pam_hybrid_control.execution.mpc import MpcConfig, RecedingHorizon, Replan, Replanner
+from pam_hybrid_control.execution.observer import PressureObserver
 from pam_hybrid_control.execution.request import plan_brief
 from pam_hybrid_control.execution.supervision import SupervisionLimits, abort_reason, plant_change
-from pam_hybrid_control.model.arm import THETA
+from pam_hybrid_control.model.arm import PRESSURE, THETA
 from pam_hybrid_control.model.integrators import rk4_step
 from pam_hybrid_control.solver import ilqg
 from pam_hybrid_control.throw.cold_start import Plan
@@ -62,7 +63,8 @@ class RunningThrow:
 
     def __init__(self, plan: Plan, start: float, throw_id: str, execution: ExecutionConfig,
                  gains: np.ndarray, lead_time: float, measured: LatestMeasurement,
-                 mpc: tuple[ilqg.Options, MpcConfig, bool] | None = None) -> None:
+                 mpc: tuple[ilqg.Options, MpcConfig, bool] | None = None,
+                 pressure_gain: float = 1.0) -> None:
         data = plan.spec.data
         self.plan, self.throw_id, self.execution = plan, throw_id, execution
         self.measured = measured
@@ -72,6 +74,7 @@ class RunningThrow:
             step=lambda x, u: rk4_step(x, u, data.dt, data.arm, data.force))
         self.stream = CommandStream(plan.horizon, start, plan.period, lead_time, self._command)
         self.plant_problem = ""  # a change of the plant since the start that ends the throw
+        self.observer = PressureObserver(data.arm, plan.period, pressure_gain)
         self._events: list[dict[str, Any]] = []
         self.replanner: Replanner | None = None
         if mpc is not None:  # (re-plan solver options, schedule, hold the stream for them)
@@ -93,7 +96,8 @@ class RunningThrow:
                                    gradient_tolerance=values["solver.gradient_tolerance"])
             mpc = (options, MpcConfig.from_values(values), hold)
         return cls(plan, start, throw_id, ExecutionConfig.from_values(values),
-                   feedback_gains(plan, values), values["execution.lead_time"], measured, mpc)
+                   feedback_gains(plan, values), values["execution.lead_time"], measured, mpc,
+                   values["execution.pressure_filter_gain"])
 
     def _command(self, k: int) -> tuple[float, float]:
         if self.replanner is not None:
@@ -118,9 +122,16 @@ class RunningThrow:
         return self.stream.start
 
     def measured_step(self) -> tuple[int, np.ndarray] | None:
-        """The latest measured state (3,) and its step index in this throw, or None."""
+        """The latest measured state (3,) and its step index in this throw, or None;
+        its pressure filtered by the valve model (see execution.observer)."""
         step = self.measured.step_in(self.stream.start, self.stream.period)
-        return None if step is None else (step, self.measured.state())
+        if step is None:
+            return None
+        state = np.array(self.measured.state(), float)
+        sent = self.controller.sent
+        before = float(sent[step - 1][0]) if 1 <= step <= len(sent) else 0.0
+        state[PRESSURE] = self.observer.update(step, float(state[PRESSURE]), before)
+        return step, state
 
     def note_plant_status(self, before: dict[str, str] | None, after: dict[str, str],
                           stamp: float) -> None:

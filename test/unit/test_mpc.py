@@ -18,6 +18,7 @@ from pam_hybrid_control.execution.mpc import (
     RecedingHorizon,
     Replan,
 )
+from pam_hybrid_control.execution.observer import PressureObserver
 from pam_hybrid_control.model.integrators import rk4_step
 from pam_hybrid_control.solver import ilqg
 from pam_hybrid_control.throw.cold_start import plan_throw
@@ -107,14 +108,15 @@ def test_the_arm_estimate_recovers_inertia_friction_and_force_scale(plan) -> Non
                                           "mismatch.pressure_noise_pa": 2000.0})
     plant = Plant.from_params(PARAMS.with_section("pam_plant", plant_section))
     estimate = ArmEstimate(plan.spec.data.arm, plan.period)
+    observer = PressureObserver(plan.spec.data.arm, plan.period, 0.02)
     t0 = plant.time_ns
     for k in range(plan.horizon):
         stamp = t0 + k * plant.config.period_ns
         plant.command_pressure(None, plan.u[k, 0], stamp_ns=stamp)
         plant.command_torque(None, plan.u[k, 1], stamp_ns=stamp)
         sample = plant.settle()
-        estimate.add(k, np.array([sample.theta, sample.theta_dot, sample.pressure]),
-                     plan.u[k])
+        pressure = observer.update(k, sample.pressure, plan.u[k - 1, 0] if k else 0.0)
+        estimate.add(k, np.array([sample.theta, sample.theta_dot, pressure]), plan.u[k])
         plant.tick()
     inertia, force, friction = estimate.relative()
     assert estimate.samples > 600
@@ -135,8 +137,10 @@ def test_mpc_reaches_the_targets_on_the_mild_plant_where_feedback_misses(mode: s
     assert abs(errors["via_theta"]) <= 0.010 and abs(errors["via_theta_dot"]) <= 0.1
     assert abs(errors["final_theta"]) <= 0.015 and abs(errors["final_theta_dot"]) <= 0.3
     assert mpc.states[:-1, 2].sum() <= 1.5 * plan.x[:-1, 2].sum()
-    missed = feedback.errors(plan)  # what mpc is for: feedback misses (mild, 13-45 mrad)
-    assert abs(missed["via_theta"]) > max(0.01, 3 * abs(errors["via_theta"]))
+    # What mpc is for: feedback around the nominal plan misses the final angle (mild:
+    # 31-34 mrad) and costs several times more.
+    assert abs(feedback.errors(plan)["final_theta"]) > 0.02
+    assert mpc.cost < feedback.cost / 3
     stats = mpc.end_event["execution_stats"]["mpc"]
     assert stats["replans"] >= 70 and stats["accepted"] == stats["replans"]
     assert stats["late"] == stats["failed"] == stats["rejected"] == 0
