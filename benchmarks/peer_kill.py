@@ -98,10 +98,13 @@ class Bench:
         self.work = work
         self.lock_memory = lock_memory
         # A node's own section in a params file beats -p: the override is a second file.
-        # The monitor, a peer here, needs no locked memory (and locks 400 MB per start).
+        # The monitor, a peer here, needs no locked memory (and locks 400 MB per start). The
+        # plant runs on the wall clock (its tick lag is a figure here), so planner and monitor
+        # keep theirs (use_sim_time false).
         self.overlay = work / "overlay.yaml"
         self.overlay.write_text(yaml.safe_dump({
-            PLANT_NODE: {"ros__parameters": {"lock_memory": lock_memory}},
+            PLANT_NODE: {"ros__parameters": {"lock_memory": lock_memory,
+                                             "clock": {"mode": "wall"}}},
             PLANNER_NODE: {"ros__parameters": {"lock_memory": lock_memory}},
             MONITOR_NODE: {"ros__parameters": {"lock_memory": False,
                                                "record_dir": str(work / "runs")}}}))
@@ -122,6 +125,13 @@ class Bench:
         assert self.plant.proc is not None and self.planner.proc is not None
         return {"plant": self.plant.proc.pid, "planner": self.planner.proc.pid,
                 "streamer": self.streamer.pid}
+
+    def dead(self) -> list[str]:
+        """The survivors that are no longer running (another session may end them)."""
+        return [name for name, running in (("plant", self.plant.running),
+                                           ("planner", self.planner.running),
+                                           ("streamer", self.streamer.poll() is None))
+                if not running]
 
     def close(self) -> None:
         self.streamer.terminate()
@@ -231,13 +241,18 @@ def worker(transport: str, scenarios: Iterable[str], trials: int, seed: int,
                 cpu = {name: -cpu_seconds(pid) for name, pid in pids.items()}
                 cpu_started = time.monotonic()
                 with StallWatch(pids, Path(folder) / "stalls.jsonl") as watch:
-                    results = [bench.try_trial(s, rng) for s in scenarios
-                               for _ in range(trials)]
+                    results = []
+                    for scenario in [s for s in scenarios for _ in range(trials)]:
+                        if bench.dead():
+                            print(f"  {', '.join(bench.dead())} ended; the block stops after "
+                                  f"{len(results)} trials", flush=True)
+                            break
+                        results.append(bench.try_trial(scenario, rng))
                     stalls = watch.stalls()
-                # Share of one core each survivor used while the trials ran [%].
-                cpu = {name: round(100 * (cpu[name] + cpu_seconds(pid))
-                                   / (time.monotonic() - cpu_started), 1)
-                       for name, pid in pids.items()}
+                    # Share of one core each survivor used while the trials ran [%].
+                    cpu = {name: round(100 * (cpu[name] + cpu_seconds(pid))
+                                       / (time.monotonic() - cpu_started), 1)
+                           for name, pid in pids.items() if name not in bench.dead()}
             finally:
                 bench.close()
     finally:

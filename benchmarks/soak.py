@@ -8,7 +8,12 @@ executable, a 10 s flood of bad commands at 1 kHz, unreachable targets, 20 plann
 mid-throw, plant restarts and resets, an arm that leaves its plan, monitor SIGTERM/SIGINT/SIGKILL
 mid-throw, unusable record folders (a real full disk when it may mount a tmpfs), 50 concurrent
 throw requests, and 100 consecutive throws alternating the cost modes. Minutes, not hours
-(about 20 on a quiet 2-core machine).
+(about 20 on a quiet 2-core machine). The plant runs in ``clock.mode: wall``, as in
+test/reliability/ (pam_hybrid_testing.scenarios.real_time_cluster): the scenarios measure
+real-time behaviour (timeouts, kills, pauses, a flood at wall pace). During the planner kills
+the plant's main thread is watched from outside (pam_hybrid_testing.stalls): a planner's death
+or restart that puts it to sleep for 100 ms or more fails the trial. ``--transport`` runs every
+process on another Fast DDS transport (docs/reliability.md, "DDS transport").
 
 Prints the figures of each scenario, then a table (scenario, trials, failures, worst
 safe-state time, records lost) whose last line is
@@ -37,7 +42,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))  # pam_hybrid_testing is not installed
 
 from pam_hybrid_testing import ros_harness, scenarios  # noqa: E402
-from pam_hybrid_testing.cluster import MODULES, PERIOD, WATCHED_TOPICS, Cluster  # noqa: E402
+from pam_hybrid_testing.cluster import MODULES, PERIOD, WATCHED_TOPICS  # noqa: E402
 from pam_hybrid_testing.parameter_fuzz import fuzz_parameters  # noqa: E402
 from pam_hybrid_testing.params_files import bad_file_cases, params_file_errors  # noqa: E402
 from pam_hybrid_testing.records import finished_records  # noqa: E402
@@ -70,7 +75,7 @@ class Soak:
         self.work = work
         self.client = client
         self.quick = quick
-        self.cluster = Cluster(work / "logs", work / "runs")
+        self.cluster = scenarios.real_time_cluster(work / "logs", work / "runs")
         self.rows: list[Row] = []
 
     def scale(self, full: int, quick: int) -> int:

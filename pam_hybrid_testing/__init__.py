@@ -6,6 +6,8 @@ in-process rclpy client. On top of it, the reliability scenarios of docs/reliabi
 :mod:`~pam_hybrid_testing.records` (checks on record folders),
 :mod:`~pam_hybrid_testing.parameter_fuzz` and :mod:`~pam_hybrid_testing.params_files` (bad
 parameters at run time and at start) and :mod:`~pam_hybrid_testing.scenarios` (bad commands,
-faults, load). test/ and benchmarks/ use them; nothing in the installed packages imports them
-(an import-linter contract).
+faults, load); :mod:`~pam_hybrid_testing.stalls` watches other processes' main threads for
+stalls and :mod:`~pam_hybrid_testing.wire_peer` is a planner on the wire (both for the DDS
+transport measurements). test/ and benchmarks/ use them; nothing in the installed packages
+imports them (an import-linter contract).
 """

@@ -5,7 +5,8 @@ restarted or reset, the arm off its plan, the monitor stopped), unusable record 
 load (concurrent requests, endurance). Each scenario function raises AssertionError (or
 :class:`~pam_hybrid_testing.ros_harness.TimeoutError_`) when the system misbehaves, or
 :class:`NodePaused` when a paused process spoiled the trial, and otherwise returns the figures
-it measured as a dict. test/reliability/ runs them briefly, ``benchmarks/soak.py`` long.
+it measured as a dict. test/reliability/ runs them briefly, ``benchmarks/soak.py`` long, both
+on :func:`real_time_cluster` (the plant in ``clock.mode: wall``).
 """
 
 from __future__ import annotations
@@ -72,6 +73,16 @@ from pam_hybrid_testing.ros_harness import (
     RosTestClient,
     TimeoutError_,
 )
+
+
+def real_time_cluster(log_dir: Path, record_dir: Path) -> Cluster:
+    """The nodes these scenarios run on: the plant in ``clock.mode: wall``, planner and monitor
+    then on the wall clock (Cluster's rule). The scenarios measure real-time behaviour (the
+    plant's ``command_timeout`` after a planner kill, the planner's lag check during a SIGSTOP
+    pause, a command flood at wall pace), which a lockstep plant, whose time waits for the
+    commands, replaces by its ``clock.wait_timeout`` of wall time."""
+    return Cluster(log_dir, record_dir, overlays={"plant": {"clock.mode": "wall"}})
+
 
 # --------------------------------------------------------------------------------------
 # Bad input: commands on the wire

@@ -8,11 +8,11 @@ each scenario briefly (``make test``, about two minutes); ``benchmarks/soak.py``
 runs the same functions long (1000+ parameter examples per node, a 10 s command flood, 20
 planner kills, 100 throws, ...).
 
-Clock mode: every scenario here exercises the plant in ``clock.mode: wall`` (set explicitly
-below; planner and monitor then run on the wall clock): they measure real-time behaviour
-(the plant's ``command_timeout`` after a planner kill, the planner's lag check during a
-SIGSTOP pause, a command flood at wall pace), which a lockstep plant replaces by its
-``clock.wait_timeout`` of wall time.
+Clock mode: every scenario here exercises the plant in ``clock.mode: wall``
+(:func:`~pam_hybrid_testing.scenarios.real_time_cluster`, as the soak; planner and monitor then
+run on the wall clock): they measure real-time behaviour (the plant's ``command_timeout`` after
+a planner kill, the planner's lag check during a SIGSTOP pause, a command flood at wall pace),
+which a lockstep plant replaces by its ``clock.wait_timeout`` of wall time.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from pam_hybrid_testing.scenarios import (
     planner_pause_trial,
     plant_reset_trial,
     plant_restart_trial,
+    real_time_cluster,
     repeat_on_pause,
     service_spam,
     unreachable_target,
@@ -52,9 +53,8 @@ FUZZ_EXAMPLES = 300  # per node in make test; the soak runs 1000+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory: pytest.TempPathFactory,
             ros_client: RosTestClient) -> Iterator[Cluster]:
-    nodes = Cluster(tmp_path_factory.mktemp("reliability_logs"),
-                    tmp_path_factory.mktemp("reliability_runs"),
-                    overlays={"plant": {"clock.mode": "wall"}})  # real-time scenarios
+    nodes = real_time_cluster(tmp_path_factory.mktemp("reliability_logs"),
+                              tmp_path_factory.mktemp("reliability_runs"))
     with nodes.running(ros_client):
         yield nodes
 

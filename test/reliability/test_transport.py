@@ -1,9 +1,10 @@
 """The DDS transport the suite (and the soak) runs on, and the tool that watches for stalls.
 
 docs/reliability.md ("DDS transport"): Fast DDS's shared-memory transport put the plant's
-main thread to sleep for 333 ms when a participant matched and for 1 s after one was killed,
-so every process of a run uses UDPv4 on 127.0.0.1 only
-(:data:`pam_hybrid_testing.ros_harness.DEFAULT_TRANSPORT`, config/fastdds_udp_localhost.xml).
+main thread to sleep for 333 ms when a participant matched and for 1 s after one was killed;
+a run can use UDPv4 on 127.0.0.1 only instead (``PAM_HYBRID_DDS_TRANSPORT=udp``,
+config/fastdds_udp_localhost.xml; :data:`pam_hybrid_testing.ros_harness.DEFAULT_TRANSPORT` is
+rmw_fastrtps's LOCALHOST range, shared memory and UDP, the range the project's rules require).
 These tests check that the setting really takes shared memory out (rmw_fastrtps adds it back
 under ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, whatever ``FASTDDS_BUILTIN_TRANSPORTS``
 says), and that the stall sampler the soak relies on sees a blocked main thread.
@@ -56,8 +57,8 @@ EXPECTED = {"udp": (False, {"127.0.0.1"}), "shm": (True, set()), "shm+udp": (Tru
 def test_processes_of_a_run_use_its_transport(ros_client: RosTestClient,
                                               node_log_dir: Path) -> None:
     """The in-process client and a node subprocess use the run's transport and still talk
-    (the plant's joint states arrive); with the default one: no shared-memory segment of
-    Fast DDS, UDP sockets on 127.0.0.1 only."""
+    (the plant's joint states arrive); with ``udp``: no shared-memory segment of Fast DDS,
+    UDP sockets on 127.0.0.1 only; with the default ``shm+udp``: shared memory mapped."""
     shared_memory, addresses = EXPECTED[ros_harness.current_transport()]
     with NodeProcess("pam_hybrid_sim.plant_node", node_log_dir, name="plant") as plant:
         ros_client.wait_for_messages(JOINT_STATES, 5, ros_harness.START_TIMEOUT, process=plant)
