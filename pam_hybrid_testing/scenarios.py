@@ -133,7 +133,8 @@ def command_flood(client: RosTestClient, cluster: Cluster, seconds: float,
     each must be counted (rejected_commands or, for a negative pressure clipped to 0,
     saturations: exactly the numbers sent), and the plant must publish every tick: the
     joint-state stamps of the window step by exactly one period, 250 per second of
-    plant time.
+    plant time. NodePaused (after the checks of the arm and the counts) when the plant
+    counted a clock jump: its process was starved for over a second.
     """
     plant = cluster.procs["plant"]
     reset(client, cluster)
@@ -221,6 +222,11 @@ def command_flood(client: RosTestClient, cluster: Cluster, seconds: float,
     if figures["plant_max_tick_lag_ms"] < 50.0:
         assert rejected >= 0.95 * expected["rejected"], figures
         assert saturated >= 0.95 * expected["saturated"], figures
+    # A plant process starved of the CPU for over 1 s (the machine's doing: it re-anchors its
+    # clock and counts a clock jump) skips ticks: the trial measured the machine, not the flood.
+    figures["plant_clock_jumps"] = int(after["clock_jumps"]) - int(before["clock_jumps"])
+    if figures["plant_clock_jumps"]:
+        raise NodePaused(f"the plant process paused for over 1 s during the flood: {figures}")
     assert len(window) >= 200 * seconds, figures
     assert set(steps) == {PERIOD_NS}, f"joint-state stamps skipped or repeated ticks: {figures}"
     assert all(per_second[s] == round(1 / PERIOD) for s in full_seconds), figures
@@ -394,6 +400,12 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
             "diagnostics_after": len(later)}
 
 
+# s, the planner's start_delay while a pause trial stops it before the first command: room for
+# a loaded machine between the planner's answer and the client's SIGSTOP (0.2 s, the default,
+# was not always enough beside CPU-burning processes).
+PAUSE_START_DELAY = 1.0
+
+
 def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | None = 0.8,
                         pause: float = 0.5) -> dict[str, Any]:
     """Freeze the planner (SIGSTOP) for ``pause`` s, as a starved or swapped-out process
@@ -403,10 +415,16 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
     to the safe state after its command timeout meanwhile. The record: complete false, end
     aborted. The planner's measurement timeout is lifted meanwhile, so that its own lag
     check (``execution.max_command_lag``) is what catches the pause (mid-throw, the
-    plant's timeout report may come first)."""
+    plant's timeout report may come first). Before the first command, the planner's
+    ``execution.start_delay`` is lengthened to :data:`PAUSE_START_DELAY` meanwhile, so that a
+    loaded client still stops it before the throw's start, and it stays stopped until
+    ``pause`` s after that start."""
     for topic in (MOTOR_COMMAND, PRESSURE_COMMAND):
         client.subscribe(topic)
-    set_param(client, PLANNER_NODE, "execution.measurement_timeout", 10 * pause)
+    set_param(client, PLANNER_NODE, "execution.measurement_timeout",
+              10 * pause + PAUSE_START_DELAY)
+    if into is None:
+        set_param(client, PLANNER_NODE, "execution.start_delay", PAUSE_START_DELAY)
     try:
         before = plant_counters(client, cluster)
         timeouts_before = int(before["command_timeouts"])
@@ -418,15 +436,17 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
         assert planner is not None
         planner.send_signal(signal.SIGSTOP)
         stopped_ns = now_ns(client)
+        wake_ns = (round(start * 1e9) if into is None else stopped_ns) + round(pause * 1e9)
         try:
-            client.spin_for(pause)
+            client.spin_for(max(0.0, (wake_ns - now_ns(client)) * 1e-9))
         finally:
             planner.send_signal(signal.SIGCONT)
+        stopped_s = (now_ns(client) - stopped_ns) * 1e-9
         event = wait_event(client, throw_id, ("aborted", "finished"), 60.0,
                            cluster.procs["planner"])
     finally:
-        set_param(client, PLANNER_NODE, "execution.measurement_timeout",
-                  DEFAULTS.planner["execution.measurement_timeout"])
+        for name in ("execution.measurement_timeout", "execution.start_delay"):
+            set_param(client, PLANNER_NODE, name, DEFAULTS.planner[name])
     assert event["event"] == "aborted", f"the planner did not abort: {event}"
     counters = plant_counters(client, cluster)
     no_clock_jump(before["clock_jumps"], counters)
@@ -449,7 +469,8 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
     summary = wait_summary(client, cluster, throw_id)
     assert summary["complete"] is False and summary["end_reason"] == "aborted", summary
     check_record(Path(summary["record_path"]))
-    return {"into_s": into, "pause_s": pause, "throw_id": throw_id, "reason": event["reason"],
+    return {"into_s": into, "pause_s": pause, "stopped_s": round(stopped_s, 3),
+            "throw_id": throw_id, "reason": event["reason"],
             "abort_after_stop_ms": round((event["end_time"] - stopped_ns * 1e-9) * 1e3, 1)}
 
 

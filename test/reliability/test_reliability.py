@@ -113,7 +113,7 @@ def test_a_malformed_parameter_type_is_refused_and_the_node_lives(
 
 def test_bad_commands_never_reach_the_physics_and_are_counted(
         nodes: Cluster, ros_client: RosTestClient) -> None:
-    figures = command_flood(ros_client, nodes, seconds=2.0)
+    figures = repeat_on_pause(ros_client, nodes, command_flood, 2.0)
     assert figures["sent"] >= 1500  # about 1 kHz
 
 
