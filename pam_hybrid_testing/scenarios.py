@@ -792,7 +792,9 @@ def endurance(client: RosTestClient, cluster: Cluster, throws: int,
             except AssertionError as err:
                 failures.append(f"corrupt record: {err}")
     return {"throws": throws, "answered": len(ids), "records": sum(map(len, found.values())),
-            "lost": len(lost) + (throws - len(ids)), "failures": failures,
+            # A request refused (or unanswered) is a failure above, not a record lost: only
+            # a throw the planner accepted owes a record.
+            "lost": len(lost), "failures": failures,
             "rss_kb_start": rss_start, "rss_kb_warm": rss_warm, "rss_kb_end": rss_end,
             "rss_kb_every_10": trend,
             "solve_s_first": solve[:2], "solve_s_last": solve[-2:],
