@@ -495,18 +495,25 @@ def plant_restart_trial(client: RosTestClient, cluster: Cluster, into: float = 1
     killed_at = time.monotonic()
     cluster.kill("plant", sig)
     cluster.start("plant")
-    event = wait_event(client, throw_id, ("aborted", "finished"), 60.0,
-                       cluster.procs["planner"])
-    reaction = time.monotonic() - killed_at
-    assert event["event"] == "aborted", f"the planner did not abort: {event}"
-    # Silence first, as a process restart takes seconds; a new plant instance would do too.
-    assert any(w in event.get("reason", "") for w in ("joint state", "restarted")), event
-    summary = wait_summary(client, cluster, throw_id)
-    assert summary["complete"] is False and summary["end_reason"] == "aborted", summary
-    assert summary.get("aborted_reason") == event["reason"], summary
-    record = Path(summary["record_path"])
-    check_record(record)
-    cluster.wait_ready(client, "plant")
+    try:
+        event = wait_event(client, throw_id, ("aborted", "finished"), 60.0,
+                           cluster.procs["planner"])
+        reaction = time.monotonic() - killed_at
+        assert event["event"] == "aborted", f"the planner did not abort: {event}"
+        # Silence first, as a process restart takes seconds; a new plant would do too.
+        if not any(w in event.get("reason", "") for w in ("joint state", "restarted")):
+            raise_if_paused(event, "for a pause, not the restart")
+        assert any(w in event.get("reason", "") for w in ("joint state", "restarted")), event
+        summary = wait_summary(client, cluster, throw_id)
+        assert summary["complete"] is False and summary["end_reason"] == "aborted", summary
+        assert summary.get("aborted_reason") == event["reason"], summary
+        record = Path(summary["record_path"])
+        check_record(record)
+    finally:
+        # Also after a failure: the next trial's reset must not meet a plant still starting
+        # (a soak's second trial timed out on /pam_plant/reset after 20 s: heal() restarts
+        # only dead nodes, and this one was alive, not yet up).
+        cluster.wait_ready(client, "plant")
     [first_new] = client.wait_for_messages(
         JOINT_STATES, 1, 60.0, process=cluster.procs["plant"],
         predicate=lambda m: ns_from_time(m.header.stamp) > last_old)

@@ -139,7 +139,7 @@ def test_a_paused_planner_aborts_instead_of_sending_late_commands(
 
 def test_plant_restarted_mid_throw_aborts_the_throw_and_its_record(
         nodes: Cluster, ros_client: RosTestClient) -> None:
-    plant_restart_trial(ros_client, nodes)
+    repeat_on_pause(ros_client, nodes, plant_restart_trial)
 
 
 def test_plant_reset_mid_throw_aborts_the_throw_and_its_record(
