@@ -106,7 +106,13 @@ class Soak:
         started = time.monotonic()
         load = os.getloadavg()[0]
         print(f"\n== {name} (load average {load:.1f})", flush=True)
-        body(row)
+        try:
+            body(row)
+        except Exception as err:  # noqa: BLE001 - a scenario that breaks fails; the soak goes on
+            row.failures += 1
+            row.errors.append(f"{type(err).__name__}: {err}"[:3000])
+            traceback.print_exc()
+            self.cluster.heal(self.client)
         row.load = (load, os.getloadavg()[0])
         for figures in row.figures[-3:]:
             print("   ", json.dumps(figures, default=str)[:600], flush=True)
