@@ -5,7 +5,8 @@ restarted or reset, the arm off its plan, the monitor stopped), unusable record 
 load (concurrent requests, endurance). Each scenario function raises AssertionError (or
 :class:`~pam_hybrid_testing.ros_harness.TimeoutError_`) when the system misbehaves, or
 :class:`NodePaused` when a paused process spoiled the trial, and otherwise returns the figures
-it measured as a dict. test/reliability/ runs them briefly, ``benchmarks/soak.py`` long.
+it measured as a dict. test/reliability/ runs them briefly, ``benchmarks/soak.py`` long, both
+on :func:`real_time_cluster` (the plant in ``clock.mode: wall``).
 """
 
 from __future__ import annotations
@@ -73,6 +74,16 @@ from pam_hybrid_testing.ros_harness import (
     TimeoutError_,
 )
 
+
+def real_time_cluster(log_dir: Path, record_dir: Path) -> Cluster:
+    """The nodes these scenarios run on: the plant in ``clock.mode: wall``, planner and monitor
+    then on the wall clock (Cluster's rule). The scenarios measure real-time behaviour (the
+    plant's ``command_timeout`` after a planner kill, the planner's lag check during a SIGSTOP
+    pause, a command flood at wall pace), which a lockstep plant, whose time waits for the
+    commands, replaces by its ``clock.wait_timeout`` of wall time."""
+    return Cluster(log_dir, record_dir, overlays={"plant": {"clock.mode": "wall"}})
+
+
 # --------------------------------------------------------------------------------------
 # Bad input: commands on the wire
 
@@ -122,7 +133,8 @@ def command_flood(client: RosTestClient, cluster: Cluster, seconds: float,
     each must be counted (rejected_commands or, for a negative pressure clipped to 0,
     saturations: exactly the numbers sent), and the plant must publish every tick: the
     joint-state stamps of the window step by exactly one period, 250 per second of
-    plant time.
+    plant time. NodePaused (after the checks of the arm and the counts) when the plant
+    counted a clock jump: its process was starved for over a second.
     """
     plant = cluster.procs["plant"]
     reset(client, cluster)
@@ -210,6 +222,11 @@ def command_flood(client: RosTestClient, cluster: Cluster, seconds: float,
     if figures["plant_max_tick_lag_ms"] < 50.0:
         assert rejected >= 0.95 * expected["rejected"], figures
         assert saturated >= 0.95 * expected["saturated"], figures
+    # A plant process starved of the CPU for over 1 s (the machine's doing: it re-anchors its
+    # clock and counts a clock jump) skips ticks: the trial measured the machine, not the flood.
+    figures["plant_clock_jumps"] = int(after["clock_jumps"]) - int(before["clock_jumps"])
+    if figures["plant_clock_jumps"]:
+        raise NodePaused(f"the plant process paused for over 1 s during the flood: {figures}")
     assert len(window) >= 200 * seconds, figures
     assert set(steps) == {PERIOD_NS}, f"joint-state stamps skipped or repeated ticks: {figures}"
     assert all(per_second[s] == round(1 / PERIOD) for s in full_seconds), figures
@@ -383,6 +400,12 @@ def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
             "diagnostics_after": len(later)}
 
 
+# s, the planner's start_delay while a pause trial stops it before the first command: room for
+# a loaded machine between the planner's answer and the client's SIGSTOP (0.2 s, the default,
+# was not always enough beside CPU-burning processes).
+PAUSE_START_DELAY = 1.0
+
+
 def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | None = 0.8,
                         pause: float = 0.5) -> dict[str, Any]:
     """Freeze the planner (SIGSTOP) for ``pause`` s, as a starved or swapped-out process
@@ -392,10 +415,16 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
     to the safe state after its command timeout meanwhile. The record: complete false, end
     aborted. The planner's measurement timeout is lifted meanwhile, so that its own lag
     check (``execution.max_command_lag``) is what catches the pause (mid-throw, the
-    plant's timeout report may come first)."""
+    plant's timeout report may come first). Before the first command, the planner's
+    ``execution.start_delay`` is lengthened to :data:`PAUSE_START_DELAY` meanwhile, so that a
+    loaded client still stops it before the throw's start, and it stays stopped until
+    ``pause`` s after that start."""
     for topic in (MOTOR_COMMAND, PRESSURE_COMMAND):
         client.subscribe(topic)
-    set_param(client, PLANNER_NODE, "execution.measurement_timeout", 10 * pause)
+    set_param(client, PLANNER_NODE, "execution.measurement_timeout",
+              10 * pause + PAUSE_START_DELAY)
+    if into is None:
+        set_param(client, PLANNER_NODE, "execution.start_delay", PAUSE_START_DELAY)
     try:
         before = plant_counters(client, cluster)
         timeouts_before = int(before["command_timeouts"])
@@ -407,15 +436,17 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
         assert planner is not None
         planner.send_signal(signal.SIGSTOP)
         stopped_ns = now_ns(client)
+        wake_ns = (round(start * 1e9) if into is None else stopped_ns) + round(pause * 1e9)
         try:
-            client.spin_for(pause)
+            client.spin_for(max(0.0, (wake_ns - now_ns(client)) * 1e-9))
         finally:
             planner.send_signal(signal.SIGCONT)
+        stopped_s = (now_ns(client) - stopped_ns) * 1e-9
         event = wait_event(client, throw_id, ("aborted", "finished"), 60.0,
                            cluster.procs["planner"])
     finally:
-        set_param(client, PLANNER_NODE, "execution.measurement_timeout",
-                  DEFAULTS.planner["execution.measurement_timeout"])
+        for name in ("execution.measurement_timeout", "execution.start_delay"):
+            set_param(client, PLANNER_NODE, name, DEFAULTS.planner[name])
     assert event["event"] == "aborted", f"the planner did not abort: {event}"
     counters = plant_counters(client, cluster)
     no_clock_jump(before["clock_jumps"], counters)
@@ -438,7 +469,8 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
     summary = wait_summary(client, cluster, throw_id)
     assert summary["complete"] is False and summary["end_reason"] == "aborted", summary
     check_record(Path(summary["record_path"]))
-    return {"into_s": into, "pause_s": pause, "throw_id": throw_id, "reason": event["reason"],
+    return {"into_s": into, "pause_s": pause, "stopped_s": round(stopped_s, 3),
+            "throw_id": throw_id, "reason": event["reason"],
             "abort_after_stop_ms": round((event["end_time"] - stopped_ns * 1e-9) * 1e3, 1)}
 
 
@@ -463,18 +495,25 @@ def plant_restart_trial(client: RosTestClient, cluster: Cluster, into: float = 1
     killed_at = time.monotonic()
     cluster.kill("plant", sig)
     cluster.start("plant")
-    event = wait_event(client, throw_id, ("aborted", "finished"), 60.0,
-                       cluster.procs["planner"])
-    reaction = time.monotonic() - killed_at
-    assert event["event"] == "aborted", f"the planner did not abort: {event}"
-    # Silence first, as a process restart takes seconds; a new plant instance would do too.
-    assert any(w in event.get("reason", "") for w in ("joint state", "restarted")), event
-    summary = wait_summary(client, cluster, throw_id)
-    assert summary["complete"] is False and summary["end_reason"] == "aborted", summary
-    assert summary.get("aborted_reason") == event["reason"], summary
-    record = Path(summary["record_path"])
-    check_record(record)
-    cluster.wait_ready(client, "plant")
+    try:
+        event = wait_event(client, throw_id, ("aborted", "finished"), 60.0,
+                           cluster.procs["planner"])
+        reaction = time.monotonic() - killed_at
+        assert event["event"] == "aborted", f"the planner did not abort: {event}"
+        # Silence first, as a process restart takes seconds; a new plant would do too.
+        if not any(w in event.get("reason", "") for w in ("joint state", "restarted")):
+            raise_if_paused(event, "for a pause, not the restart")
+        assert any(w in event.get("reason", "") for w in ("joint state", "restarted")), event
+        summary = wait_summary(client, cluster, throw_id)
+        assert summary["complete"] is False and summary["end_reason"] == "aborted", summary
+        assert summary.get("aborted_reason") == event["reason"], summary
+        record = Path(summary["record_path"])
+        check_record(record)
+    finally:
+        # Also after a failure: the next trial's reset must not meet a plant still starting
+        # (a soak's second trial timed out on /pam_plant/reset after 20 s: heal() restarts
+        # only dead nodes, and this one was alive, not yet up).
+        cluster.wait_ready(client, "plant")
     [first_new] = client.wait_for_messages(
         JOINT_STATES, 1, 60.0, process=cluster.procs["plant"],
         predicate=lambda m: ns_from_time(m.header.stamp) > last_old)
@@ -760,7 +799,9 @@ def endurance(client: RosTestClient, cluster: Cluster, throws: int,
             except AssertionError as err:
                 failures.append(f"corrupt record: {err}")
     return {"throws": throws, "answered": len(ids), "records": sum(map(len, found.values())),
-            "lost": len(lost) + (throws - len(ids)), "failures": failures,
+            # A request refused (or unanswered) is a failure above, not a record lost: only
+            # a throw the planner accepted owes a record.
+            "lost": len(lost), "failures": failures,
             "rss_kb_start": rss_start, "rss_kb_warm": rss_warm, "rss_kb_end": rss_end,
             "rss_kb_every_10": trend,
             "solve_s_first": solve[:2], "solve_s_last": solve[-2:],

@@ -8,11 +8,11 @@ each scenario briefly (``make test``, about two minutes); ``benchmarks/soak.py``
 runs the same functions long (1000+ parameter examples per node, a 10 s command flood, 20
 planner kills, 100 throws, ...).
 
-Clock mode: every scenario here exercises the plant in ``clock.mode: wall`` (set explicitly
-below; planner and monitor then run on the wall clock): they measure real-time behaviour
-(the plant's ``command_timeout`` after a planner kill, the planner's lag check during a
-SIGSTOP pause, a command flood at wall pace), which a lockstep plant replaces by its
-``clock.wait_timeout`` of wall time.
+Clock mode: every scenario here exercises the plant in ``clock.mode: wall``
+(:func:`~pam_hybrid_testing.scenarios.real_time_cluster`, as the soak; planner and monitor then
+run on the wall clock): they measure real-time behaviour (the plant's ``command_timeout`` after
+a planner kill, the planner's lag check during a SIGSTOP pause, a command flood at wall pace),
+which a lockstep plant replaces by its ``clock.wait_timeout`` of wall time.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from pam_hybrid_testing.scenarios import (
     planner_pause_trial,
     plant_reset_trial,
     plant_restart_trial,
+    real_time_cluster,
     repeat_on_pause,
     service_spam,
     unreachable_target,
@@ -52,9 +53,8 @@ FUZZ_EXAMPLES = 300  # per node in make test; the soak runs 1000+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory: pytest.TempPathFactory,
             ros_client: RosTestClient) -> Iterator[Cluster]:
-    nodes = Cluster(tmp_path_factory.mktemp("reliability_logs"),
-                    tmp_path_factory.mktemp("reliability_runs"),
-                    overlays={"plant": {"clock.mode": "wall"}})  # real-time scenarios
+    nodes = real_time_cluster(tmp_path_factory.mktemp("reliability_logs"),
+                              tmp_path_factory.mktemp("reliability_runs"))
     with nodes.running(ros_client):
         yield nodes
 
@@ -113,7 +113,7 @@ def test_a_malformed_parameter_type_is_refused_and_the_node_lives(
 
 def test_bad_commands_never_reach_the_physics_and_are_counted(
         nodes: Cluster, ros_client: RosTestClient) -> None:
-    figures = command_flood(ros_client, nodes, seconds=2.0)
+    figures = repeat_on_pause(ros_client, nodes, command_flood, 2.0)
     assert figures["sent"] >= 1500  # about 1 kHz
 
 
@@ -139,7 +139,7 @@ def test_a_paused_planner_aborts_instead_of_sending_late_commands(
 
 def test_plant_restarted_mid_throw_aborts_the_throw_and_its_record(
         nodes: Cluster, ros_client: RosTestClient) -> None:
-    plant_restart_trial(ros_client, nodes)
+    repeat_on_pause(ros_client, nodes, plant_restart_trial)
 
 
 def test_plant_reset_mid_throw_aborts_the_throw_and_its_record(
