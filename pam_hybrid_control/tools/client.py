@@ -175,12 +175,14 @@ class ThrowClient:
         self.events: dict[str, dict[str, dict[str, Any]]] = {}  # throw id -> event -> event
         self.malformed_events = 0
         self.newest_joint_ns = -1  # stamp of the newest joint state seen [ns]
+        self.newest_theta = float("nan")  # its angle [rad]
+        self.newest_joint_received = float("-inf")  # when it came [s, monotonic]
         self.plant_status: dict[str, str] | None = None  # the plant's newest diagnostics
         self.plant_status_ns = -1  # its stamp: the plant's time [ns]
         self.node.create_subscription(PLAN_EVENTS.type, PLAN_EVENTS.name, self._on_event,
                                       PLAN_EVENTS.qos)
-        self.node.create_subscription(JOINT_STATES.type, JOINT_STATES.name,
-                                      self._on_joint_state, JOINT_STATES.qos)
+        self._joint_states = self.node.create_subscription(
+            JOINT_STATES.type, JOINT_STATES.name, self._on_joint_state, JOINT_STATES.qos)
         self.node.create_subscription(DIAGNOSTICS.type, DIAGNOSTICS.name, self._on_diagnostics,
                                       DIAGNOSTICS.qos)
 
@@ -217,9 +219,23 @@ class ThrowClient:
         self.events.setdefault(str(event["throw_id"]), {})[str(event["event"])] = event
 
     def _on_joint_state(self, msg: Any) -> None:
-        from pam_hybrid_msgs_py import ns_from_time
+        from pam_hybrid_msgs_py import MessageError, ns_from_time, parse_joint_state
 
-        self.newest_joint_ns = max(self.newest_joint_ns, ns_from_time(msg.header.stamp))
+        stamp_ns = ns_from_time(msg.header.stamp)
+        if stamp_ns > self.newest_joint_ns:
+            self.newest_joint_ns = stamp_ns
+            try:
+                self.newest_theta = parse_joint_state(msg)[1]
+            except MessageError:
+                self.newest_theta = float("nan")
+            self.newest_joint_received = time.monotonic()
+
+    def take_joint_states(self, limit: int) -> None:
+        """Handle the joint states already delivered (ahead of the executor's one callback
+        per spin), so that the newest angle is current."""
+        from pam_hybrid_control.ros.queue import take_delivered
+
+        take_delivered(self._joint_states, limit)
 
     def _on_diagnostics(self, msg: Any) -> None:
         from pam_hybrid_msgs_py import ns_from_time, parse_plant_status

@@ -17,7 +17,6 @@ the planner's ``execution.abort_deviation_theta``.
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -71,12 +70,12 @@ class ExciteConfig:
 
 
 class ExcitationStream:
-    """Publishes one excitation as a throw on ``node`` (an rclpy node)."""
+    """Publishes one excitation as a throw through ``client`` (a ThrowClient, whose joint
+    states it watches)."""
 
-    def __init__(self, node: Any, excitation: Excitation, arm: Any, period: float,
+    def __init__(self, client: Any, excitation: Excitation, arm: Any, period: float,
                  abort_deviation: float) -> None:
         from pam_hybrid_msgs_py import (
-            JOINT_STATES,
             MOTOR_COMMAND,
             PLAN_EVENTS,
             PLAN_PAM,
@@ -84,11 +83,9 @@ class ExcitationStream:
             PRESSURE_COMMAND,
         )
 
-        self.node, self.excitation, self.arm, self.period = node, excitation, arm, period
+        node = client.node
+        self.client, self.excitation, self.arm, self.period = client, excitation, arm, period
         self.abort_deviation = abort_deviation
-        self.theta = math.nan  # newest measured angle and its stamp [ns]
-        self.theta_stamp_ns = 0
-        self.theta_received = -math.inf
         self._pressure = node.create_publisher(PRESSURE_COMMAND.type, PRESSURE_COMMAND.name,
                                                PRESSURE_COMMAND.qos)
         self._motor = node.create_publisher(MOTOR_COMMAND.type, MOTOR_COMMAND.name,
@@ -98,18 +95,6 @@ class ExcitationStream:
         self._pam = node.create_publisher(PLAN_PAM.type, PLAN_PAM.name, PLAN_PAM.qos)
         self._events = node.create_publisher(PLAN_EVENTS.type, PLAN_EVENTS.name,
                                              PLAN_EVENTS.qos)
-        self._joint_states = node.create_subscription(JOINT_STATES.type, JOINT_STATES.name,
-                                                      self._on_joint_state, JOINT_STATES.qos)
-
-    def _on_joint_state(self, msg: Any) -> None:
-        from pam_hybrid_msgs_py import MessageError, ns_from_time, parse_joint_state
-
-        try:
-            _, theta, _ = parse_joint_state(msg)
-        except MessageError:
-            return
-        self.theta, self.theta_stamp_ns = theta, ns_from_time(msg.header.stamp)
-        self.theta_received = time.monotonic()
 
     def publish_plan(self, excitation_id: str, start: float) -> None:
         """plan/reference, plan/pam (the model's prediction) and the started event."""
@@ -157,17 +142,17 @@ class ExcitationStream:
     def problem(self, stream: CommandStream, now: float, measurement_timeout: float) -> str:
         """Why the excitation must stop now, or "" (judged on every joint state delivered
         so far, not only on those the executor got to)."""
-        from pam_hybrid_control.ros.queue import take_delivered
-
-        take_delivered(self._joint_states, MEASUREMENT_DEPTH)
-        if now > stream.start and time.monotonic() - self.theta_received > measurement_timeout:
+        client = self.client
+        client.take_joint_states(MEASUREMENT_DEPTH)
+        if now > stream.start and \
+                time.monotonic() - client.newest_joint_received > measurement_timeout:
             return "no joint state (plant lost?)"
-        k = int(round((self.theta_stamp_ns * 1e-9 - stream.start) / self.period))
+        k = int(round((client.newest_joint_ns * 1e-9 - stream.start) / self.period))
         if 0 <= k <= self.excitation.horizon and self.abort_deviation > 0:
-            error = self.theta - float(self.excitation.predicted[k, THETA])
+            error = client.newest_theta - float(self.excitation.predicted[k, THETA])
             if not abs(error) <= self.abort_deviation:
-                return (f"measured angle {self.theta:+.3f} rad is {error:+.3f} rad off the "
-                        f"prediction at step {k}")
+                return (f"measured angle {client.newest_theta:+.3f} rad is {error:+.3f} rad off "
+                        f"the prediction at step {k}")
         return ""
 
     def finish(self, excitation_id: str, event: str, reason: str, now: float) -> None:
@@ -184,7 +169,7 @@ def stream_excitation(client: Any, excitation: Excitation, period: float, values
     """Reset the arm, publish the excitation's plan and stream its commands; returns
     (throw id, "" or why it was aborted). ``values``: the planner's parameters and the
     shared ones (flat dotted names)."""
-    streamer = ExcitationStream(client.node, excitation, arm, period,
+    streamer = ExcitationStream(client, excitation, arm, period,
                                 values["execution.abort_deviation_theta"])
     # The planner's start rule (on the plant's tick grid), with the excitation's lead.
     rules = replace(RequestRules.from_values(values, JOINT_STATES_NAME, "reset"),
