@@ -209,6 +209,9 @@ def _excite_arguments(p: argparse.ArgumentParser) -> None:
                    help="planner params files on top (design for the fitted model)")
     p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the "
                    "nodes and for the record")
+    p.add_argument("--retries", type=int, default=2, help="repeats of an excitation whose "
+                   "record is incomplete or has degraded timing, e.g. late commands on a "
+                   "loaded machine (default 2)")
     p.add_argument("--json", action="store_true", help="print the monitor's summary as JSON")
 
 
@@ -375,8 +378,10 @@ def cmd_excite(args: argparse.Namespace) -> int:
         design=ExcitationDesign(pulses=args.pulses, torque_fraction=args.torque_fraction,
                                 pulse_excess=args.pulse_excess, seed=args.seed),
         params_file=args.params, planner_params=tuple(args.planner_params),
-        timeout=args.timeout, ros_args=tuple(ros_arguments(args)))
+        timeout=args.timeout, ros_args=tuple(ros_arguments(args)), retries=args.retries)
     try:
+        if not 0 <= config.retries <= 10:
+            raise ValueError(f"--retries must be in 0..10, got {config.retries}")
         config.design.validate()
         return run_excite(config, as_json=args.json)
     except ValueError as err:

@@ -67,6 +67,7 @@ class ExciteConfig:
     planner_params: tuple[str, ...] = ()
     timeout: float = 60.0  # s, for the nodes and for the monitor's record
     ros_args: tuple[str, ...] = ()
+    retries: int = 2  # repeats of an excitation whose record is not usable
 
 
 class ExcitationStream:
@@ -209,10 +210,18 @@ def _wait_for_services(client: Any, timeout: float) -> None:
                                    f"{timeout:g} s; are the plant and the monitor running?")
 
 
+def usable(summary: dict[str, Any]) -> bool:
+    """A record identification can use: complete, and the plant applied every command at
+    its stamp (no late commands, clock jumps or timeouts: ``timing`` not degraded)."""
+    return bool(summary.get("complete")) and summary.get("timing") != "degraded"
+
+
 def run_excite(config: ExciteConfig, as_json: bool = False) -> int:
-    """``pam-hybrid excite``: design, stream, wait for the monitor's record; print its
-    summary (or JSON). 0 when the record is complete, 1 otherwise (aborted, a node
-    missing). Raises ValueError / ExcitationError / ParameterError for bad input."""
+    """``pam-hybrid excite``: design, stream, wait for the monitor's record; repeat (up to
+    ``config.retries`` times) while the record is not usable (:func:`usable`: on a loaded
+    machine the stream can fall behind); print its summary (or JSON). 0 for a usable
+    record, 1 otherwise (aborted, degraded, a node missing). Raises ValueError /
+    ExcitationError / ParameterError for bad input."""
     from pam_hybrid_control.tools.client import ThrowClient, init_ros
 
     params = with_planner_overlays(load_params(config.params_file), config.planner_params)
@@ -230,9 +239,15 @@ def run_excite(config: ExciteConfig, as_json: bool = False) -> int:
     client = ThrowClient()
     try:
         _wait_for_services(client, config.timeout)
-        excitation_id, aborted = stream_excitation(client, excitation, integration.period,
-                                                   {**params.model, **params.planner}, arm)
-        summary = client.wait_for_summary(excitation_id, config.timeout)
+        for attempt in range(config.retries + 1):
+            excitation_id, aborted = stream_excitation(client, excitation, integration.period,
+                                                       {**params.model, **params.planner}, arm)
+            summary = client.wait_for_summary(excitation_id, config.timeout)
+            if usable(summary) or attempt == config.retries:
+                break
+            why = aborted or summary.get("incomplete_reason") or \
+                f"timing degraded: {summary.get('timing_issues')}"
+            print(f"excite: record not usable ({why}); again", file=sys.stderr, flush=True)
     except (TimeoutError, RuntimeError) as err:
         print(f"pam-hybrid excite: error: {err}", file=sys.stderr)
         return 1
@@ -242,11 +257,11 @@ def run_excite(config: ExciteConfig, as_json: bool = False) -> int:
         print(to_json(summary))
     else:
         mean = summary.get("mean_abs_error_theta_rad")
-        state = "complete" if summary.get("complete") else "INCOMPLETE"
+        state = "usable" if usable(summary) else \
+            "INCOMPLETE" if not summary.get("complete") else "DEGRADED timing"
         print(f"excitation {excitation_id}: {state}"
               + (f" (aborted: {aborted})" if aborted else "")
               + ("" if mean is None else f"; the model predicted it to a mean |e_theta| of "
                  f"{mean * 1e3:.2f} mrad")
               + f"\nrecord: {summary.get('record_path')}")
-    return 0 if summary.get("complete") else 1
-
+    return 0 if usable(summary) else 1

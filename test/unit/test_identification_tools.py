@@ -94,6 +94,7 @@ def test_identify_reports_a_table_and_the_unexcited_parameter(records, tmp_path,
     (["identify", "x", "--segment", "0"], "--segment"),
     (["identify", "x", "--out", "fitted.txt"], ".yaml"),
     (["excite", "--pulses", "-2"], "--pulses"),
+    (["excite", "--retries", "-1"], "--retries"),
     (["experiment", "--planner-params", "/nonexistent.yaml"], "cannot read"),
 ])
 def test_bad_input_is_one_line_and_exit_2(args, needle, capsys, tmp_path):
