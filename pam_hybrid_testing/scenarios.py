@@ -35,10 +35,12 @@ from pam_hybrid_msgs_py import (
     PLANNER_NODE,
     PLANT_NODE,
     PRESSURE_COMMAND,
+    PROGRESS_EVENT,
     RESET,
     TRACKING_ERROR,
     motor_command_msg,
     ns_from_time,
+    parse_event,
     parse_motor_command,
     parse_plant_status,
     parse_pressure,
@@ -257,6 +259,10 @@ def unreachable_target(client: RosTestClient, cluster: Cluster, overrides: dict[
         answer_s = time.monotonic() - t
         client.spin_for(1.0)  # anything streamed would be here by now (commands lead 4 ms)
         new = [s.total - m for s, m in zip(stores, marks, strict=True)]
+        # Progress events while it planned are not streaming: count the others only.
+        events = stores[2]
+        new[2] = sum(1 for msg in events.since(marks[2])
+                     if parse_event(msg).get("event") != PROGRESS_EVENT)
     finally:
         for name, value in defaults.items():
             set_param(client, PLANNER_NODE, name, value)

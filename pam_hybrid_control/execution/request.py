@@ -35,6 +35,10 @@ BRIEF_KEYS = ("mode", "status", "converged", "iterations", "solve_time_s", "cost
               "sum_abs_tau_m_Nm", "max_tau_p_Nm", "via_error", "final_error")
 
 
+# How a refusal for an arm away from its start state begins.
+START_STATE_REFUSAL = "arm is not at the start state"
+
+
 @dataclass(frozen=True)
 class RequestRules:
     """What a throw request checks, from the planner's parameters (:meth:`from_values`)."""
@@ -86,7 +90,7 @@ class RequestRules:
         for name, value in values.items():
             error, tolerance = value - self.start[name], self.start_tolerance[name]
             if not abs(error) <= tolerance:  # NaN (never measured) fails too
-                return (f"arm is not at the start state ({name} off by {error:+.4g}, "
+                return (f"{START_STATE_REFUSAL} ({name} off by {error:+.4g}, "
                         f"allowed {tolerance:g}); call {self.reset_service}")
         return ""
 

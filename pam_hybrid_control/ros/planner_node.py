@@ -38,6 +38,7 @@ from pam_hybrid_control.execution.controller import FEEDBACK_MODES, SAFE_COMMAND
 from pam_hybrid_control.execution.measurement import LatestMeasurement
 from pam_hybrid_control.execution.progress import PlanningProgress
 from pam_hybrid_control.execution.request import (
+    START_STATE_REFUSAL,
     PlanCache,
     PlannerActivity,
     RequestRules,
@@ -244,10 +245,19 @@ class PlannerNode(Node):
         call, so that a reset just before the request is seen (a sample still in flight
         is not); then why the arm is not ready for a throw, or ""."""
         since_ns = self.get_clock().now().nanoseconds
-        timeout = self._rules().measurement_wait(self._measured)
-        await self._in_worker(self._measured.wait_stamped_since, since_ns, timeout,
-                              cancel=self._activity.stop)
-        return self._stop_reason() or self._rules().start_state_problem(self._measured, self._now())
+        rules = self._rules()
+        timeout = rules.measurement_wait(self._measured)
+        settle_until = time.monotonic() + rules.measurement_timeout
+        while True:
+            await self._in_worker(self._measured.wait_stamped_since, since_ns, timeout,
+                                  cancel=self._activity.stop)
+            problem = self._stop_reason() or rules.start_state_problem(self._measured,
+                                                                       self._now())
+            # A sample from before a reset may still arrive after it (this node's clock
+            # can lag a lockstep plant's): judge the next ones too, for a little while.
+            if not problem.startswith(START_STATE_REFUSAL) or time.monotonic() > settle_until:
+                return problem
+            since_ns = self._measured.joint_stamp_ns + 1
 
     async def _plan_and_start(self) -> tuple[bool, str]:
         problem = await self._start_state_problem()
