@@ -6,6 +6,7 @@ tick by tick in one process, as lockstep does over DDS)."""
 from __future__ import annotations
 
 import dataclasses
+import threading
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from pam_hybrid_control.execution.mpc import (
     MpcConfig,
     RecedingHorizon,
     Replan,
+    Replanner,
 )
 from pam_hybrid_control.execution.observer import PressureObserver
 from pam_hybrid_control.model.integrators import rk4_step
@@ -146,3 +148,53 @@ def test_mpc_reaches_the_targets_on_the_mild_plant_where_feedback_misses(mode: s
     assert stats["late"] == stats["failed"] == stats["rejected"] == 0
     assert np.array_equal(mpc.states, again.states)  # re-plans in a thread, same throw
     assert mpc.end_event["event"] == "finished"
+
+
+def test_beside_a_wall_clock_plant_the_stream_never_waits_for_a_replan(plan) -> None:
+    """hold=False: a re-plan still running at its step leaves the plan in force (the
+    command goes out at once) and is counted late when it finishes."""
+    rh = horizon_for(plan)
+    release, started = threading.Event(), threading.Event()
+    solve = rh.request
+
+    def slow_request(step, x_start):
+        run = solve(step, x_start)
+
+        def blocked(deadline=None, cancel=None):
+            started.set()
+            release.wait()
+            return run(deadline, cancel)
+        return blocked
+
+    rh.request = slow_request
+    replanner = Replanner(rh, hold=False)
+    try:
+        step = rh.replan_step(5)
+        replanner.after_release(5, (5, plan.x[5].copy()))
+        assert started.wait(10.0)
+        before = rh.plan.u.copy()
+        for k in range(5, step + 1):
+            replanner.before_command(k)  # returns at once: the solve is blocked
+        assert np.array_equal(rh.plan.u, before) and rh.stats.accepted == 0
+        release.set()
+        replanner._running[1].result(10.0)
+        replanner.before_command(step + 1)
+        assert rh.stats.late == 1 and replanner.last_problem.startswith("late")
+        assert np.array_equal(rh.plan.u, before)
+    finally:
+        release.set()
+        replanner.close()
+
+
+def test_on_a_lockstep_plant_the_stream_waits_for_the_replan_due(plan) -> None:
+    rh = horizon_for(plan)
+    accepted = []
+    replanner = Replanner(rh, hold=True, on_accepted=accepted.append)
+    try:
+        step = rh.replan_step(5)
+        replanner.after_release(5, (5, plan.x[5].copy() + np.array([0.01, 0.0, 0.0])))
+        replanner.before_command(step)
+        assert [r.step for r in accepted] == [step] and rh.stats.accepted == 1
+        assert rh.plan.x[step, 0] != plan.x[step, 0]  # the re-plan from the offset state
+    finally:
+        replanner.close()
