@@ -256,12 +256,20 @@ def solve_rest(spec: ThrowSpec, warm_start: ilqg.Solution, step: int, x_start: n
                options: ilqg.Options, max_iterations: int, deadline: float | None = None,
                cancel: threading.Event | None = None) -> Replan:
     """Re-plan the throw ``spec`` from step ``step`` and state ``x_start`` (3,),
-    warm-started from ``warm_start`` (the plan in force, already shifted to ``step``);
-    at most ``max_iterations`` iterations and until ``deadline`` (time.monotonic())."""
+    warm-started from ``warm_start`` (the plan in force, already shifted to ``step``:
+    closed loop around it or open loop, whichever rollout costs less); at most
+    ``max_iterations`` iterations and until ``deadline`` (time.monotonic())."""
     began = time.monotonic()
-    rest = spec.shifted(step, x_start)
-    solver = ilqg.Solver(make_problem(rest), options)
-    solver.start(warm_start=warm_start)
+    problem = make_problem(spec.shifted(step, x_start))
+    # Two warm starts, the cheaper kept: closed loop around the plan in force (pulls a
+    # state off the plan back towards it) and its controls open loop. The plan's own
+    # gains can blow a closed-loop rollout up (their P_ref gains reach 1e4 MPa/rad at
+    # the dead zone's edge): on one mild torque throw the closed-loop start cost 1.3e7,
+    # and the local re-plans from it drove the arm into its hard stop.
+    closed, opened = ilqg.Solver(problem, options), ilqg.Solver(problem, options)
+    closed.start(warm_start=warm_start)
+    opened.start(u_init=warm_start.u)
+    solver = closed if closed.cost <= opened.cost else opened
     warm_cost = solver.cost
     solution = solver.run(max_iterations=max_iterations, deadline=deadline, cancel=cancel)
     return Replan(step, solution, warm_cost, time.monotonic() - began)
