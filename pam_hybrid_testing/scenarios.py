@@ -678,6 +678,9 @@ def unusable_record_dir(client: RosTestClient, cluster: Cluster, how: str,
     assert monitor.running, monitor.log_tail()
     assert summary["record_path"] is None, summary
     assert needle in (summary.get("record_error") or ""), summary
+    if summary.get("end_reason") == "aborted":  # tracking cut short by a paused node?
+        raise_if_paused({"event": "aborted", "throw_id": answer["throw_id"],
+                         "reason": summary.get("aborted_reason") or ""}, "for a pause")
     assert summary["samples"] >= 700 and summary["complete"] is True, summary
     assert summary["mean_abs_error_theta_rad"] is not None, summary
     if Path(target).is_dir():

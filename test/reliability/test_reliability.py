@@ -163,7 +163,7 @@ def test_monitor_stopped_mid_throw_leaves_only_whole_records(
 @pytest.mark.parametrize("how", ["not a folder", "file size limit"])
 def test_an_unusable_record_folder_is_reported_and_tracking_goes_on(
         nodes: Cluster, ros_client: RosTestClient, tmp_path: Path, how: str) -> None:
-    unusable_record_dir(ros_client, nodes, how, tmp_path)
+    repeat_on_pause(ros_client, nodes, unusable_record_dir, how, tmp_path)
 
 
 @pytest.fixture(scope="module")
