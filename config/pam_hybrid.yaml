@@ -132,9 +132,9 @@ pam_plant:
       mode: lockstep               # lockstep: the plant publishes /clock and waits for each tick's commands during a throw
                                    #   (run planner and monitor with use_sim_time); wall: ticks on the wall clock (real-time rehearsal)
       real_time_factor: 1.0        # lockstep, no throw streaming: plant seconds per wall second (0: as fast as possible)
-      wait_timeout: 1.0            # s of wall time: lockstep, a throw's tick whose commands have not come for this long
+      wait_timeout: 5.0            # s of wall time: lockstep, a throw's tick whose commands have not come for this long
                                    #   -> safe state (the plant's time stands still while it waits, so this is no
-                                   #   physical delay; 0.1 s timed out a loaded planner mid-throw)
+                                   #   physical delay; 0.1 s timed out a loaded planner mid-throw, 1 s one beside 3 CPU burners)
     mismatch:                      # deliberate plant-vs-model mismatch (docs/experiment.md)
       preset: nominal              # nominal | mild | hardware_like: a named preset below; custom: these values
       inertia_scale: 1.0           # [-], plant inertia = scale * model.inertia

@@ -99,7 +99,10 @@ def _weights() -> dict[str, Spec]:
 
 def _mismatch() -> dict[str, Spec]:
     return {
-        "inertia_scale": _pos("", "plant inertia = scale * model.inertia", high=100.0),
+        # A physical range: a scale that rounds the inertia to 0 (5e-324 is > 0) killed
+        # the plant at its next tick (division by the inertia).
+        "inertia_scale": _num("", "plant inertia = scale * model.inertia", low=0.01,
+                              high=100.0),
         "friction_scale": _nonneg("", "plant viscous friction = scale * model.friction"),
         "force_scale": _nonneg("", "plant PAM force = scale * the model's (model.force_scale)"),
         "pressure_noise_pa": _nonneg("Pa", "std of Gaussian noise on the measured pressure "

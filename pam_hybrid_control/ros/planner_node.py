@@ -93,11 +93,13 @@ ANSWER_TIMEOUT = 0.5
 SHUTDOWN_REASON = "planner shutting down"
 # Wall-clock guards (they stay on the wall clock under use_sim_time: a dead plant stops
 # /clock, and with it every timer and age on the ROS clock):
-# no joint state for this long [s of wall time] mid-throw ends it (plant or /clock lost) ...
-WALL_SILENCE_LIMIT = 3.0
+# no joint state for this long [s of wall time] mid-throw ends it (plant or /clock lost;
+# longer than a lockstep plant's clock.wait_timeout, 5 s, for which a plant may rightly
+# stand still waiting for this node's commands when it is starved of CPU) ...
+WALL_SILENCE_LIMIT = 6.0
 WATCHDOG_PERIOD = 0.1  # s of wall time between the checks
-# ... a feedback tick on sim time waits this long [s of wall time] for the sample stamped at
-# its tick (published before that tick's /clock, but on another topic) ...
+# ... a feedback tick on sim time waits this long [s of wall time] for the sample of its
+# release tick (published on another topic than /clock) ...
 FEEDBACK_SAMPLE_WAIT = 0.5
 FEEDBACK_POLL = 2e-4  # s between the takes of that wait
 # ... and a lockstep plant confirms a plan's window within this long [s of wall time].
