@@ -340,7 +340,18 @@ def ended_before_fault(client: RosTestClient, throw_id: str) -> None:
     if event is None:
         return
     raise_if_paused(event, "before the fault")
+    if event["event"] == "finished":
+        # It ran to its end while this client waited to be into it: the client was late.
+        raise NodePaused(f"throw {throw_id} finished before this client got to its fault")
     raise AssertionError(f"throw {throw_id} ended before the fault: {event}")
+
+
+def raise_if_fault_came_late(event: dict, fault_ns: int) -> None:
+    """NodePaused if ``event`` is the throw's normal end and came before the trial's fault
+    (at ``fault_ns`` [ns] on this client's clock): a starved client, not the logic."""
+    if event.get("event") == "finished" and event.get("end_time", math.inf) <= fault_ns * 1e-9:
+        raise NodePaused(f"throw {event.get('throw_id')} finished at {event['end_time']:.3f} s, "
+                         f"before the fault at {fault_ns * 1e-9:.3f} s: the client was late")
 
 
 def planner_kill_trial(client: RosTestClient, cluster: Cluster, into: float,
@@ -453,6 +464,7 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
     finally:
         for name in ("execution.measurement_timeout", "execution.start_delay"):
             set_param(client, PLANNER_NODE, name, DEFAULTS.planner[name])
+    raise_if_fault_came_late(event, stopped_ns)
     assert event["event"] == "aborted", f"the planner did not abort: {event}"
     counters = plant_counters(client, cluster)
     no_clock_jump(before["clock_jumps"], counters)
@@ -498,13 +510,14 @@ def plant_restart_trial(client: RosTestClient, cluster: Cluster, into: float = 1
     joints = client.subscribe(JOINT_STATES)
     client.drain()
     last_old = ns_from_time(joints.items[-1].header.stamp)
-    killed_at = time.monotonic()
+    killed_at, killed_ns = time.monotonic(), now_ns(client)
     cluster.kill("plant", sig)
     cluster.start("plant")
     try:
         event = wait_event(client, throw_id, ("aborted", "finished"), 60.0,
                            cluster.procs["planner"])
         reaction = time.monotonic() - killed_at
+        raise_if_fault_came_late(event, killed_ns)
         assert event["event"] == "aborted", f"the planner did not abort: {event}"
         # Silence first, as a process restart takes seconds; a new plant would do too.
         if not any(w in event.get("reason", "") for w in ("joint state", "restarted")):
