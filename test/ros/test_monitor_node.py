@@ -174,7 +174,10 @@ def test_a_throw_is_tracked_summarised_and_recorded(ros_client, node_process, tm
     monitor = start_monitor(node_process, "runs", cwd=tmp_path)
     connect(ros_client, monitor)
     ros_client.wait_for_publishers(TRACKING_SUMMARY)
-    assert f"records in {root.resolve()}," in monitor.log_text()
+    # The start line is logged after the node's publishers exist: wait for it (beside CPU
+    # burners it was not in the log file yet when the publisher was discovered).
+    ros_client.wait_until(lambda: f"records in {root.resolve()}," in monitor.log_text(),
+                          30.0, "the monitor's start line with its record folder", monitor)
     answer = ros_client.call(LAST_SUMMARY, process=monitor)
     assert answer.success is False and answer.message == "no throw recorded yet"
 
