@@ -448,6 +448,10 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
         answer = request_throw(client, cluster, "pressure")
         start, throw_id = answer["start_time"], answer["throw_id"]
         if into is not None:
+            # Counted after the request's reset: a stream an earlier trial left running
+            # could time out between the first reading and the reset (a second timeout,
+            # seen once from a fresh clone).
+            timeouts_before = int(plant_counters(client, cluster)["command_timeouts"])
             wait_into_throw(client, cluster, start, into)
         planner = cluster.procs["planner"].proc
         assert planner is not None
