@@ -21,14 +21,11 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
-
-def _burn(deadline: float) -> None:
-    x = 0.0
-    while time.monotonic() < deadline:
-        for _ in range(100_000):
-            x = x * 1.0000001 + 1.0
-        x = 0.0
+# pam_hybrid_testing is not installed: the repository root on the path.
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from pam_hybrid_testing.load import burn  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.burners < 0 or args.seconds <= 0:
         parser.error("--burners must be >= 0 and --seconds > 0")
     deadline = time.monotonic() + args.seconds
-    burners = [mp.Process(target=_burn, args=(deadline,), daemon=True)
+    burners = [mp.Process(target=burn, args=(deadline,), daemon=True)
                for _ in range(args.burners)]
     for burner in burners:
         burner.start()

@@ -11,7 +11,8 @@ from contextlib import contextmanager
 BURN_LIMIT = 600.0
 
 
-def _burn(deadline: float) -> None:
+def burn(deadline: float) -> None:
+    """Spin on arithmetic until time.monotonic() reaches ``deadline``."""
     x = 0.0
     while time.monotonic() < deadline:
         for _ in range(100_000):
@@ -24,7 +25,7 @@ def cpu_burners(count: int = 3) -> Iterator[list[mp.Process]]:
     """``count`` processes spinning on arithmetic at normal priority while the block runs;
     terminated and joined on leaving."""
     deadline = time.monotonic() + BURN_LIMIT
-    burners = [mp.get_context("spawn").Process(target=_burn, args=(deadline,), daemon=True)
+    burners = [mp.get_context("spawn").Process(target=burn, args=(deadline,), daemon=True)
                for _ in range(count)]
     for burner in burners:
         burner.start()
