@@ -50,33 +50,30 @@ from pam_hybrid_msgs_py.wire import (  # noqa: E402,F401  (re-exported)
     to_json,
 )
 
+
+def _keep_last(depth: int, reliability: ReliabilityPolicy,
+               durability: DurabilityPolicy) -> QoSProfile:
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=reliability,
+                      durability=durability)
+
+
 # Streams: reliable so the monitor records every sample; deep enough to hold
 # the commands sent one lead time ahead of when they apply.
-STREAM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                        reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.VOLATILE)
+STREAM_QOS = _keep_last(100, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 # The plan: the latest one stays available to late joiners.
-PLAN_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+PLAN_QOS = _keep_last(1, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
 # Services: deep enough that a burst of requests is answered (each refused at once
 # while a throw runs) instead of dropped; rclpy's default keeps only 10.
-SERVICE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
+SERVICE_QOS = _keep_last(100, ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE)
 # A recorder's readers (the monitor): 10 s of a 250 Hz stream. DDS fills a reader's queue
 # in its own threads, so a pause of the recording process loses nothing shorter than this;
 # the depth of a reader does not affect QoS compatibility.
 RECORDER_DEPTH = 2500
 # /clock: what ROS's own time source subscribes with (rclpy TimeSource, rclcpp ClockQoS):
 # the newest time only, best effort. A lockstep plant repeats it while it waits.
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                       reliability=ReliabilityPolicy.BEST_EFFORT,
-                       durability=DurabilityPolicy.VOLATILE)
+CLOCK_QOS = _keep_last(1, ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE)
 # Throw events: a few kept for a monitor that starts late.
-EVENT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
-                       reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+EVENT_QOS = _keep_last(10, ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 @dataclass(frozen=True)
@@ -93,6 +90,15 @@ class Topic:
         """Full ROS type name, e.g. ``sensor_msgs/msg/JointState``."""
         module = self.type.__module__.split(".")[0]
         return f"{module}/msg/{self.type.__name__}"
+
+    def publisher(self, node: Any, qos: QoSProfile | None = None) -> Any:
+        """``node``'s publisher of this topic, with the topic's QoS unless ``qos`` is given."""
+        return node.create_publisher(self.type, self.name, qos or self.qos)
+
+    def subscription(self, node: Any, callback: Any, **options: Any) -> Any:
+        """``node``'s subscription to this topic, with the topic's QoS; ``options`` go to
+        ``create_subscription`` (e.g. ``callback_group``)."""
+        return node.create_subscription(self.type, self.name, callback, self.qos, **options)
 
 
 @dataclass(frozen=True)

@@ -119,25 +119,19 @@ class PlantNode(Node):
         # stalls is served again from the writer's history, so keep as many samples as a
         # recorder's reader holds (depth does not affect QoS compatibility).
         sample_qos = recorder_qos if self._clock_mode == LOCKSTEP else (lambda t: t.qos)
-        self._pub_joint = self.create_publisher(JOINT_STATES.type, JOINT_STATES.name,
-                                                sample_qos(JOINT_STATES))
-        self._pub_pressure = self.create_publisher(PAM_PRESSURE.type, PAM_PRESSURE.name,
-                                                   sample_qos(PAM_PRESSURE))
-        self._pub_diag = self.create_publisher(DIAGNOSTICS.type, DIAGNOSTICS.name,
-                                               DIAGNOSTICS.qos)
+        self._pub_joint = JOINT_STATES.publisher(self, sample_qos(JOINT_STATES))
+        self._pub_pressure = PAM_PRESSURE.publisher(self, sample_qos(PAM_PRESSURE))
+        self._pub_diag = DIAGNOSTICS.publisher(self)
         self._command_subs = [
-            self.create_subscription(PRESSURE_COMMAND.type, PRESSURE_COMMAND.name,
-                                     self._on_pressure_command, PRESSURE_COMMAND.qos),
-            self.create_subscription(MOTOR_COMMAND.type, MOTOR_COMMAND.name,
-                                     self._on_motor_command, MOTOR_COMMAND.qos)]
+            PRESSURE_COMMAND.subscription(self, self._on_pressure_command),
+            MOTOR_COMMAND.subscription(self, self._on_motor_command)]
         self.create_service(RESET.type, RESET.name, self._on_reset, qos_profile=SERVICE_QOS)
         self._lockstep: Lockstep | None = None
         self._running = False  # a lockstep run is in progress (callbacks must not nest one)
         if self._clock_mode == LOCKSTEP:
             self._lockstep = Lockstep(self._plant.config)
-            self._pub_clock = self.create_publisher(CLOCK.type, CLOCK.name, CLOCK.qos)
-            self._plan_sub = self.create_subscription(PLAN_REFERENCE.type, PLAN_REFERENCE.name,
-                                                      self._on_plan, PLAN_REFERENCE.qos)
+            self._pub_clock = CLOCK.publisher(self)
+            self._plan_sub = PLAN_REFERENCE.subscription(self, self._on_plan)
             self._wake = self.create_guard_condition(self._run_lockstep)
         self._timer = self._create_tick_timer()
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self._steady)

@@ -45,9 +45,8 @@ def main(argv: list[str] | None = None) -> None:
 
     rclpy.init()
     node = rclpy.create_node("pam_wire_peer")
-    motor = node.create_publisher(MOTOR_COMMAND.type, MOTOR_COMMAND.name, MOTOR_COMMAND.qos)
-    valve = node.create_publisher(PRESSURE_COMMAND.type, PRESSURE_COMMAND.name,
-                                  PRESSURE_COMMAND.qos)
+    motor = MOTOR_COMMAND.publisher(node)
+    valve = PRESSURE_COMMAND.publisher(node)
     listened = [node.create_subscription(topic.type, topic.name, lambda m: None, topic.qos)
                 for topic in ((MOTOR_COMMAND, PRESSURE_COMMAND) if args.listen_commands else ())]
     announced = []
@@ -70,8 +69,7 @@ def main(argv: list[str] | None = None) -> None:
 
     node.create_timer(1.0, still_waiting)
 
-    node.create_subscription(JOINT_STATES.type, JOINT_STATES.name, on_joint_state,
-                             JOINT_STATES.qos)
+    JOINT_STATES.subscription(node, on_joint_state)
     for topic in (PAM_PRESSURE, DIAGNOSTICS):
         node.create_subscription(topic.type, topic.name, lambda m: None, topic.qos)
 

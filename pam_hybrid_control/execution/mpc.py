@@ -32,7 +32,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -79,12 +79,8 @@ class MpcConfig:
 
     @classmethod
     def from_values(cls, values: dict[str, Any]) -> MpcConfig:
-        return cls(rate_hz=values["execution.mpc.rate_hz"],
-                   max_iterations=values["execution.mpc.max_iterations"],
-                   deadline=values["execution.mpc.deadline"],
-                   min_steps=values["execution.mpc.min_steps"],
-                   estimate=values["execution.mpc.estimate"],
-                   estimate_after=values["execution.mpc.estimate_after"])
+        """From validated planner parameters: field f is ``execution.mpc.<f>``."""
+        return cls(**{f.name: values[f"execution.mpc.{f.name}"] for f in fields(cls)})
 
     def every(self, period: float) -> int:
         """Steps between re-plans at control period ``period`` [s] (at least 1)."""

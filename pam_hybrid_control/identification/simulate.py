@@ -2,9 +2,10 @@
 
 The plant integrates the model's RK4 step at ``substeps`` per control period with
 the inputs held and the exact force law, its hard stops acting between substeps
-(pam_hybrid_sim.plant). :func:`simulate_segments` does the same from given start
-states over given step ranges: one range from the record's start is an open-loop
-prediction of the whole throw; many short ones are the multiple shooting of the fit.
+(pam_hybrid_sim.plant.plant_period, which this module calls). :func:`simulate_segments`
+does the same from given start states over given step ranges: one range from the
+record's start is an open-loop prediction of the whole throw; many short ones are the
+multiple shooting of the fit.
 """
 
 from __future__ import annotations
@@ -15,8 +16,8 @@ import numpy as np
 from numba import njit
 
 from pam_hybrid_control.config.params import Params
-from pam_hybrid_control.model.arm import THETA, THETA_DOT, ArmModel, ForceLaw, plant_force_law
-from pam_hybrid_control.model.integrators import rk4_step
+from pam_hybrid_control.model.arm import ArmModel, ForceLaw, plant_force_law
+from pam_hybrid_sim.plant import plant_period
 
 
 @dataclass(frozen=True)
@@ -54,14 +55,7 @@ def _segments(starts, ends, x_starts, u, h, substeps, arm, law, lower, upper):
     for s in range(starts.shape[0]):
         x = x_starts[s].copy()
         for k in range(starts[s], ends[s]):
-            for _ in range(substeps):
-                x = rk4_step(x, u[k], h, arm, law)
-                if x[THETA] <= lower:
-                    x[THETA] = lower
-                    x[THETA_DOT] = max(x[THETA_DOT], 0.0)
-                elif x[THETA] >= upper:
-                    x[THETA] = upper
-                    x[THETA_DOT] = min(x[THETA_DOT], 0.0)
+            x = plant_period(x, u[k], h, substeps, lower, upper, arm, law)[0]
             out[k + 1] = x
     return out
 

@@ -174,11 +174,9 @@ class MonitorNode(Node):
         self._record_error_logged = False
         self._records_written = 0  # by the writer thread; read once it has ended
         self._jobs: queue.Queue[ClosedThrow | None] = queue.Queue()
-        self._error_pub = self.create_publisher(TRACKING_ERROR.type, TRACKING_ERROR.name,
-                                                TRACKING_ERROR.qos)
+        self._error_pub = TRACKING_ERROR.publisher(self)
         self._error_topic = self.resolve_topic_name(TRACKING_ERROR.name)
-        self._summary_pub = self.create_publisher(TRACKING_SUMMARY.type, TRACKING_SUMMARY.name,
-                                                  TRACKING_SUMMARY.qos)
+        self._summary_pub = TRACKING_SUMMARY.publisher(self)
         self._lifecycle = ThrowLifecycle(self._store.get, self._open_record,
                                          self._publish_error, self._jobs.put, self.get_logger())
         self._worker = threading.Thread(target=self._finalise_loop, name="record-writer",

@@ -145,25 +145,17 @@ class PlannerNode(Node):
         # measurements, parameters and refusals of a second request go on meanwhile.
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="planning")
         self._measurement_subs = [
-            self.create_subscription(JOINT_STATES.type, JOINT_STATES.name,
-                                     self._on_joint_state, JOINT_STATES.qos),
-            self.create_subscription(PAM_PRESSURE.type, PAM_PRESSURE.name, self._on_pressure,
-                                     PAM_PRESSURE.qos),
-            self.create_subscription(DIAGNOSTICS.type, DIAGNOSTICS.name, self._on_plant_status,
-                                     DIAGNOSTICS.qos)]
+            JOINT_STATES.subscription(self, self._on_joint_state),
+            PAM_PRESSURE.subscription(self, self._on_pressure),
+            DIAGNOSTICS.subscription(self, self._on_plant_status)]
         if self._sim_time():
             # On sim time the stream advances with each /clock (see _begin_stream).
-            self._clock_sub = self.create_subscription(CLOCK.type, CLOCK.name, self._on_clock,
-                                                       CLOCK.qos)
-        self._pub_pressure = self.create_publisher(PRESSURE_COMMAND.type, PRESSURE_COMMAND.name,
-                                                   PRESSURE_COMMAND.qos)
-        self._pub_motor = self.create_publisher(MOTOR_COMMAND.type, MOTOR_COMMAND.name,
-                                                MOTOR_COMMAND.qos)
-        self._pub_reference = self.create_publisher(PLAN_REFERENCE.type, PLAN_REFERENCE.name,
-                                                    PLAN_REFERENCE.qos)
-        self._pub_pam = self.create_publisher(PLAN_PAM.type, PLAN_PAM.name, PLAN_PAM.qos)
-        self._pub_events = self.create_publisher(PLAN_EVENTS.type, PLAN_EVENTS.name,
-                                                 PLAN_EVENTS.qos)
+            self._clock_sub = CLOCK.subscription(self, self._on_clock)
+        self._pub_pressure = PRESSURE_COMMAND.publisher(self)
+        self._pub_motor = MOTOR_COMMAND.publisher(self)
+        self._pub_reference = PLAN_REFERENCE.publisher(self)
+        self._pub_pam = PLAN_PAM.publisher(self)
+        self._pub_events = PLAN_EVENTS.publisher(self)
         # Reentrant: while a request awaits its plan, the node's default (mutually
         # exclusive) group stays free for measurements, timers, and a second request.
         self.create_service(PLAN_THROW.type, PLAN_THROW.name, self._on_plan_throw,

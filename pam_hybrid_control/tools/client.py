@@ -166,12 +166,9 @@ class ThrowClient:
         self.newest_joint_received = float("-inf")  # when it came [s, monotonic]
         self.plant_status: dict[str, str] | None = None  # the plant's newest diagnostics
         self.plant_status_ns = -1  # its stamp: the plant's time [ns]
-        self.node.create_subscription(PLAN_EVENTS.type, PLAN_EVENTS.name, self._on_event,
-                                      PLAN_EVENTS.qos)
-        self._joint_states = self.node.create_subscription(
-            JOINT_STATES.type, JOINT_STATES.name, self._on_joint_state, JOINT_STATES.qos)
-        self.node.create_subscription(DIAGNOSTICS.type, DIAGNOSTICS.name, self._on_diagnostics,
-                                      DIAGNOSTICS.qos)
+        PLAN_EVENTS.subscription(self.node, self._on_event)
+        self._joint_states = JOINT_STATES.subscription(self.node, self._on_joint_state)
+        DIAGNOSTICS.subscription(self.node, self._on_diagnostics)
 
     # ------------------------------------------------------------------ plumbing
 

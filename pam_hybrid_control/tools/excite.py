@@ -87,15 +87,11 @@ class ExcitationStream:
         node = client.node
         self.client, self.excitation, self.arm, self.period = client, excitation, arm, period
         self.abort_deviation = abort_deviation
-        self._pressure = node.create_publisher(PRESSURE_COMMAND.type, PRESSURE_COMMAND.name,
-                                               PRESSURE_COMMAND.qos)
-        self._motor = node.create_publisher(MOTOR_COMMAND.type, MOTOR_COMMAND.name,
-                                            MOTOR_COMMAND.qos)
-        self._reference = node.create_publisher(PLAN_REFERENCE.type, PLAN_REFERENCE.name,
-                                                PLAN_REFERENCE.qos)
-        self._pam = node.create_publisher(PLAN_PAM.type, PLAN_PAM.name, PLAN_PAM.qos)
-        self._events = node.create_publisher(PLAN_EVENTS.type, PLAN_EVENTS.name,
-                                             PLAN_EVENTS.qos)
+        self._pressure = PRESSURE_COMMAND.publisher(node)
+        self._motor = MOTOR_COMMAND.publisher(node)
+        self._reference = PLAN_REFERENCE.publisher(node)
+        self._pam = PLAN_PAM.publisher(node)
+        self._events = PLAN_EVENTS.publisher(node)
 
     def publish_plan(self, excitation_id: str, start: float) -> None:
         """plan/reference, plan/pam (the model's prediction) and the started event."""

@@ -330,7 +330,7 @@ class LatestClock:
 
     def __init__(self, client: RosTestClient) -> None:
         self.client, self.ns, self.count = client, 0, 0
-        client.node.create_subscription(CLOCK.type, CLOCK.name, self._on_clock, CLOCK.qos)
+        CLOCK.subscription(client.node, self._on_clock)
 
     def _on_clock(self, msg) -> None:
         self.ns, self.count = ns(msg.clock), self.count + 1
