@@ -473,6 +473,12 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
     assert event["event"] == "aborted", f"the planner did not abort: {event}"
     counters = plant_counters(client, cluster)
     no_clock_jump(before["clock_jumps"], counters)
+    plant_lag_ms = float(counters["max_tick_lag_ms"])  # since the request's reset
+    if plant_lag_ms > 1e3 * DEFAULTS.plant["command_timeout"]:
+        # The plant itself stood still longer than its command timeout (once in a suite run:
+        # 498 ms; 7-11 ms in 12 quiet trials): it could not time out on schedule.
+        raise NodePaused(f"the plant process paused {plant_lag_ms:.0f} ms during the trial, "
+                         f"longer than its command timeout: {counters}")
     if into is None:
         assert stopped_ns < start * 1e9, "the planner was stopped after the throw began"
         assert event["reason"].startswith("the planner fell"), event
