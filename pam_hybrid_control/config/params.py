@@ -216,6 +216,13 @@ PLANNER_SCHEMA: dict[str, Spec] = {
                                    "scale estimated online"),
     "execution.mpc.estimate_after": Spec(int, "", "mpc: samples the online estimate needs "
                                          "before the re-plans use it", low=1, high=100000),
+    "execution.mpc.cold_after": Spec(int, "steps", "mpc: the first re-plan from this step on "
+                                     "with the estimate in use also starts cold (0: never; "
+                                     "lockstep only)", low=0, high=100000),
+    "execution.mpc.cold_precharge_levels_mpa": Spec(list, "MPa", "mpc: valve levels of the "
+                                                    "cold re-plan's precharge starts", low=0.0),
+    "execution.mpc.hold_limit": _pos("s", "mpc, lockstep: wall time the stream waits for a "
+                                     "due re-plan (keep below the plant's clock.wait_timeout)"),
     "execution.start_delay": _nonneg("s", "from the end of planning to the first command's time"),
     "execution.measurement_timeout": _pos("s", "measurement silence that refuses or aborts "
                                           "a throw"),

@@ -24,6 +24,18 @@ prediction) use an :class:`ArmEstimate` instead: inertia, viscous friction and
 muscle force scale fitted, by regularised least squares, to the joint's measured
 acceleration over the throw so far -- the three parameters a real arm gets wrong that
 the equation of motion holds linearly.
+
+Local re-plans descend from the plan in force, and on an arm far from the model that
+plan can lie in a worse basin than the arm's best throw: on ``hardware_like`` torque
+mode, even re-planning with the *true* parameters from the first period ended at twice
+the oracle's cost on every noise seed. So once the estimate is in use and
+``execution.mpc.cold_after`` steps have passed, one re-plan also solves the rest of the
+throw from a cold start (the planner's own start families, :mod:`~pam_hybrid_control.
+throw.cold_start`), and the cheaper of the two is put in force -- the cold one only if
+it leaves the movable range no further than the local one or RANGE_TOLERANCE (the model
+has no hard stops; a plan that pumps energy beyond them cannot be executed). It takes about a
+second of wall time: only a stream that waits for its re-plans (a lockstep plant) runs
+it.
 """
 
 from __future__ import annotations
@@ -41,6 +53,7 @@ from pam_hybrid_control.execution.controller import Controller
 from pam_hybrid_control.model.arm import ArmModel, pam_torque, plant_force_law
 from pam_hybrid_control.model.integrators import rk4_step
 from pam_hybrid_control.solver import ilqg
+from pam_hybrid_control.throw.cold_start import Strategy, solve_plan
 from pam_hybrid_control.throw.problem import ThrowSpec, make_problem
 
 # The arm estimate's prior: as much weight as this many samples of a 0.05 N m torque
@@ -63,6 +76,10 @@ RECENTER = 25  # samples between re-linearisations of the fit
 # A re-plan's cost may exceed the warm start's by this relative margin (rounding) and
 # still count as no worse.
 COST_SLACK = 1e-9
+# rad a cold re-plan may leave the movable range by (the model has no hard stops; the
+# plant's lie 0.05 rad outside). The hardware_like torque oracle touches -0.602 rad; the
+# pressure-mode cold re-plans that pump energy beyond the lower stop reach -0.665.
+RANGE_TOLERANCE = 0.02
 
 
 @dataclass(frozen=True)
@@ -76,6 +93,9 @@ class MpcConfig:
     min_steps: int  # no re-plan for fewer remaining steps than this
     estimate: bool  # re-plan with the online ArmEstimate
     estimate_after: int  # samples the estimate needs before it is used
+    cold_after: int  # steps before the one cold re-plan (0: none); needs the estimate
+    cold_precharge_levels_mpa: list[float]  # MPa, the cold re-plan's precharge starts
+    hold_limit: float  # s of wall time a waiting stream waits for a due re-plan
 
     @classmethod
     def from_values(cls, values: dict[str, Any]) -> MpcConfig:
@@ -101,6 +121,8 @@ class MpcStats:
     late: int = 0
     failed: int = 0
     rejected: int = 0
+    cold: int = 0  # cold re-plans run
+    cold_taken: int = 0  # ... of which the cold plan was the one returned
     solve_times: list[float] = field(default_factory=list)
     iterations: list[int] = field(default_factory=list)
 
@@ -108,7 +130,8 @@ class MpcStats:
         """JSON-ready: the counts and the median / max of solve time and iterations."""
         times, iters = np.array(self.solve_times), np.array(self.iterations)
         return {"replans": self.started, "accepted": self.accepted, "late": self.late,
-                "failed": self.failed, "rejected": self.rejected,
+                "failed": self.failed, "rejected": self.rejected, "cold": self.cold,
+                "cold_taken": self.cold_taken,
                 "solve_time_s": {"median": float(np.median(times)) if times.size else None,
                                  "max": float(times.max()) if times.size else None},
                 "iterations": {"median": float(np.median(iters)) if iters.size else None,
@@ -123,6 +146,7 @@ class Replan:
     solution: ilqg.Solution  # horizon N - step
     warm_cost: float  # the plan in force, from the same predicted state
     solve_time: float  # s of wall time
+    cold: bool = False  # the solution came from a cold start
 
     @property
     def problem(self) -> str:
@@ -271,6 +295,37 @@ def solve_rest(spec: ThrowSpec, warm_start: ilqg.Solution, step: int, x_start: n
     return Replan(step, solution, warm_cost, time.monotonic() - began)
 
 
+def solve_rest_cold(spec: ThrowSpec, warm_start: ilqg.Solution, step: int,
+                    x_start: np.ndarray, options: ilqg.Options, max_iterations: int,
+                    strategy: Strategy, mode: str, cancel: threading.Event | None = None
+                    ) -> Replan:
+    """:func:`solve_rest`, and the rest of the throw from a cold start (``strategy``'s
+    start families); the cold plan is returned if it costs less and leaves the movable
+    range no further than the local one."""
+    began = time.monotonic()
+    local = solve_rest(spec, warm_start, step, x_start, options, max_iterations, None, cancel)
+    cold = solve_plan(spec.shifted(step, x_start), strategy, mode, cancel=cancel).solution
+    spent = time.monotonic() - began
+    if cold_wins(spec, local.solution, cold):
+        return Replan(step, cold, local.warm_cost, spent, cold=True)
+    return Replan(step, local.solution, local.warm_cost, spent, cold=False)
+
+
+def cold_wins(spec: ThrowSpec, local: ilqg.Solution, cold: ilqg.Solution) -> bool:
+    """The cold re-plan replaces the local one: finite, cheaper, and leaving the movable
+    range no further than the local one does or :data:`RANGE_TOLERANCE`."""
+    if not (np.isfinite(cold.cost) and np.all(np.isfinite(cold.x))):
+        return False
+    allowed = max(range_overrun(spec, local.x), RANGE_TOLERANCE)
+    return cold.cost < local.cost and range_overrun(spec, cold.x) <= allowed
+
+
+def range_overrun(spec: ThrowSpec, x: np.ndarray) -> float:
+    """How far [rad] the angles of x (N+1, 3) leave the movable range (0 inside)."""
+    c = spec.data.cost
+    return float(max(0.0, c.theta_lower - x[:, 0].min(), x[:, 0].max() - c.theta_upper))
+
+
 class RecedingHorizon:
     """The plan in force of one mpc throw, and its re-plans.
 
@@ -280,8 +335,11 @@ class RecedingHorizon:
     """
 
     def __init__(self, spec: ThrowSpec, plan: ilqg.Solution, controller: Controller,
-                 options: ilqg.Options, config: MpcConfig) -> None:
+                 options: ilqg.Options, config: MpcConfig,
+                 cold: tuple[Strategy, str] | None = None) -> None:
         self.spec, self.options, self.config = spec, options, config
+        # (strategy, mode) of the one cold re-plan; None: none (or already run)
+        self.cold = cold if config.cold_after > 0 and config.estimate else None
         self.controller = controller
         self.plan = ilqg.Solution(plan.x.copy(), plan.u.copy(), plan.k_ff.copy(),
                                   plan.gains.copy(), plan.cost, [plan.cost], 0, plan.status,
@@ -329,11 +387,27 @@ class RecedingHorizon:
         self.stats.started += 1
         spec, warm = self._model_spec(), ilqg.shift(self.plan, step)
         options, budget = self.options, self.config.max_iterations
+        if self._cold_due(step):
+            (strategy, mode), self.cold = self.cold, None
+            self.stats.cold += 1
+
+            def run_cold(deadline: float | None = None,
+                         cancel: threading.Event | None = None) -> Replan:
+                return solve_rest_cold(spec, warm, step, x_start, options, budget, strategy,
+                                       mode, cancel)
+            return run_cold
 
         def run(deadline: float | None = None, cancel: threading.Event | None = None
                 ) -> Replan:
             return solve_rest(spec, warm, step, x_start, options, budget, deadline, cancel)
         return run
+
+    def _cold_due(self, step: int) -> bool:
+        """The cold re-plan is due: not run yet, ``cold_after`` steps passed and the
+        estimate in use departs from the model."""
+        return (self.cold is not None and step >= self.config.cold_after
+                and self.estimated_arm is not None
+                and bool(np.any(self.estimate.significant() != 1.0)))
 
     def observe(self, step: int, x: np.ndarray) -> None:
         """A measured state x (3,) at ``step``, for the arm estimate (with the motor
@@ -374,6 +448,7 @@ class RecedingHorizon:
         self.plan.k_ff[s:], self.plan.gains[s:] = sol.k_ff, sol.gains
         self.plan.cost = sol.cost
         stats.accepted += 1
+        stats.cold_taken += replan.cold
         self.accepted_steps.append(s)
         return ""
 
@@ -385,17 +460,20 @@ class Replanner:
     The stream calls :meth:`before_command` before it computes each command and
     :meth:`after_release` after each tick. ``hold``: a lockstep plant's time stands
     still while it waits for the commands, so the stream waits (at most
-    ``hold_limit`` s of wall time) for a re-plan due at its step, and the re-plans have
-    no wall-clock deadline: the throw then does not depend on the machine's load.
+    ``execution.mpc.hold_limit`` s of wall time, which must stay below the plant's
+    ``clock.wait_timeout``) for a re-plan due at its step, and the re-plans have no
+    wall-clock deadline: the throw then does not depend on the machine's load.
     Otherwise (a plant on the wall clock) the stream never waits: a re-plan that is not
-    done when its step is released is late.
+    done when its step is released is late, and the cold re-plan is not run.
     """
 
-    def __init__(self, horizon: RecedingHorizon, hold: bool, hold_limit: float = 1.0,
-                 on_accepted: Any = None) -> None:
+    def __init__(self, horizon: RecedingHorizon, hold: bool, on_accepted: Any = None) -> None:
         from concurrent.futures import ThreadPoolExecutor
 
-        self.horizon, self.hold, self.hold_limit = horizon, hold, hold_limit
+        self.horizon, self.hold = horizon, hold
+        self.hold_limit = horizon.config.hold_limit
+        if not hold:
+            horizon.cold = None  # a cold solve (~1 s) can never be in time for its step
         self.on_accepted = on_accepted  # called with each Replan put in force
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mpc")
         self._running: tuple[int, Any] | None = None  # (step, Future[Replan])

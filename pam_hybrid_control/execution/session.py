@@ -8,6 +8,7 @@ The payloads of the throw's ``started`` and end events are made here too.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,7 +28,7 @@ from pam_hybrid_control.execution.supervision import SupervisionLimits, abort_re
 from pam_hybrid_control.model.arm import PRESSURE, THETA
 from pam_hybrid_control.model.integrators import rk4_step
 from pam_hybrid_control.solver import ilqg
-from pam_hybrid_control.throw.cold_start import Plan
+from pam_hybrid_control.throw.cold_start import Plan, Strategy
 
 # A plant status stamped this little before the throw's start [s] still counts as during
 # it (stamps travel as float seconds).
@@ -63,7 +64,8 @@ class RunningThrow:
 
     def __init__(self, plan: Plan, start: float, throw_id: str, execution: ExecutionConfig,
                  gains: np.ndarray, lead_time: float, measured: LatestMeasurement,
-                 mpc: tuple[ilqg.Options, MpcConfig, bool] | None = None,
+                 mpc: tuple[ilqg.Options, MpcConfig, bool, tuple[Strategy, str] | None]
+                 | None = None,
                  pressure_gain: float = 1.0) -> None:
         data = plan.spec.data
         self.plan, self.throw_id, self.execution = plan, throw_id, execution
@@ -78,9 +80,9 @@ class RunningThrow:
         self._events: list[dict[str, Any]] = []
         self.replanner: Replanner | None = None
         if mpc is not None:  # (re-plan solver options, schedule, hold the stream for them)
-            options, config, hold = mpc
+            options, config, hold, cold = mpc
             horizon = RecedingHorizon(plan.spec, plan.solution, self.controller, options,
-                                      config)
+                                      config, cold)
             self.replanner = Replanner(horizon, hold, on_accepted=self._on_replan)
 
     @classmethod
@@ -94,7 +96,12 @@ class RunningThrow:
             options = ilqg.Options(max_iterations=values["execution.mpc.max_iterations"],
                                    tolerance=values["solver.tolerance"],
                                    gradient_tolerance=values["solver.gradient_tolerance"])
-            mpc = (options, MpcConfig.from_values(values), hold)
+            config = MpcConfig.from_values(values)
+            # The cold re-plan: the planner's start families, its own precharge levels.
+            strategy = dataclasses.replace(
+                Strategy.from_values(values, plan.mode, plan.spec.data.dt),
+                precharge_levels=tuple(config.cold_precharge_levels_mpa))
+            mpc = (options, config, hold, (strategy, plan.mode))
         return cls(plan, start, throw_id, ExecutionConfig.from_values(values),
                    feedback_gains(plan, values), values["execution.lead_time"], measured, mpc,
                    values["execution.pressure_filter_gain"])
@@ -109,7 +116,8 @@ class RunningThrow:
         self._events.append({"event": "replan", "throw_id": self.throw_id,
                              "step": replan.step, "time": self.stream.stamp(replan.step),
                              "cost": sol.cost, "warm_cost": replan.warm_cost,
-                             "iterations": sol.iterations, "solve_time_s": replan.solve_time})
+                             "iterations": sol.iterations, "solve_time_s": replan.solve_time,
+                             "cold": replan.cold})
 
     def close(self) -> None:
         """Stop the re-planning worker, if any (at the throw's end)."""

@@ -42,7 +42,7 @@ import dataclasses
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -254,7 +254,11 @@ class Options:
     @classmethod
     def from_params(cls, params: Params) -> Options:
         """The stopping rules of ``solver.*`` (max_iterations, tolerance, gradient_tolerance)."""
-        p = params.planner
+        return cls.from_values(params.planner)
+
+    @classmethod
+    def from_values(cls, p: Mapping[str, Any]) -> Options:
+        """:meth:`from_params` from the planner's flat parameter values."""
         return cls(max_iterations=p["solver.max_iterations"], tolerance=p["solver.tolerance"],
                    gradient_tolerance=p["solver.gradient_tolerance"])
 

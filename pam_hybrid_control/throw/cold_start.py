@@ -45,7 +45,7 @@ import math
 import os
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -98,8 +98,13 @@ class Strategy:
 
     @classmethod
     def from_params(cls, params: Params, mode: str, dt: float) -> Strategy:
-        p = params.planner
-        options = ilqg.Options.from_params(params)
+        return cls.from_values(params.planner, mode, dt)
+
+    @classmethod
+    def from_values(cls, p: Mapping[str, Any], mode: str, dt: float) -> Strategy:
+        """From validated planner parameters (flat dotted names), for ``mode`` and the
+        control period ``dt`` [s]."""
+        options = ilqg.Options.from_values(p)
         stage = dataclasses.replace(options, tolerance=p["solver.stage_tolerance"])
         ranking = dataclasses.replace(options, tolerance=p["solver.ranking_tolerance"])
         lo, hi = p["solver.burst_min_duration"], p["solver.burst_max_duration"]
@@ -246,6 +251,15 @@ def plan_throw(params: Params, mode: str | None = None, progress: Progress | Non
     strategy = Strategy.from_params(params, mode, spec.data.dt)
     if max_iterations is not None:
         strategy = strategy.limited(max_iterations)
+    return solve_plan(spec, strategy, mode, progress, warm_start, cancel, deadline)
+
+
+def solve_plan(spec: ThrowSpec, strategy: Strategy, mode: str, progress: Progress | None = None,
+               warm_start: np.ndarray | ilqg.Solution | None = None,
+               cancel: threading.Event | None = None, deadline: float | None = None) -> Plan:
+    """:func:`plan_throw` of the problem ``spec`` with the cold-start ``strategy``: every
+    start family of ``strategy.starts`` solved, the cheapest kept (or one solve from
+    ``warm_start``). ``spec`` may be the rest of a throw (``ThrowSpec.shifted``)."""
     started = time.perf_counter()
     run = _Run(spec, strategy, progress, cancel, deadline)
     if warm_start is not None:

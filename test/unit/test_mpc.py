@@ -14,11 +14,14 @@ import pytest
 from pam_hybrid_control.config.params import load_params
 from pam_hybrid_control.execution.controller import Controller, ExecutionConfig
 from pam_hybrid_control.execution.mpc import (
+    RANGE_TOLERANCE,
     ArmEstimate,
     MpcConfig,
     RecedingHorizon,
     Replan,
     Replanner,
+    cold_wins,
+    range_overrun,
 )
 from pam_hybrid_control.execution.observer import PressureObserver
 from pam_hybrid_control.model.integrators import rk4_step
@@ -198,3 +201,63 @@ def test_on_a_lockstep_plant_the_stream_waits_for_the_replan_due(plan) -> None:
         assert rh.plan.x[step, 0] != plan.x[step, 0]  # the re-plan from the offset state
     finally:
         replanner.close()
+
+
+def _solution(x: np.ndarray, cost: float) -> ilqg.Solution:
+    n = x.shape[0] - 1
+    return ilqg.Solution(x, np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, 2, 3)), cost,
+                         [cost], 0, "converged", "")
+
+
+def test_a_cold_replan_wins_only_cheaper_finite_and_inside_the_stops(plan) -> None:
+    spec, lower = plan.spec, plan.spec.data.cost.theta_lower
+    inside = plan.x.copy()
+    beyond = plan.x.copy()
+    beyond[100, 0] = lower - (RANGE_TOLERANCE + 0.01)  # where the plant's hard stop is
+    touching = plan.x.copy()
+    touching[100, 0] = lower - RANGE_TOLERANCE / 2
+    local = _solution(inside, 100.0)
+    assert cold_wins(spec, local, _solution(inside, 50.0))
+    assert not cold_wins(spec, local, _solution(inside, 100.0))  # not cheaper
+    assert cold_wins(spec, local, _solution(touching, 50.0))
+    assert not cold_wins(spec, local, _solution(beyond, 50.0))
+    assert cold_wins(spec, _solution(beyond, 100.0), _solution(beyond, 50.0))  # no further
+    nan = inside.copy()
+    nan[5, 1] = np.nan
+    assert not cold_wins(spec, local, _solution(nan, 50.0))
+    assert range_overrun(spec, beyond) == pytest.approx(RANGE_TOLERANCE + 0.01)
+
+
+def test_the_cold_replan_runs_once_after_cold_after_and_never_beside_a_wall_clock(
+        plan) -> None:
+    rh = horizon_for(plan, cold_after=120)
+    assert rh.cold is None  # horizon_for passes no strategy: nothing to run
+    rh.cold = ("strategy", "pressure")
+    assert not rh._cold_due(130)  # no estimate in use yet
+    rh.estimated_arm = rh.spec.data.arm
+    rh.estimate.significant = lambda: np.array([1.2, 1.0, 1.0])
+    assert not rh._cold_due(110) and rh._cold_due(120)
+    rh.estimate.significant = lambda: np.ones(3)  # the model is right: nothing to escape
+    assert not rh._cold_due(130)
+    replanner = Replanner(rh, hold=False)
+    try:
+        assert rh.cold is None
+    finally:
+        replanner.close()
+
+
+def test_on_hardware_like_the_cold_replan_escapes_the_basin_local_replans_stay_in(
+        default_plans: dict) -> None:
+    """Torque mode, noise seed 2 (the experiment's third trial): local re-plans from the
+    nominal plan end in a basin of twice the oracle's cost (J* 987; via -44 mrad early);
+    the one cold re-plan at step 120 puts the arm's best throw in force."""
+    plan = default_plans["torque"]
+    params = PARAMS.with_section("pam_plant", dict(PARAMS.plant, seed=2))
+    cold = run_closed_loop(params, plan, {"execution.mode": "mpc"}, "hardware_like")
+    local = run_closed_loop(params, plan, {"execution.mode": "mpc",
+                                           "execution.mpc.cold_after": 0}, "hardware_like")
+    stats = cold.end_event["execution_stats"]["mpc"]
+    assert stats["cold"] == stats["cold_taken"] == 1
+    assert local.end_event["execution_stats"]["mpc"]["cold"] == 0
+    assert cold.cost < 1.25 * 987.05 < local.cost
+    assert abs(cold.errors(plan)["via_theta"]) < 0.015 < abs(local.errors(plan)["via_theta"])
