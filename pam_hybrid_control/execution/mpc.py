@@ -80,6 +80,11 @@ COST_SLACK = 1e-9
 # plant's lie 0.05 rad outside). The hardware_like torque oracle touches -0.602 rad; the
 # pressure-mode cold re-plans that pump energy beyond the lower stop reach -0.665.
 RANGE_TOLERANCE = 0.02
+# A cold re-plan replaces the local one only if it costs less than 1 / COLD_GAIN of it: a
+# different basin (hardware_like torque: local ~2200 against cold ~1000), not a
+# refinement that the young estimate's error can undo (mild: 1.0-1.6x cheaper, and taking
+# those cost the mild throws more than they saved).
+COLD_GAIN = 2.0
 
 
 @dataclass(frozen=True)
@@ -312,12 +317,13 @@ def solve_rest_cold(spec: ThrowSpec, warm_start: ilqg.Solution, step: int,
 
 
 def cold_wins(spec: ThrowSpec, local: ilqg.Solution, cold: ilqg.Solution) -> bool:
-    """The cold re-plan replaces the local one: finite, cheaper, and leaving the movable
-    range no further than the local one does or :data:`RANGE_TOLERANCE`."""
+    """The cold re-plan replaces the local one: finite, :data:`COLD_GAIN` times cheaper,
+    and leaving the movable range no further than the local one does or
+    :data:`RANGE_TOLERANCE`."""
     if not (np.isfinite(cold.cost) and np.all(np.isfinite(cold.x))):
         return False
     allowed = max(range_overrun(spec, local.x), RANGE_TOLERANCE)
-    return cold.cost < local.cost and range_overrun(spec, cold.x) <= allowed
+    return cold.cost * COLD_GAIN < local.cost and range_overrun(spec, cold.x) <= allowed
 
 
 def range_overrun(spec: ThrowSpec, x: np.ndarray) -> float:

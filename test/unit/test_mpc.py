@@ -14,6 +14,7 @@ import pytest
 from pam_hybrid_control.config.params import load_params
 from pam_hybrid_control.execution.controller import Controller, ExecutionConfig
 from pam_hybrid_control.execution.mpc import (
+    COLD_GAIN,
     RANGE_TOLERANCE,
     ArmEstimate,
     MpcConfig,
@@ -209,7 +210,7 @@ def _solution(x: np.ndarray, cost: float) -> ilqg.Solution:
                          [cost], 0, "converged", "")
 
 
-def test_a_cold_replan_wins_only_cheaper_finite_and_inside_the_stops(plan) -> None:
+def test_a_cold_replan_wins_only_in_another_basin_finite_and_inside_the_stops(plan) -> None:
     spec, lower = plan.spec, plan.spec.data.cost.theta_lower
     inside = plan.x.copy()
     beyond = plan.x.copy()
@@ -217,14 +218,15 @@ def test_a_cold_replan_wins_only_cheaper_finite_and_inside_the_stops(plan) -> No
     touching = plan.x.copy()
     touching[100, 0] = lower - RANGE_TOLERANCE / 2
     local = _solution(inside, 100.0)
-    assert cold_wins(spec, local, _solution(inside, 50.0))
-    assert not cold_wins(spec, local, _solution(inside, 100.0))  # not cheaper
-    assert cold_wins(spec, local, _solution(touching, 50.0))
-    assert not cold_wins(spec, local, _solution(beyond, 50.0))
-    assert cold_wins(spec, _solution(beyond, 100.0), _solution(beyond, 50.0))  # no further
+    cheap = 100.0 / COLD_GAIN - 1.0  # another basin
+    assert cold_wins(spec, local, _solution(inside, cheap))
+    assert not cold_wins(spec, local, _solution(inside, 100.0 / COLD_GAIN + 1.0))  # a refinement
+    assert cold_wins(spec, local, _solution(touching, cheap))
+    assert not cold_wins(spec, local, _solution(beyond, cheap))
+    assert cold_wins(spec, _solution(beyond, 100.0), _solution(beyond, cheap))  # no further
     nan = inside.copy()
     nan[5, 1] = np.nan
-    assert not cold_wins(spec, local, _solution(nan, 50.0))
+    assert not cold_wins(spec, local, _solution(nan, cheap))
     assert range_overrun(spec, beyond) == pytest.approx(RANGE_TOLERANCE + 0.01)
 
 
