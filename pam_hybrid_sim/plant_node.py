@@ -37,6 +37,7 @@ from pam_hybrid_control.config import params as P
 from pam_hybrid_control.ros.parameters import declare_node_parameters
 from pam_hybrid_control.ros.queue import take_delivered
 from pam_hybrid_control.ros.runtime import run_node
+from pam_hybrid_control.ros.throttle import ThrottledWarnings
 from pam_hybrid_msgs_py import (
     CLOCK,
     DIAGNOSTICS,
@@ -106,6 +107,7 @@ class PlantNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(PLANT_NODE, **kwargs)
+        self._warnings = ThrottledWarnings(self.get_logger())  # one per bad message: cheap
         self._clock_mode: str | None = None  # fixed once declared
         self._store = declare_node_parameters(self, P.PLANT_NODE,
                                               extra_check=self._check_parameters)
@@ -265,8 +267,8 @@ class PlantNode(Node):
         if (stamp_ns := self._command_stamp_ns(msg)) is None:
             return
         if not self._plant.command_pressure(None, p_ref, stamp_ns=stamp_ns):
-            self.get_logger().warning(f"rejected a pressure command ({p_ref!r} MPa): "
-                                      f"{self._plant.last_rejection}", throttle_duration_sec=1.0)
+            self._warnings.warning("pressure", f"rejected a pressure command ({p_ref!r} MPa): "
+                                   f"{self._plant.last_rejection}")
         self._after_command()
 
     def _on_motor_command(self, msg) -> None:
@@ -278,8 +280,8 @@ class PlantNode(Node):
         if (stamp_ns := self._command_stamp_ns(msg)) is None:
             return
         if not self._plant.command_torque(None, tau_m, stamp_ns=stamp_ns):
-            self.get_logger().warning(f"rejected a motor command ({tau_m!r} N m): "
-                                      f"{self._plant.last_rejection}", throttle_duration_sec=1.0)
+            self._warnings.warning("motor", f"rejected a motor command ({tau_m!r} N m): "
+                                   f"{self._plant.last_rejection}")
         self._after_command()
 
     def _after_command(self) -> None:
@@ -311,7 +313,7 @@ class PlantNode(Node):
 
     def _reject(self, why: str, kind: str = MALFORMED) -> None:
         self._plant.reject(why, kind)
-        self.get_logger().warning(f"rejected {why}", throttle_duration_sec=1.0)
+        self._warnings.warning(kind, f"rejected {why}")
         self._after_change()
 
     def _on_reset(self, request, response):
