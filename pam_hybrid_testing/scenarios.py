@@ -711,7 +711,12 @@ def unusable_record_dir(client: RosTestClient, cluster: Cluster, how: str,
     if summary.get("end_reason") == "aborted":  # tracking cut short by a paused node?
         raise_if_paused({"event": "aborted", "throw_id": answer["throw_id"],
                          "reason": summary.get("aborted_reason") or ""}, "for a pause")
-    assert summary["samples"] >= 700 and summary["complete"] is True, summary
+    # What this trial is about is the record folder; a few samples a just-restarted monitor
+    # did not get (a fresh clone's run once: 30 of 751, 2 s after the monitor-SIGKILL
+    # trial's restart) are reported as such, and are the delivery trials' business.
+    assert summary["samples"] >= 700, summary
+    assert summary["complete"] is True or \
+        (summary.get("incomplete_reason") or "").endswith("samples missing"), summary
     assert summary["mean_abs_error_theta_rad"] is not None, summary
     if Path(target).is_dir():
         left = [p for p in Path(target).iterdir()]
