@@ -117,12 +117,14 @@ class PlantNode(Node):
         self._plant = Plant.from_sections(self._store.shared, self._store.section,
                                           now_ns=self._wall_ns())
         self._store.on_change(self._on_parameters)
-        # Lockstep idle time may run many ticks per wall second: a reader whose DDS thread
-        # stalls is served again from the writer's history, so keep as many samples as a
-        # recorder's reader holds (depth does not affect QoS compatibility).
-        sample_qos = recorder_qos if self._clock_mode == LOCKSTEP else (lambda t: t.qos)
-        self._pub_joint = JOINT_STATES.publisher(self, sample_qos(JOINT_STATES))
-        self._pub_pressure = PAM_PRESSURE.publisher(self, sample_qos(PAM_PRESSURE))
+        # A reliable KEEP_LAST writer overwrites what a slow reader has not acknowledged
+        # once its history is full: a reader whose DDS threads stall (a starved recorder;
+        # lockstep idle time runs many ticks per wall second) is served again only from
+        # that history, so keep as many samples as a recorder's reader holds. With depth 100
+        # (0.4 s) the monitor lost 114 samples of a wall-clock throw beside CPU burners.
+        # Depth does not affect QoS compatibility.
+        self._pub_joint = JOINT_STATES.publisher(self, recorder_qos(JOINT_STATES))
+        self._pub_pressure = PAM_PRESSURE.publisher(self, recorder_qos(PAM_PRESSURE))
         self._pub_diag = DIAGNOSTICS.publisher(self)
         self._command_subs = [
             PRESSURE_COMMAND.subscription(self, self._on_pressure_command),

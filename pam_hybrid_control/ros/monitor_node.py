@@ -99,7 +99,7 @@ TIMER_PERIOD = 0.05  # s of wall time: how often open throws are checked for the
 # A jump of the ROS clock this large is logged (the first /clock under use_sim_time, a
 # restarted lockstep plant); a lockstep plant's clock otherwise moves one tick at a time.
 LOGGED_CLOCK_JUMP = 1.0  # s
-# Bound on the messages taken per topic at shutdown (a reader keeps at most 100).
+# Bound on the messages taken per topic before a timer check or at shutdown.
 DRAIN_LIMIT = 1000
 NO_SUMMARY = "no throw recorded yet"
 WRITER_JOIN_TIMEOUT = 60.0  # s of wall time: how long shutdown waits for the last records
@@ -279,6 +279,13 @@ class MonitorNode(Node):
             self._lifecycle.on_message(item, self._now())
 
     def _on_timer(self) -> None:
+        # What DDS delivered first: the executor runs a ready timer before the queued
+        # messages, and beside CPU burners an abort's close delay ran out while the throw's
+        # last 13 samples sat in the readers (a record of 152 samples up to a 165-step
+        # abort). The timer shares the subscriptions' callback group, so this never races
+        # the executor's own take.
+        for subscription in self._subscriptions_in:
+            take_delivered(subscription, DRAIN_LIMIT)
         with self._lock:
             self._lifecycle.on_timer(self._now(), self._steady.now().nanoseconds * 1e-9)
 
