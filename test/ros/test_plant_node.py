@@ -549,18 +549,25 @@ def test_the_identified_model_parameters_reach_the_plants_physics(
     # running plant, it must rebuild the plant's arm. 0.3 N m of motor torque lifts the
     # free arm by tens of mrad in 0.4 s; 0.5 N m of static friction all but holds it.
     # (Lockstep: the physics under test, not this client's timing.)
-    def highest_angle() -> float:  # at the end of the push (the arm still rises there)
+    def push() -> tuple[list[float], dict[str, str], dict[str, str]]:
         joints, before, after = ls_throw_ahead(ros_client, clock, lockstep, [(0.0, 0.3)] * 100)
         assert after["late_commands"] == before["late_commands"]
         assert after["command_timeouts"] == before["command_timeouts"]
         assert len(joints) == 101  # every sample of the window
-        return joints[-1].position[0]
+        return [m.position[0] for m in joints], before, after
 
-    free = highest_angle()
+    free, free_before, free_after = push()
     with ls_parameters(ros_client, {"model.coulomb_friction": 0.5}):
-        held = highest_angle()
-    assert free > 0.03 and held < 0.2 * free, (free, held)
-    assert highest_angle() == free  # the same throw again, to the last bit
+        held = push()[0]
+    # At the end of the push the arm still rises; static friction all but holds it.
+    assert free[-1] > 0.03 and held[-1] < 0.2 * free[-1], (free[-1], held[-1])
+    again, again_before, again_after = push()  # the same throw again, to the last bit
+    if again != free:  # say where it parted (seen twice beside CPU burners, not found yet)
+        k = next(i for i, (a, b) in enumerate(zip(free, again, strict=True)) if a != b)
+        raise AssertionError(f"the repeated throw parted at sample {k}: {free[k - 1:k + 2]} vs "
+                             f"{again[k - 1:k + 2]}; end {free[-1]!r} vs {again[-1]!r}; "
+                             f"counters {free_before} -> {free_after}, then {again_before} "
+                             f"-> {again_after}")
 
 
 def test_reset_returns_to_the_start_state(
