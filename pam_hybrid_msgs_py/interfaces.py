@@ -93,7 +93,7 @@ class Topic:
 
     def publisher(self, node: Any, qos: QoSProfile | None = None) -> Any:
         """``node``'s publisher of this topic, with the topic's QoS unless ``qos`` is given."""
-        return node.create_publisher(self.type, self.name, qos or self.qos)
+        return node.create_publisher(self.type, self.name, self.qos if qos is None else qos)
 
     def subscription(self, node: Any, callback: Any, **options: Any) -> Any:
         """``node``'s subscription to this topic, with the topic's QoS; ``options`` go to

@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> None:
     node = rclpy.create_node("pam_wire_peer")
     motor = MOTOR_COMMAND.publisher(node)
     valve = PRESSURE_COMMAND.publisher(node)
-    listened = [node.create_subscription(topic.type, topic.name, lambda m: None, topic.qos)
+    listened = [topic.subscription(node, lambda m: None)
                 for topic in ((MOTOR_COMMAND, PRESSURE_COMMAND) if args.listen_commands else ())]
     announced = []
     joint_states = []
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
 
     JOINT_STATES.subscription(node, on_joint_state)
     for topic in (PAM_PRESSURE, DIAGNOSTICS):
-        node.create_subscription(topic.type, topic.name, lambda m: None, topic.qos)
+        topic.subscription(node, lambda m: None)
 
     def send() -> None:
         now = node.get_clock().now().nanoseconds * 1e-9

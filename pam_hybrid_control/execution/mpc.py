@@ -31,9 +31,10 @@ mode, even re-planning with the *true* parameters from the first period ended at
 the oracle's cost on every noise seed. So once the estimate is in use and
 ``execution.mpc.cold_after`` steps have passed, one re-plan also solves the rest of the
 throw from a cold start (the planner's own start families, :mod:`~pam_hybrid_control.
-throw.cold_start`), and the cheaper of the two is put in force -- the cold one only if
-it leaves the movable range no further than the local one or RANGE_TOLERANCE (the model
-has no hard stops; a plan that pumps energy beyond them cannot be executed). It takes about a
+throw.cold_start`); the cold plan replaces the local one only if it costs less than
+1 / COLD_GAIN of it (another basin, not a refinement) and leaves the movable range no
+further than the local one or RANGE_TOLERANCE (the model has no hard stops; a plan that
+pumps energy beyond them cannot be executed). It takes about a
 second of wall time: only a stream that waits for its re-plans (a lockstep plant) runs
 it.
 """
@@ -305,8 +306,7 @@ def solve_rest_cold(spec: ThrowSpec, warm_start: ilqg.Solution, step: int,
                     strategy: Strategy, mode: str, cancel: threading.Event | None = None
                     ) -> Replan:
     """:func:`solve_rest`, and the rest of the throw from a cold start (``strategy``'s
-    start families); the cold plan is returned if it costs less and leaves the movable
-    range no further than the local one."""
+    start families); the cold plan is returned if it :func:`cold_wins`."""
     began = time.monotonic()
     local = solve_rest(spec, warm_start, step, x_start, options, max_iterations, None, cancel)
     cold = solve_plan(spec.shifted(step, x_start), strategy, mode, cancel=cancel).solution

@@ -93,9 +93,8 @@ class RunningThrow:
         (see :class:`~pam_hybrid_control.execution.mpc.Replanner`)."""
         mpc = None
         if values["execution.mode"] == "mpc":
-            options = ilqg.Options(max_iterations=values["execution.mpc.max_iterations"],
-                                   tolerance=values["solver.tolerance"],
-                                   gradient_tolerance=values["solver.gradient_tolerance"])
+            options = dataclasses.replace(ilqg.Options.from_values(values),
+                                          max_iterations=values["execution.mpc.max_iterations"])
             config = MpcConfig.from_values(values)
             # The cold re-plan: the planner's start families, its own precharge levels.
             strategy = dataclasses.replace(

@@ -278,14 +278,18 @@ class MonitorNode(Node):
         with self._lock:
             self._lifecycle.on_message(item, self._now())
 
+    def _take_all_delivered(self) -> None:
+        """Run the callbacks of every message DDS already delivered to the readers."""
+        for subscription in self._subscriptions_in:
+            take_delivered(subscription, DRAIN_LIMIT)
+
     def _on_timer(self) -> None:
         # What DDS delivered first: the executor runs a ready timer before the queued
         # messages, and beside CPU burners an abort's close delay ran out while the throw's
         # last 13 samples sat in the readers (a record of 152 samples up to a 165-step
         # abort). The timer shares the subscriptions' callback group, so this never races
         # the executor's own take.
-        for subscription in self._subscriptions_in:
-            take_delivered(subscription, DRAIN_LIMIT)
+        self._take_all_delivered()
         with self._lock:
             self._lifecycle.on_timer(self._now(), self._steady.now().nanoseconds * 1e-9)
 
@@ -342,8 +346,7 @@ class MonitorNode(Node):
         """Finalise the open throw as stopped and wait for every record to be written
         (called by :func:`run_node` after SIGTERM/SIGINT, the executor no longer spinning). What DDS
         delivered before the signal goes into the record first."""
-        for subscription in self._subscriptions_in:
-            take_delivered(subscription, DRAIN_LIMIT)
+        self._take_all_delivered()
         with self._lock:
             self._lifecycle.shutdown()
         self._jobs.put(None)
