@@ -28,6 +28,7 @@ __all__ = [
     "TRACKING_ERROR", "TRACKING_SUMMARY", "DIAGNOSTICS", "CLOCK", "PLAN_THROW", "CANCEL",
     "RESET", "LAST_SUMMARY", "parameter_service", "STREAM_QOS", "CLOCK_QOS",
     "PLAN_QOS", "EVENT_QOS", "SERVICE_QOS", "RECORDER_DEPTH", "recorder_qos", "TOPICS",
+    "MONITOR_INPUTS",
     "MessageError", "pa_from_mpa",
     "mpa_from_pa", "to_time", "from_time", "ns_from_time", "time_from_ns", "to_duration",
     "from_duration", "ns_from_duration", "clock_msg", "pressure_msg",
@@ -160,6 +161,9 @@ CLOCK = Topic("/clock", Clock, CLOCK_QOS,
 # The project's topics, each recorded by the monitor (/clock is not: the stamps carry it).
 TOPICS = (JOINT_STATES, PAM_PRESSURE, PRESSURE_COMMAND, MOTOR_COMMAND, PLAN_REFERENCE,
           PLAN_PAM, PLAN_EVENTS, TRACKING_ERROR, DIAGNOSTICS)
+# What the monitor subscribes to: every project topic but its own output, which it writes to
+# the bag as it publishes it (its DDS loopback could come after the throw closed).
+MONITOR_INPUTS = tuple(topic for topic in TOPICS if topic is not TRACKING_ERROR)
 
 PLAN_THROW = Service("~/plan_throw", Trigger, PLANNER_NODE)
 # Stops the throw in progress: its solve (the pending plan_throw is answered

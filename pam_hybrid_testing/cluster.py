@@ -26,6 +26,7 @@ from pam_hybrid_msgs_py import (
     DIAGNOSTICS,
     JOINT_STATES,
     LAST_SUMMARY,
+    MONITOR_INPUTS,
     MONITOR_NODE,
     PAM_PRESSURE,
     PLAN_EVENTS,
@@ -113,7 +114,8 @@ class Cluster:
                    timeout: float = START_TIMEOUT) -> None:
         """Wait until each node answers on its parameter service (sent again every 2 s:
         after a SIGKILL, discovery lists the dead node's services for a while and a
-        request matched only to them is never answered) and its main service is up."""
+        request matched only to them is never answered) and its main service is up; the
+        plant has published, the monitor's own readers are discovered."""
         for name in names or tuple(MODULES):
             proc, node = self.procs[name], NODE_NAMES[name]
             client.call_resending((GetParameters, f"/{node}/get_parameters"),
@@ -122,6 +124,8 @@ class Cluster:
             client.wait_for_service(SERVICES[name], timeout, process=proc)
             if name == "plant":
                 client.wait_for_messages(JOINT_STATES, 1, timeout, process=proc)
+            if name == "monitor":  # subscribed (itself: a killed one's readers linger)
+                client.wait_for_endpoints(proc, subscribes=MONITOR_INPUTS, timeout=timeout)
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> int:
         """Send ``sig`` and wait for the exit; the exit code."""

@@ -18,6 +18,7 @@ Usage from a test module (``test/conftest.py`` puts the repo on sys.path) or a b
 from __future__ import annotations
 
 import fcntl
+import functools
 import math
 import os
 import signal
@@ -60,6 +61,16 @@ _DOMAIN: int | None = None
 _TRANSPORT: str | None = None
 _DOMAIN_LOCK: IO[Any] | None = None
 _LIVE: list[NodeProcess] = []
+
+
+def endpoint_pid(gid: Iterable[int]) -> int | None:
+    """The low 16 bits of the id of the process that owns a DDS endpoint, from its GID, or
+    None when the GID's vendor is not eProsima (Fast DDS puts vendor id 01.0f, host id and
+    the pid's low 16 bits in the first 6 bytes of every GUID prefix; other vendors differ)."""
+    raw = bytes(gid)
+    if raw[:2] != b"\x01\x0f":
+        return None
+    return int.from_bytes(raw[4:6], "little")
 
 
 # --------------------------------------------------------------------------
@@ -429,10 +440,34 @@ class RosTestClient:
 
     def wait_for_publishers(self, topic: Any, count: int = 1,
                             timeout: float = DEFAULT_TIMEOUT) -> None:
-        self.subscribe(topic)
-        sub = self._subscriptions[topic.name]
+        sub = self._subscription(topic)
         self.wait_until(lambda: sub.get_publisher_count() >= count, timeout,
                         f"{count} publisher(s) of '{topic.name}'")
+
+    def wait_for_endpoints(self, process: NodeProcess, subscribes: Iterable[Any] = (),
+                           publishes: Iterable[Any] = (),
+                           timeout: float = DEFAULT_TIMEOUT) -> None:
+        """Wait until discovery lists a subscription of ``process`` itself on each of
+        ``subscribes`` and a publisher of it on each of ``publishes`` — not those of a
+        killed predecessor with the same node name, which stay listed (and matched) until
+        their lease runs out, so that a count of matched endpoints cannot tell them apart."""
+        assert process.proc is not None, f"{process.name} was never started"
+        pid = process.proc.pid & 0xFFFF
+        graph = self.node
+
+        def listed(endpoints: Callable[[str], list], topic: Any) -> bool:
+            return any(endpoint_pid(info.endpoint_gid) in (pid, None)
+                       for info in endpoints(graph.resolve_topic_name(topic.name)))
+
+        wanted = [(graph.get_subscriptions_info_by_topic, topic) for topic in subscribes]
+        wanted += [(graph.get_publishers_info_by_topic, topic) for topic in publishes]
+        for endpoints, topic in wanted:
+            self.wait_until(functools.partial(listed, endpoints, topic), timeout,
+                            f"{process.name}'s endpoint on '{topic.name}'", process)
+
+    def _subscription(self, topic: Any) -> Any:
+        self.subscribe(topic)
+        return self._subscriptions[topic.name]
 
     def wait_for_node(self, name: str, timeout: float = DEFAULT_TIMEOUT,
                       namespace: str = "/", process: NodeProcess | None = None) -> None:

@@ -4,7 +4,8 @@ Thin wiring of :class:`pam_hybrid_control.analysis.throw_lifecycle.ThrowLifecycl
 messages open a throw, what goes into its record, when it closes: see that module) to
 ROS:
 
-- subscribes every project topic (:data:`pam_hybrid_msgs_py.TOPICS`) as raw CDR, so the
+- subscribes every project topic but its own output (:data:`pam_hybrid_msgs_py.MONITOR_INPUTS`)
+  as raw CDR, so the
   bag holds exactly the bytes that were on the wire, and hands each message to the
   lifecycle with a parser that decodes it only when it is used;
 - publishes ``tracking/error`` for every joint state aligned with the plan;
@@ -69,6 +70,7 @@ from pam_hybrid_msgs_py import (
     JOINT_NAME,
     JOINT_STATES,
     LAST_SUMMARY,
+    MONITOR_INPUTS,
     MONITOR_NODE,
     MOTOR_COMMAND,
     PAM_PRESSURE,
@@ -193,11 +195,7 @@ class MonitorNode(Node):
                 pass
 
         self._subscriptions_in: list[Any] = []
-        # Every project topic but our own output, which is written to the bag as it is
-        # published (its DDS loopback could come after the throw closed).
-        for topic in TOPICS:
-            if topic is TRACKING_ERROR:
-                continue
+        for topic in MONITOR_INPUTS:
             role, parse = _WIRING.get(topic.name, (Role.OTHER, _unparsed))
             on_message = functools.partial(self._on_message, topic, role, parse,
                                            self.resolve_topic_name(topic.name))

@@ -21,6 +21,7 @@ from pam_hybrid_msgs_py import (
     JOINT_NAME,
     JOINT_STATES,
     LAST_SUMMARY,
+    MONITOR_NODE,
     MOTOR_COMMAND,
     PAM_CHANNELS,
     PAM_PRESSURE,
@@ -39,7 +40,7 @@ from pam_hybrid_msgs_py import (
     to_time,
     trajectory_msg,
 )
-from pam_hybrid_testing.ros_harness import RosTestClient
+from pam_hybrid_testing.ros_harness import RosTestClient, endpoint_pid
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # mcap_ros2.reader
 
@@ -84,11 +85,20 @@ def start_monitor(node_process, record_dir: Path | str, cwd: Path | None = None,
 
 
 def connect(client, monitor) -> None:
-    """Wait until the monitor is up and matched with everything this test publishes."""
+    """Wait until this monitor process (not a killed one's lingering endpoints) is up and
+    matched with everything this test publishes."""
     client.wait_for_service(LAST_SUMMARY, timeout=120.0, process=monitor)
+    client.wait_for_endpoints(monitor, subscribes=FED, publishes=(TRACKING_ERROR,))
     for topic in FED:
         client.wait_for_subscribers(topic)
     client.wait_for_publishers(TRACKING_ERROR)
+
+
+def monitor_reader_pids(client) -> set[int | None]:
+    """The processes (low 16 bits of their ids) of the monitors' listed joint-state readers."""
+    infos = client.node.get_subscriptions_info_by_topic(
+        client.node.resolve_topic_name(JOINT_STATES.name))
+    return {endpoint_pid(info.endpoint_gid) for info in infos if info.node_name == MONITOR_NODE}
 
 
 def start_throw(client, throw_id: str, start: float, mode: str = "pressure") -> None:
@@ -462,6 +472,8 @@ def test_sigkill_leaves_earlier_records_intact_and_the_next_start_recovers(
                           "the partial bag to be flushed", first)
     first.proc.send_signal(signal.SIGKILL)
     assert first.wait() == -signal.SIGKILL
+    # Discovery still lists the killed monitor's readers, each GID naming its process.
+    assert first.proc.pid & 0xFFFF in monitor_reader_pids(ros_client)
 
     # The earlier record is intact; the killed one is no finished record.
     assert records(root) == [done]
@@ -470,6 +482,8 @@ def test_sigkill_leaves_earlier_records_intact_and_the_next_start_recovers(
     assert partial.exists()
 
     second = start_monitor(node_process, root)
+    connect(ros_client, second)  # waits for the new monitor's own readers, not the killed one's
+    assert second.proc.pid & 0xFFFF in monitor_reader_pids(ros_client)
     # (Discovery still lists the killed monitor's service for a while: wait on the folder.)
     ros_client.wait_until(lambda: not partial.exists(), 120.0, "the partial record salvaged",
                           second)
