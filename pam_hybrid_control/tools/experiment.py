@@ -54,7 +54,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from pam_hybrid_control.config.params import COST_MODES, MISMATCH_PRESETS, Params, load_params
+from pam_hybrid_control.config.params import (
+    COST_MODES,
+    MISMATCH_PRESETS,
+    Params,
+    apply_overrides,
+    load_params,
+)
 from pam_hybrid_control.recording.files import atomic_write, atomic_write_with, fsync_dir
 from pam_hybrid_control.recording.record import record_name
 from pam_hybrid_msgs_py.wire import PLANNER_NODE, PLANT_NODE, json_safe, to_json
@@ -362,11 +368,23 @@ def oracle_cache_dir(configured: str | None) -> Path:
     return Path(base) / "pam_hybrid" / "oracle"
 
 
+# The planner's range term is soft, the plant's stops are not: an oracle plan that passes
+# them is planned again with these range weights [1/(rad^2 s)], in turn, until one stays inside.
+STOPS_RANGE_WEIGHTS = (1.0e7, 1.0e9)
+_ORACLE_FORMAT = 2  # of the cache entries (1: no in-stops re-plan)
+
+
 def oracle_plan(params: Params, preset: str, mode: str, cache: Path | None,
                 progress: Callable[[str], None] = lambda text: None) -> dict[str, Any]:
-    """The oracle of ``mode`` on the plant ``preset``: its cost J* and target errors,
-    planned offline (or read from ``cache``, keyed by the true model, the planner's
-    task, cost and solver settings and the planning code)."""
+    """The oracle of ``mode`` on the plant ``preset``: the best throw that plant allows, its
+    cost J* and target errors, planned offline (or read from ``cache``, keyed by the true
+    model, the planner's task, cost and solver settings and the planning code).
+
+    The planner plans with the true parameters; if that plan passes the plant's hard stops
+    (which the model has not: it cannot be followed there), the yardstick is the best plan
+    inside them (``cost.w_range`` raised, :data:`STOPS_RANGE_WEIGHTS`), its J evaluated
+    with the planner's own cost, as J_exec is; the first plan is kept as ``unconstrained``.
+    """
     import hashlib
 
     truth = oracle_params(params, preset)
@@ -379,38 +397,61 @@ def oracle_plan(params: Params, preset: str, mode: str, cache: Path | None,
     if path is not None and path.is_file():
         try:
             cached = json.loads(path.read_text())
-            if "inside_stops" in cached:  # else an entry of an older format: plan again
+            if cached.get("format") == _ORACLE_FORMAT:  # else an older entry: plan again
                 return {**cached, "preset": preset, "cached": True}
         except ValueError:
             pass  # a damaged entry is planned again
-    from pam_hybrid_control.throw.cold_start import plan_throw
-
     progress(f"oracle: planning {mode} mode with the true parameters of {preset} ...")
-    plan = plan_throw(truth, mode)
-    summary = plan.summary()
-    theta = plan.x[:, 0]
-    margin = truth.plant["stop_margin"]
-    stops = (truth.model["model.theta_lower"] - margin, truth.model["model.theta_upper"] + margin)
-    result = {"mode": mode, "preset": preset, "key": key,
+    result = {"format": _ORACLE_FORMAT, "mode": mode, "preset": preset, "key": key,
               "model": {k: v for k, v in truth.model.items() if k.startswith("model.")},
-              **{k: summary[k] for k in ("cost", "cost_terms", "via_error", "final_error",
-                                         "converged", "status", "solve_time_s", "sum_P_MPa",
-                                         "sum_abs_tau_m_Nm")},
-              "strategy": summary["strategy"]["chosen"],
-              # The planner's range term is soft, the plant's stops are not: a plan that
-              # passes them cannot be followed there, and its J* is not achievable.
-              "theta_range": [float(theta.min()), float(theta.max())],
-              "stops": list(stops),
-              "inside_stops": bool(stops[0] <= theta.min() and theta.max() <= stops[1])}
+              **_oracle_candidate(truth, truth, mode), "range_weight": None}
+    if not result["inside_stops"]:
+        progress(f"oracle: {mode} mode on {preset}: J = {result['cost']:.4f}, but the plan "
+                 f"reaches {result['theta_range'][0]:+.3f} .. {result['theta_range'][1]:+.3f} "
+                 f"rad, past the plant's hard stops at {result['stops'][0]:+.3f} / "
+                 f"{result['stops'][1]:+.3f} rad; planning inside them ...")
+        unconstrained = {k: result[k] for k in ("cost", "via_error", "final_error",
+                                                "theta_range", "solve_time_s")}
+        for weight in STOPS_RANGE_WEIGHTS:
+            candidate = _oracle_candidate(
+                apply_overrides(truth, {"cost.w_range": weight}), truth, mode)
+            if candidate["inside_stops"]:
+                result.update(candidate, range_weight=weight, unconstrained=unconstrained)
+                break
     progress(f"oracle: {mode} mode on {preset}: J* = {result['cost']:.4f}, final e_theta "
-             f"{result['final_error']['theta'] * 1e3:+.1f} mrad ({summary['solve_time_s']:.0f} s)"
+             f"{result['final_error']['theta'] * 1e3:+.1f} mrad ({result['solve_time_s']:.0f} s)"
+             + ("" if result["range_weight"] is None else
+                f", inside the stops with cost.w_range {result['range_weight']:g}")
              + ("" if result["inside_stops"] else
-                f"; WARNING: the plan reaches {theta.min():+.3f} .. {theta.max():+.3f} rad, past "
-                f"the plant's hard stops at {stops[0]:+.3f} / {stops[1]:+.3f} rad: this J* is "
-                "not achievable on the plant"))
+                "; WARNING: no plan found inside the plant's hard stops: this J* is not "
+                "achievable on the plant"))
     if path is not None:
         atomic_write(path, to_json(result, indent=1) + "\n")
     return {**result, "cached": False}
+
+
+def _oracle_candidate(planning: Params, truth: Params, mode: str) -> dict[str, Any]:
+    """A plan of ``mode`` with ``planning``'s parameters, judged with ``truth``'s cost and
+    against the plant's hard stops."""
+    from pam_hybrid_control.throw.cold_start import plan_throw
+    from pam_hybrid_control.throw.cost import COST_TERM_NAMES, cost_terms
+    from pam_hybrid_control.throw.problem import throw_spec
+
+    plan = plan_throw(planning, mode)
+    summary = plan.summary()
+    terms = cost_terms(plan.x, plan.u, throw_spec(truth, mode).data)
+    theta = plan.x[:, 0]
+    margin = truth.plant["stop_margin"]
+    stops = (truth.model["model.theta_lower"] - margin, truth.model["model.theta_upper"] + margin)
+    return {"cost": float(sum(terms)),
+            "cost_terms": {name: float(v) for name, v in zip(COST_TERM_NAMES, terms,
+                                                             strict=True)},
+            **{k: summary[k] for k in ("via_error", "final_error", "converged", "status",
+                                       "solve_time_s", "sum_P_MPa", "sum_abs_tau_m_Nm")},
+            "strategy": summary["strategy"]["chosen"],
+            "theta_range": [float(theta.min()), float(theta.max())],
+            "stops": list(stops),
+            "inside_stops": bool(stops[0] <= theta.min() and theta.max() <= stops[1])}
 
 
 # ----------------------------------------------------------------------------- formatting
@@ -596,7 +637,8 @@ def table_markdown(rows: Sequence[dict[str, Any]]) -> str:
 def oracle_markdown(oracles: Sequence[dict[str, Any]]) -> str:
     """The oracle plans (the planner with the plant's true parameters) as a Markdown
     table: J*, its target errors (angles in mrad), its angle range and whether that
-    stays inside the plant's hard stops (else J* is not achievable), convergence."""
+    stays inside the plant's hard stops (else J* is not achievable; with the range weight
+    it took and the first plan's J when that passed them), convergence."""
     lines = ["| mode | preset | J* | via e_θ [mrad] | via e_θ̇ [rad/s] | final e_θ [mrad] | "
              "final e_θ̇ [rad/s] | θ range [rad] | inside the stops | converged |",
              "|---|---|---:|---:|---:|---:|---:|---|---|---|"]
@@ -606,9 +648,20 @@ def oracle_markdown(oracles: Sequence[dict[str, Any]]) -> str:
         lines.append(f"| {o['mode']} | {o['preset']} | {o['cost']:.2f} | "
                      f"{via['theta'] * 1e3:+.1f} | {via['theta_dot']:+.3f} | "
                      f"{final['theta'] * 1e3:+.1f} | {final['theta_dot']:+.3f} | "
-                     f"{low:+.3f} .. {high:+.3f} | {'yes' if o.get('inside_stops') else 'NO'} | "
+                     f"{low:+.3f} .. {high:+.3f} | {_inside_text(o)} | "
                      f"{'yes' if o.get('converged') else 'no'} |")
     return "\n".join(lines) + "\n"
+
+
+def _inside_text(oracle: dict[str, Any]) -> str:
+    if not oracle.get("inside_stops"):
+        return "NO"
+    free = oracle.get("unconstrained")
+    if free is None:
+        return "yes"
+    low, high = free["theta_range"]
+    return (f"yes, with `cost.w_range` {oracle['range_weight']:g} (without: J {free['cost']:.2f}, "
+            f"θ {low:+.3f} .. {high:+.3f} rad)")
 
 
 def table_text(rows: Sequence[dict[str, Any]]) -> str:

@@ -151,12 +151,16 @@ def test_the_oracle_plans_with_the_plants_truth_and_is_cached(tmp_path, monkeypa
     assert truth.model["model.force_scale"] == pytest.approx(0.9)
     assert truth.planner == BASE.planner
     planned = []
+    states = np.zeros((751, 3))
+    states[100, 0] = -0.692  # past the plant's hard stop at -0.65 rad
 
-    class FakePlan:
+    class FakePlan:  # planning takes minutes: the oracle's bookkeeping is tested here
         def __init__(self, params, mode):
-            planned.append((params.model["model.inertia"], mode))
-            self.x = np.zeros((751, 3))
-            self.x[100, 0] = -0.692  # past the plant's hard stop at -0.65 rad
+            planned.append((params.model["model.inertia"], mode, params.planner["cost.w_range"]))
+            self.x = states.copy()
+            if params.planner["cost.w_range"] >= 1e9:  # only the second raise stays inside
+                self.x[100, 0] = -0.62
+            self.u = np.zeros((750, 2))
 
         def summary(self):
             return {"cost": 980.0, "cost_terms": {}, "via_error": {"theta": 0.0,
@@ -169,20 +173,36 @@ def test_the_oracle_plans_with_the_plants_truth_and_is_cached(tmp_path, monkeypa
     monkeypatch.setattr(cold_start, "plan_throw", FakePlan)
     first = X.oracle_plan(BASE, "hardware_like", "torque", tmp_path)
     again = X.oracle_plan(BASE, "hardware_like", "torque", tmp_path)
-    assert planned == [(pytest.approx(0.3264), "torque")]  # the second came from the cache
-    assert not first["cached"] and again["cached"] and again["cost"] == 980.0
-    assert first["theta_range"] == [-0.692, 0.0] and not first["inside_stops"]
+    # Past the stops, then inside them with the range weight raised twice; the second
+    # call came from the cache.
+    assert planned == [(pytest.approx(0.3264), "torque", 1e5),
+                       (pytest.approx(0.3264), "torque", 1e7),
+                       (pytest.approx(0.3264), "torque", 1e9)]
+    assert not first["cached"] and again["cached"]
+    assert first["inside_stops"] and first["range_weight"] == 1e9
+    assert first["theta_range"] == [-0.62, 0.0]
+    assert first["unconstrained"]["theta_range"] == [-0.692, 0.0]
     assert first["stops"] == [pytest.approx(-0.65), pytest.approx(1.65)]
+    # J* is the in-stops plan's cost under the planner's own cost (w_range 1e5), as J_exec is.
+    inside = states.copy()
+    inside[100, 0] = -0.62
+    own = cost_terms(inside, np.zeros((750, 2)), throw_spec(X.oracle_params(BASE, "hardware_like"),
+                                                            "torque").data)
+    assert again["cost"] == first["cost"] == pytest.approx(float(np.sum(own)))
+    assert first["unconstrained"]["cost"] == pytest.approx(
+        float(np.sum(cost_terms(states, np.zeros((750, 2)), throw_spec(
+            X.oracle_params(BASE, "hardware_like"), "torque").data))))
+    assert "yes, with `cost.w_range` 1e+09" in X.oracle_markdown([first])
     X.oracle_plan(BASE, "mild", "torque", tmp_path)  # another truth: planned
     X.oracle_plan(apply_overrides(BASE, {"cost.torque.w_pam": 11.0}), "hardware_like",
                   "torque", tmp_path)  # another cost: planned
-    assert len(planned) == 3
+    assert len(planned) == 3 + 2 * 3
     rows = X.aggregate([dict(X.trial_result("torque", "hardware_like", "feedforward", 0, 0,
                                             {"complete": True}, {"cost": 900.0}),
                              realized_cost=1000.0)])
     X.attach_oracles(rows, [first])
-    assert rows[0]["oracle_cost"] == 980.0 and rows[0]["plan_cost"] == 900.0
-    assert rows[0]["realized_to_oracle"] == pytest.approx(1000.0 / 980.0)
+    assert rows[0]["oracle_cost"] == first["cost"] and rows[0]["plan_cost"] == 900.0
+    assert rows[0]["realized_to_oracle"] == pytest.approx(1000.0 / first["cost"])
     assert {"realized_cost", "oracle_cost"} <= set(json.loads(X.json_rows(rows))[0])
 
 
