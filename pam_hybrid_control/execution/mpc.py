@@ -23,7 +23,11 @@ re-plan believes the arm will reach the targets, and the real one keeps falling 
 prediction) use an :class:`ArmEstimate` instead: inertia, viscous friction and
 muscle force scale fitted, by regularised least squares, to the joint's measured
 acceleration over the throw so far -- the three parameters a real arm gets wrong that
-the equation of motion holds linearly.
+the equation of motion holds linearly. Periods whose muscle torque the filtered
+pressure's uncertainty leaves open (near the dead zone's edge) are left out: a torque-mode
+throw uses the muscle only there and in its final 20 ms burst, so its force scale is not
+observable in time, and a wrong one misses the final velocity; it comes from
+identification over recorded throws (``pam-hybrid identify``, docs/experiment.md).
 
 Local re-plans descend from the plan in force, and on an arm far from the model that
 plan can lie in a worse basin than the arm's best throw: on ``hardware_like`` torque
@@ -73,6 +77,12 @@ EDGE_TORQUE = 1.0
 # pressure), and re-planning with that cost its throw 40 % of J (the final velocity).
 SIGNIFICANCE, DEADBAND = 3.0, 0.01
 STEP = 1e-4  # relative step of the fit's finite differences
+# A period is left out of the fit if, within PRESSURE_BAND standard errors of the
+# filtered pressure (the observer's, from the sensor's scatter), its muscle torque could
+# differ by more than TORQUE_TOLERANCE [N m] or TORQUE_TOLERANCE_REL of itself: near the
+# dead zone's edge it changes by ~2 N m per kPa, and the filtered pressure's error (0.2 kPa
+# under 2 kPa of sensor noise) drifts slowly, so that the periods there err together.
+PRESSURE_BAND, TORQUE_TOLERANCE, TORQUE_TOLERANCE_REL = 3.0, 0.2, 0.1
 RECENTER = 25  # samples between re-linearisations of the fit
 # A re-plan's cost may exceed the warm start's by this relative margin (rounding) and
 # still count as no worse.
@@ -195,21 +205,22 @@ class ArmEstimate:
         self.samples = 0
         self._last: tuple[int, np.ndarray, tuple[float, float]] | None = None
 
-    def add(self, step: int, x: np.ndarray, u: np.ndarray) -> None:
+    def add(self, step: int, x: np.ndarray, u: np.ndarray, pressure_std: float = 0.0) -> None:
         """The measured state x (3,) at ``step`` and the command u = (P_ref [MPa], tau_m
         [N m]) applied from it on; a row is added when the previous step's sample is
-        known."""
+        known. ``pressure_std`` [MPa]: the standard error of x's pressure (the observer's
+        :attr:`~pam_hybrid_control.execution.observer.PressureObserver.uncertainty`)."""
         x = np.array(x, float)
         if not np.all(np.isfinite(x)):
             self._last = None
             return
         last = self._last
         if last is not None and last[0] == step - 1:
-            self._add_row(last, x)
+            self._add_row(last, x, pressure_std)
         self._last = (step, x, (float(u[0]), float(u[1])))
 
     def _add_row(self, last: tuple[int, np.ndarray, tuple[float, float]],
-                 x: np.ndarray) -> None:
+                 x: np.ndarray, pressure_std: float) -> None:
         arm, (_, x0, u0) = self.arm, last
         lower, upper = arm.theta_lower, arm.theta_upper
         if not (lower <= x0[0] <= upper and lower <= x[0] <= upper):
@@ -218,6 +229,9 @@ class ArmEstimate:
         tau_p1 = pam_torque(x[2], x[0], arm, self._law)[0]
         if 0.0 < 0.5 * (tau_p0 + tau_p1) < EDGE_TORQUE or (tau_p0 > 0.0) != (tau_p1 > 0.0):
             return  # at the dead zone's edge, or across it (the clamp's kink)
+        if pressure_std > 0.0 and max(self._torque_spread(x0, tau_p0, pressure_std),
+                                      self._torque_spread(x, tau_p1, pressure_std)) > 0.0:
+            return  # the pressure's uncertainty leaves the muscle torque uncertain
         # The model's own step from x0 and its sensitivity to each relative deviation
         # (finite differences of the same step): the discretisation cancels, so a right
         # model fits exactly (d = 0).
@@ -239,6 +253,14 @@ class ArmEstimate:
         self.samples += 1
         if self.samples % RECENTER == 0:
             self._linearisation = self._linearised(self.relative() - 1.0)
+
+    def _torque_spread(self, x: np.ndarray, tau_p: float, pressure_std: float) -> float:
+        """By how much [N m] the muscle torque at x (tau_p there) may differ, within
+        PRESSURE_BAND standard errors of its pressure, beyond what the fit tolerates
+        (TORQUE_TOLERANCE, or TORQUE_TOLERANCE_REL of tau_p): > 0 leaves the period out."""
+        band = PRESSURE_BAND * pressure_std
+        low, high = (pam_torque(x[2] + dp, x[0], self.arm, self._law)[0] for dp in (-band, band))
+        return 0.5 * (high - low) - max(TORQUE_TOLERANCE, TORQUE_TOLERANCE_REL * abs(tau_p))
 
     def _linearised(self, d: np.ndarray) -> tuple[np.ndarray, tuple[ArmModel, ...]]:
         """The arm at deviations d, and with each deviation raised by STEP."""
@@ -415,12 +437,13 @@ class RecedingHorizon:
                 and self.estimated_arm is not None
                 and bool(np.any(self.estimate.significant() != 1.0)))
 
-    def observe(self, step: int, x: np.ndarray) -> None:
-        """A measured state x (3,) at ``step``, for the arm estimate (with the motor
-        command sent for that step). Call from the stream, in step order."""
+    def observe(self, step: int, x: np.ndarray, pressure_std: float = 0.0) -> None:
+        """A measured state x (3,) at ``step`` (its pressure's standard error
+        ``pressure_std`` [MPa]), for the arm estimate (with the command sent for that
+        step). Call from the stream, in step order."""
         if not self.config.estimate or not 0 <= step < self.horizon:
             return
-        self.estimate.add(step, x, self.controller.sent[step])
+        self.estimate.add(step, x, self.controller.sent[step], pressure_std)
         if self.estimate.samples >= self.config.estimate_after:
             arm = self.estimate.model()
             data = self.spec.data
@@ -514,13 +537,15 @@ class Replanner:
         if not self.last_problem and self.on_accepted is not None:
             self.on_accepted(replan)
 
-    def after_release(self, next_index: int, measured: tuple[int, np.ndarray] | None) -> None:
+    def after_release(self, next_index: int, measured: tuple[int, np.ndarray] | None,
+                      pressure_std: float = 0.0) -> None:
         """The stream's next command is ``next_index`` and the latest measurement is
-        ``measured`` (step, x): feed the estimate; start the next re-plan if one is due."""
+        ``measured`` (step, x; its pressure's standard error ``pressure_std`` [MPa]):
+        feed the estimate; start the next re-plan if one is due."""
         rh = self.horizon
         if measured is not None and measured[0] > self._observed:
             self._observed = measured[0]
-            rh.observe(*measured)
+            rh.observe(*measured, pressure_std)
         if self._running is not None:
             return
         step = rh.replan_step(next_index, self._last_step)

@@ -28,6 +28,18 @@ class PressureObserver:
             raise ValueError(f"pressure filter gain must lie in (0, 1], got {gain!r}")
         self.arm, self.period, self.gain = arm, period, gain
         self._last: tuple[int, float] | None = None  # (step, estimate)
+        self._innovation_squares, self._innovations = 0.0, 0
+
+    @property
+    def uncertainty(self) -> float:
+        """The estimate's standard error [MPa], from the measurements' scatter about the
+        predictions so far (0 before the second sample). With sensor noise of variance s^2
+        and a right valve model, the innovation (measured minus predicted) has variance
+        s^2 * 2 / (2 - gain) and the estimate's error s^2 * gain / (2 - gain): gain / 2 of
+        the innovation's."""
+        if not self._innovations:
+            return 0.0
+        return math.sqrt(0.5 * self.gain * self._innovation_squares / self._innovations)
 
     def update(self, step: int, measured: float, p_ref_before: float) -> float:
         """The estimate at ``step`` from the pressure ``measured`` there [MPa];
@@ -40,7 +52,11 @@ class PressureObserver:
             estimate = measured
         else:
             predicted = self.predict(last[1], p_ref_before)
-            estimate = predicted + self.gain * (measured - predicted)
+            innovation = measured - predicted
+            estimate = predicted + self.gain * innovation
+            if math.isfinite(innovation):
+                self._innovation_squares += innovation * innovation
+                self._innovations += 1
         self._last = (step, estimate)
         return estimate
 

@@ -164,7 +164,8 @@ class RunningThrow:
             return Tick(end="aborted", reason=reason)
         commands = self.stream.due(now, limit)
         if self.replanner is not None:
-            self.replanner.after_release(self.stream.next_index, measured)
+            self.replanner.after_release(self.stream.next_index, measured,
+                                         self.observer.uncertainty)
         events, self._events = self._events, []
         return Tick(commands, "finished" if self.stream.done else "", events=events)
 

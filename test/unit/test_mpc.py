@@ -10,6 +10,7 @@ import threading
 
 import numpy as np
 import pytest
+from scipy.optimize import brentq
 
 from pam_hybrid_control.config.params import load_params
 from pam_hybrid_control.execution.controller import Controller, ExecutionConfig
@@ -25,6 +26,7 @@ from pam_hybrid_control.execution.mpc import (
     range_overrun,
 )
 from pam_hybrid_control.execution.observer import PressureObserver
+from pam_hybrid_control.model.arm import pam_torque, plant_force_law
 from pam_hybrid_control.model.integrators import rk4_step
 from pam_hybrid_control.solver import ilqg
 from pam_hybrid_control.throw.cold_start import plan_throw
@@ -122,13 +124,35 @@ def test_the_arm_estimate_recovers_inertia_friction_and_force_scale(plan) -> Non
         plant.command_torque(None, plan.u[k, 1], stamp_ns=stamp)
         sample = plant.settle()
         pressure = observer.update(k, sample.pressure, plan.u[k - 1, 0] if k else 0.0)
-        estimate.add(k, np.array([sample.theta, sample.theta_dot, pressure]), plan.u[k])
+        estimate.add(k, np.array([sample.theta, sample.theta_dot, pressure]), plan.u[k],
+                     observer.uncertainty)
         plant.tick()
+    # The filtered pressure's error, from the sensor's 2 kPa: sqrt(gain / 2) of its noise.
+    assert observer.uncertainty * 1e6 == pytest.approx(2000.0 * np.sqrt(0.01), rel=0.1)
     inertia, force, friction = estimate.relative()
-    assert estimate.samples > 600
+    assert estimate.samples > 450  # of 749: the periods near the dead zone's edge left out
     assert inertia == pytest.approx(1.15, abs=0.02)
     assert friction == pytest.approx(1.4, abs=0.05)
     assert force == pytest.approx(0.9, abs=0.03)  # 0.92: the filtered pressure lags a little
+
+
+def test_the_estimate_leaves_out_periods_whose_muscle_torque_the_pressure_leaves_open(
+        plan) -> None:
+    """Near the dead zone's edge the muscle torque changes by ~2 N m per kPa: a period
+    there with 0.2 kPa of pressure uncertainty is left out; without uncertainty, or far
+    from the edge, it counts."""
+    arm = plan.spec.data.arm
+    law = plant_force_law(arm)
+    theta = 0.2
+    edge = brentq(lambda p: pam_torque(p, theta, arm, law)[0] - 1.5, 0.3, 1.0)  # MPa
+    for pressure, std, counted in [(edge, 2e-4, False), (edge, 0.0, True),
+                                   (edge + 0.05, 2e-4, True)]:
+        estimate = ArmEstimate(arm, plan.period)
+        x = np.array([theta, 1.0, pressure])
+        estimate.add(0, x, (pressure, 0.0), std)
+        estimate.add(1, rk4_step(x, np.array([pressure, 0.0]), plan.period, arm, law),
+                     (pressure, 0.0), std)
+        assert estimate.samples == int(counted), (pressure, std)
 
 
 @pytest.mark.parametrize("mode", ["pressure", "torque"])
@@ -252,7 +276,10 @@ def test_on_hardware_like_the_cold_replan_escapes_the_basin_local_replans_stay_i
         default_plans: dict) -> None:
     """Torque mode, noise seed 2 (the experiment's third trial): local re-plans from the
     nominal plan end in a basin of twice the oracle's cost (J* 987; via -44 mrad early);
-    the one cold re-plan at step 120 puts the arm's best throw in force."""
+    the one cold re-plan at step 120 puts the arm's best throw in force: its via and final
+    errors within 15 mrad / 0.1 rad/s of the oracle's (via -7.6 mrad / -0.169 rad/s, final
+    +77.7 mrad / -0.001 rad/s). Its cost stays above 1.25 J*: the final velocity needs the
+    muscle's force scale, which this throw cannot observe in time (the next test)."""
     plan = default_plans["torque"]
     params = PARAMS.with_section("pam_plant", dict(PARAMS.plant, seed=2))
     cold = run_closed_loop(params, plan, {"execution.mode": "mpc"}, "hardware_like")
@@ -261,5 +288,30 @@ def test_on_hardware_like_the_cold_replan_escapes_the_basin_local_replans_stay_i
     stats = cold.end_event["execution_stats"]["mpc"]
     assert stats["cold"] == stats["cold_taken"] == 1
     assert local.end_event["execution_stats"]["mpc"]["cold"] == 0
-    assert cold.cost < 1.25 * 987.05 < local.cost
-    assert abs(cold.errors(plan)["via_theta"]) < 0.015 < abs(local.errors(plan)["via_theta"])
+    assert cold.cost < 0.8 * local.cost
+    errors = cold.errors(plan)
+    oracle = {"via_theta": -0.0076, "via_theta_dot": -0.169, "final_theta": 0.0777,
+              "final_theta_dot": -0.0014}
+    for name, bound in [("via_theta", 0.015), ("via_theta_dot", 0.1), ("final_theta", 0.015),
+                        ("final_theta_dot", 0.1)]:
+        assert abs(errors[name] - oracle[name]) <= bound, (name, errors[name])
+    assert abs(local.errors(plan)["via_theta"] - oracle["via_theta"]) > 0.015
+
+
+def test_on_hardware_like_with_the_identified_model_mpc_gets_within_a_quarter_of_j_star(
+        ) -> None:
+    """Torque mode on hardware_like with the plant's true parameters as the planner's
+    model (what ``pam-hybrid identify`` fits from recorded throws): J_exec within 1.25 J*
+    (987.05), and the online estimate, which sees the muscle only at the dead zone's edge
+    under 2 kPa of sensor noise, stays at the model (before such periods were left out
+    they moved its force scale by 5-10 % on a quarter of the seeds, and the final velocity
+    with it: J_exec up to 8.8 J*)."""
+    from pam_hybrid_control.tools.experiment import oracle_params
+
+    truth = oracle_params(PARAMS, "hardware_like")
+    plan = plan_throw(truth, "torque")
+    plant = PARAMS.with_section("pam_plant", dict(PARAMS.plant, seed=15))
+    mpc = run_closed_loop(truth, plan, {"execution.mode": "mpc"}, "hardware_like",
+                          plant_params=plant)
+    assert mpc.cost < 1.25 * 987.05
+    assert np.array_equal(mpc.running.replanner.horizon.estimate.significant(), np.ones(3))
