@@ -369,8 +369,9 @@ def oracle_cache_dir(configured: str | None) -> Path:
 
 
 # The planner's range term is soft, the plant's stops are not: an oracle plan that passes
-# them is planned again with these range weights [1/(rad^2 s)], in turn, until one stays inside.
-STOPS_RANGE_WEIGHTS = (1.0e7, 1.0e9)
+# them is planned again with these range weights [1/(rad^2 s)], in turn, until one stays
+# inside (the first such: the least held back; hardware_like pressure mode: 3e6, -0.641 rad).
+STOPS_RANGE_WEIGHTS = (1.0e6, 3.0e6, 1.0e7, 1.0e8, 1.0e9)
 _ORACLE_FORMAT = 2  # of the cache entries (1: no in-stops re-plan)
 
 
@@ -391,8 +392,8 @@ def oracle_plan(params: Params, preset: str, mode: str, cache: Path | None,
     # How a plan is executed and when it is refused (the tolerances) do not change it.
     relevant = {k: v for k, v in truth.planner.items()
                 if not k.startswith(("execution.", "task.tolerance_"))}
-    key = hashlib.sha256(to_json([truth.model, relevant, mode, _code_version()],
-                                 sort_keys=True).encode()).hexdigest()[:24]
+    key = hashlib.sha256(to_json([truth.model, relevant, mode, _code_version(),
+                                  STOPS_RANGE_WEIGHTS], sort_keys=True).encode()).hexdigest()[:24]
     path = cache / f"{key}.json" if cache is not None else None
     if path is not None and path.is_file():
         try:

@@ -158,7 +158,7 @@ def test_the_oracle_plans_with_the_plants_truth_and_is_cached(tmp_path, monkeypa
         def __init__(self, params, mode):
             planned.append((params.model["model.inertia"], mode, params.planner["cost.w_range"]))
             self.x = states.copy()
-            if params.planner["cost.w_range"] >= 1e9:  # only the second raise stays inside
+            if params.planner["cost.w_range"] >= 3e6:  # the second raise stays inside
                 self.x[100, 0] = -0.62
             self.u = np.zeros((750, 2))
 
@@ -176,10 +176,10 @@ def test_the_oracle_plans_with_the_plants_truth_and_is_cached(tmp_path, monkeypa
     # Past the stops, then inside them with the range weight raised twice; the second
     # call came from the cache.
     assert planned == [(pytest.approx(0.3264), "torque", 1e5),
-                       (pytest.approx(0.3264), "torque", 1e7),
-                       (pytest.approx(0.3264), "torque", 1e9)]
+                       (pytest.approx(0.3264), "torque", 1e6),
+                       (pytest.approx(0.3264), "torque", 3e6)]
     assert not first["cached"] and again["cached"]
-    assert first["inside_stops"] and first["range_weight"] == 1e9
+    assert first["inside_stops"] and first["range_weight"] == 3e6
     assert first["theta_range"] == [-0.62, 0.0]
     assert first["unconstrained"]["theta_range"] == [-0.692, 0.0]
     assert first["stops"] == [pytest.approx(-0.65), pytest.approx(1.65)]
@@ -192,7 +192,7 @@ def test_the_oracle_plans_with_the_plants_truth_and_is_cached(tmp_path, monkeypa
     assert first["unconstrained"]["cost"] == pytest.approx(
         float(np.sum(cost_terms(states, np.zeros((750, 2)), throw_spec(
             X.oracle_params(BASE, "hardware_like"), "torque").data))))
-    assert "yes, with `cost.w_range` 1e+09" in X.oracle_markdown([first])
+    assert "yes, with `cost.w_range` 3e+06" in X.oracle_markdown([first])
     X.oracle_plan(BASE, "mild", "torque", tmp_path)  # another truth: planned
     X.oracle_plan(apply_overrides(BASE, {"cost.torque.w_pam": 11.0}), "hardware_like",
                   "torque", tmp_path)  # another cost: planned
