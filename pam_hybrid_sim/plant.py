@@ -638,9 +638,10 @@ class Lockstep:
     (a) c_k outside the window (no throw streaming): at ``real_time_factor`` times the wall
         pace (the tick ending at t_k+1 is due ``period / factor`` of wall time after the
         previous one); factor 0: at once.
-    (b) c_k inside the window: once both channels hold a command stamped for c_k or later
-        (within the held-command rule's tolerance) -- so a throw's result does not depend
-        on how fast its sender runs.
+    (b) t_k or c_k inside the window: once both channels hold a command stamped for t_k
+        (the window's end once t_k is past it) or later, within the held-command rule's
+        tolerance -- so a throw's result does not depend on how fast its sender runs, even
+        with an extra delay (the tick then applies the older commands stamped c_k).
     (c) inside, but those commands have not come for ``wait_timeout`` of wall time:
         TIME_OUT (the safe state), then the pace of (a) until the window ends or a newer
         command arrives. A stream that stops never stops the clock.
@@ -682,20 +683,24 @@ class Lockstep:
                   wall_ns: int) -> Step:
         """The decision for the tick starting at plant time ``tick_ns``, given the newest
         command stamps received per channel (None: none) and the wall time ``wall_ns``."""
-        command_ns = tick_ns - self._delay_ns
-        if self._window is not None and self._window.holds(command_ns):
+        window = self._window
+        if window is not None and (window.holds(tick_ns) or window.holds(tick_ns - self._delay_ns)):
             if self._abandoned is not None and newest != self._abandoned:
                 self._abandoned = None  # commands resumed: lockstep again
             if self._abandoned is None:
-                return self._in_window(tick_ns, command_ns, newest, wall_ns)
+                # The commands stamped t_k, the sender's reply to the sample at t_k-1, even
+                # when the tick applies older ones (an extra delay): else the plant would run
+                # ahead of a feedback sender, and what it sent would depend on the race.
+                awaited = tick_ns if window.holds(tick_ns) else window.end_ns
+                return self._in_window(tick_ns, awaited, newest, wall_ns)
         self._waiting = None
         return self._paced(tick_ns, wall_ns)
 
-    def _in_window(self, tick_ns: int, command_ns: int, newest: tuple[int | None, int | None],
+    def _in_window(self, tick_ns: int, awaited_ns: int, newest: tuple[int | None, int | None],
                    wall_ns: int) -> Step:
         self._pace = None
-        # Arrived: a stamp this tick takes that the previous tick would not have.
-        if all(s is not None and not command_due(s, command_ns - self._period_ns)
+        # Arrived: a stamp for awaited_ns (a command due then that was not due a tick before).
+        if all(s is not None and not command_due(s, awaited_ns - self._period_ns)
                for s in newest):
             self._waiting = None
             return Step(TICK)

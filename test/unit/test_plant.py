@@ -706,17 +706,24 @@ def test_lockstep_in_the_window_waits_for_both_channels(base: P.Params) -> None:
     assert clock.next_step(end + period, (None, None), wall).action == TICK
 
 
-def test_lockstep_with_extra_delay_waits_for_the_delayed_commands(base: P.Params) -> None:
+def test_lockstep_with_extra_delay_waits_for_the_commands_of_its_own_time(
+        base: P.Params) -> None:
+    """With 3 ticks of extra delay the tick at t_k applies the commands stamped t_k-3 but
+    waits for those stamped t_k (the sender's reply to the sample at t_k-1): the plant never
+    runs ahead of a feedback sender."""
     plant, clock = lockstep_plant(base, 0.0, extra_delay_ticks=3)
     period = dt_ns(plant)
     clock.expect(window_ahead(plant, 0, 10))
-    t0 = plant.time_ns
-    # The ticks at t0..t2 apply commands stamped before the window: they do not wait.
-    for k in range(3):
-        assert clock.next_step(t0 + k * period, (None, None), 0).action == TICK
-    # The tick at t3 applies the command stamped t0.
-    assert clock.next_step(t0 + 3 * period, (None, None), 0).action == WAIT
-    assert clock.next_step(t0 + 3 * period, (t0, t0), 0).action == TICK
+    t0, end = plant.time_ns, clock.window.end_ns
+    for k in range(11):  # t0..t10: the window's own ticks wait for their own stamps
+        t_k = t0 + k * period
+        assert clock.next_step(t_k, (t_k - 3 * period, t_k - 3 * period), 0).action == WAIT
+        assert clock.next_step(t_k, (t_k, t_k), 0).action == TICK
+    # Past the window the ticks still apply its commands (to t10 + 3): they wait for its last.
+    for k in range(1, 4):
+        assert clock.next_step(end + k * period, (end - period, end - period), 0).action == WAIT
+        assert clock.next_step(end + k * period, (end, end), 0).action == TICK
+    assert clock.next_step(end + 4 * period, (None, None), 0).action == TICK  # idle again
 
 
 def test_a_stream_that_stops_times_out_on_wall_time_and_the_clock_moves_on(
