@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import signal
 from collections import Counter
 from pathlib import Path
@@ -21,7 +22,6 @@ from pam_hybrid_msgs_py import (
     JOINT_NAME,
     JOINT_STATES,
     LAST_SUMMARY,
-    MONITOR_NODE,
     MOTOR_COMMAND,
     PAM_CHANNELS,
     PAM_PRESSURE,
@@ -94,11 +94,13 @@ def connect(client, monitor) -> None:
     client.wait_for_publishers(TRACKING_ERROR)
 
 
-def monitor_reader_pids(client) -> set[int | None]:
-    """The processes (low 16 bits of their ids) of the monitors' listed joint-state readers."""
+def reader_pids(client) -> set[int | None]:
+    """The processes (low 16 bits of their ids) of the listed joint-state readers (the
+    monitors': this test has no other; the node name is no filter, as discovery learns it
+    after the endpoint)."""
     infos = client.node.get_subscriptions_info_by_topic(
         client.node.resolve_topic_name(JOINT_STATES.name))
-    return {endpoint_pid(info.endpoint_gid) for info in infos if info.node_name == MONITOR_NODE}
+    return {endpoint_pid(info.endpoint_gid) for info in infos} - {os.getpid() & 0xFFFF}
 
 
 def start_throw(client, throw_id: str, start: float, mode: str = "pressure") -> None:
@@ -473,7 +475,7 @@ def test_sigkill_leaves_earlier_records_intact_and_the_next_start_recovers(
     first.proc.send_signal(signal.SIGKILL)
     assert first.wait() == -signal.SIGKILL
     # Discovery still lists the killed monitor's readers, each GID naming its process.
-    assert first.proc.pid & 0xFFFF in monitor_reader_pids(ros_client)
+    assert first.proc.pid & 0xFFFF in reader_pids(ros_client)
 
     # The earlier record is intact; the killed one is no finished record.
     assert records(root) == [done]
@@ -483,7 +485,7 @@ def test_sigkill_leaves_earlier_records_intact_and_the_next_start_recovers(
 
     second = start_monitor(node_process, root)
     connect(ros_client, second)  # waits for the new monitor's own readers, not the killed one's
-    assert second.proc.pid & 0xFFFF in monitor_reader_pids(ros_client)
+    assert second.proc.pid & 0xFFFF in reader_pids(ros_client)
     # (Discovery still lists the killed monitor's service for a while: wait on the folder.)
     ros_client.wait_until(lambda: not partial.exists(), 120.0, "the partial record salvaged",
                           second)
