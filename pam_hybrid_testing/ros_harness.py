@@ -543,7 +543,11 @@ class RosTestClient:
         request = SetParameters.Request()
         request.parameters = [Parameter(k, value=v).to_parameter_msg()
                               for k, v in values.items()]
-        response = self.call((SetParameters, f"/{node_name}/set_parameters"), request, timeout)
+        # Resent until answered (setting the same values again changes nothing): beside
+        # CPU burners, a restarted planner once never received this service's requests
+        # for 12 minutes while it answered get_parameters (which was resent).
+        response = self.call_resending((SetParameters, f"/{node_name}/set_parameters"),
+                                       lambda: request, timeout)
         return list(response.results)
 
     def get_parameters(self, node_name: str, names: Iterable[str],
@@ -553,8 +557,8 @@ class RosTestClient:
         from rclpy.parameter import parameter_value_to_python
 
         names = list(names)
-        response = self.call((GetParameters, f"/{node_name}/get_parameters"),
-                             GetParameters.Request(names=names), timeout)
+        response = self.call_resending((GetParameters, f"/{node_name}/get_parameters"),
+                                       lambda: GetParameters.Request(names=names), timeout)
         out = {}
         for name, value in zip(names, response.values, strict=True):
             v = parameter_value_to_python(value)
