@@ -12,6 +12,7 @@ import json
 import re
 import signal
 import time
+import warnings
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -19,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from rcl_interfaces.srv import GetParameters
+from rcl_interfaces.srv import GetParameters, SetParameters
 
 from pam_hybrid_control.config import params as P
 from pam_hybrid_msgs_py import (
@@ -43,6 +44,7 @@ from pam_hybrid_testing.ros_harness import (
     START_TIMEOUT,
     NodeProcess,
     RosTestClient,
+    TimeoutError_,
 )
 
 # One precharge level keeps the torque-mode cold start to seconds; the strategy itself is
@@ -51,6 +53,8 @@ FAST_PLANNER: dict[str, Any] = {"solver.precharge_levels_mpa": [0.64]}
 PLAN_TIMEOUT = 300.0  # s: a cold-start plan takes 1-5 s here; CI may be much slower
 SETTLE = 30.0  # s after a (re)start in which "no fresh measurement" refusals are retried
 RECORD_TIMEOUT = 90.0  # s: horizon + end margin + finalising (PNG) on a busy machine
+SET_PROBE_TIMEOUT = 30.0  # s a (re)started node has to answer a no-op set_parameters
+READY_RESTARTS = 2  # restarts of a node that never answers it (see Cluster.wait_ready)
 DEFAULTS = P.load_params()
 PERIOD = DEFAULTS.model["model.control_period"]
 PERIOD_NS = int(round(PERIOD * 1e9))
@@ -112,20 +116,45 @@ class Cluster:
 
     def wait_ready(self, client: RosTestClient, *names: str,
                    timeout: float = START_TIMEOUT) -> None:
-        """Wait until each node answers on its parameter service (sent again every 2 s:
+        """Wait until each node answers on its parameter services (sent again every 2 s:
         after a SIGKILL, discovery lists the dead node's services for a while and a
         request matched only to them is never answered) and its main service is up; the
-        plant has published, the monitor's own readers are discovered."""
+        plant has published, the monitor's own readers are discovered.
+
+        A node that answers ``get_parameters`` but not an empty (no-op)
+        ``set_parameters`` within SET_PROBE_TIMEOUT is restarted, at most
+        READY_RESTARTS times, with a warning: beside CPU burners a planner restarted after
+        a SIGKILL twice answered the one and, for the 12 minutes the run went on, never
+        the other, and every later test failed on it."""
         for name in names or tuple(MODULES):
-            proc, node = self.procs[name], NODE_NAMES[name]
-            client.call_resending((GetParameters, f"/{node}/get_parameters"),
-                                  lambda: GetParameters.Request(names=["model.mass"]), timeout,
-                                  proc)
-            client.wait_for_service(SERVICES[name], timeout, process=proc)
-            if name == "plant":
-                client.wait_for_messages(JOINT_STATES, 1, timeout, process=proc)
-            if name == "monitor":  # subscribed (itself: a killed one's readers linger)
-                client.wait_for_endpoints(proc, subscribes=MONITOR_INPUTS, timeout=timeout)
+            for restarts in range(READY_RESTARTS + 1):
+                if self._ready(client, name, timeout):
+                    break
+                if restarts == READY_RESTARTS:
+                    raise TimeoutError_(f"{name} never answered set_parameters after "
+                                        f"{READY_RESTARTS} restarts")
+                warnings.warn(f"{name} answered get_parameters but not set_parameters within "
+                              f"{SET_PROBE_TIMEOUT:g} s: restarted", stacklevel=2)
+                self.kill(name, signal.SIGTERM)
+                self.start(name)
+
+    def _ready(self, client: RosTestClient, name: str, timeout: float) -> bool:
+        proc, node = self.procs[name], NODE_NAMES[name]
+        client.call_resending((GetParameters, f"/{node}/get_parameters"),
+                              lambda: GetParameters.Request(names=["model.mass"]), timeout, proc)
+        try:
+            client.call_resending((SetParameters, f"/{node}/set_parameters"),
+                                  SetParameters.Request, SET_PROBE_TIMEOUT, proc)
+        except TimeoutError_:
+            if not proc.running:
+                raise
+            return False
+        client.wait_for_service(SERVICES[name], timeout, process=proc)
+        if name == "plant":
+            client.wait_for_messages(JOINT_STATES, 1, timeout, process=proc)
+        if name == "monitor":  # subscribed (itself: a killed one's readers linger)
+            client.wait_for_endpoints(proc, subscribes=MONITOR_INPUTS, timeout=timeout)
+        return True
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> int:
         """Send ``sig`` and wait for the exit; the exit code."""
