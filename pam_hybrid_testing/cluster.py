@@ -239,15 +239,17 @@ def reset(client: RosTestClient, cluster: Cluster) -> None:
 def request_throw(client: RosTestClient, cluster: Cluster, mode: str | None = None) -> dict:
     """Reset the arm and request a throw; the planner's answer (it must succeed).
 
-    Within SETTLE s of a planner or plant (re)start the planner may not hear the plant yet
-    (DDS discovery: seconds on a loaded machine); it then refuses with "no fresh
-    measurement" and streams nothing, and the request is sent again.
+    Within SETTLE s of a node's (re)start the planner may not hear the plant yet (DDS
+    discovery: seconds on a loaded machine) or just missed 0.2 s of it (a new participant's
+    shared-memory port check stalls the plant's publishing for 333 ms: a quick soak's
+    trial 2 s after a monitor restart); it then refuses with "no fresh measurement" and
+    streams nothing, and the request is sent again.
     """
     if mode:
         set_param(client, PLANNER_NODE, "task.mode", mode)
     reset(client, cluster)
     first = time.monotonic()
-    deadline = max(cluster.started_at.get(n, 0.0) for n in ("planner", "plant")) + SETTLE
+    deadline = max(cluster.started_at.values(), default=0.0) + SETTLE
     retried = False
     while True:
         response = client.call(PLAN_THROW, timeout=PLAN_TIMEOUT,
