@@ -403,9 +403,10 @@ def oracle_plan(params: Params, preset: str, mode: str, cache: Path | None,
         except ValueError:
             pass  # a damaged entry is planned again
     progress(f"oracle: planning {mode} mode with the true parameters of {preset} ...")
+    judge = _OracleJudge.of(truth, mode)
     result = {"format": _ORACLE_FORMAT, "mode": mode, "preset": preset, "key": key,
               "model": {k: v for k, v in truth.model.items() if k.startswith("model.")},
-              **_oracle_candidate(truth, truth, mode), "range_weight": None}
+              **_oracle_candidate(truth, mode, judge), "range_weight": None}
     if not result["inside_stops"]:
         progress(f"oracle: {mode} mode on {preset}: J = {result['cost']:.4f}, but the plan "
                  f"reaches {result['theta_range'][0]:+.3f} .. {result['theta_range'][1]:+.3f} "
@@ -415,7 +416,7 @@ def oracle_plan(params: Params, preset: str, mode: str, cache: Path | None,
                                                 "theta_range", "solve_time_s")}
         for weight in STOPS_RANGE_WEIGHTS:
             candidate = _oracle_candidate(
-                apply_overrides(truth, {"cost.w_range": weight}), truth, mode)
+                apply_overrides(truth, {"cost.w_range": weight}), mode, judge)
             if candidate["inside_stops"]:
                 result.update(candidate, range_weight=weight, unconstrained=unconstrained)
                 break
@@ -431,19 +432,35 @@ def oracle_plan(params: Params, preset: str, mode: str, cache: Path | None,
     return {**result, "cached": False}
 
 
-def _oracle_candidate(planning: Params, truth: Params, mode: str) -> dict[str, Any]:
-    """A plan of ``mode`` with ``planning``'s parameters, judged with ``truth``'s cost and
-    against the plant's hard stops."""
+@dataclass(frozen=True)
+class _OracleJudge:
+    """What an oracle candidate is judged by: the planner's own cost with the true model
+    (the throw data of :func:`~pam_hybrid_control.throw.problem.throw_spec`) and the
+    plant's hard stops [rad] (:class:`~pam_hybrid_sim.plant.PlantConfig`'s)."""
+
+    data: Any
+    stops: tuple[float, float]
+
+    @classmethod
+    def of(cls, truth: Params, mode: str) -> _OracleJudge:
+        from pam_hybrid_control.throw.problem import throw_spec
+        from pam_hybrid_sim.plant import PlantConfig
+
+        config = PlantConfig.from_sections(truth.model, truth.plant)
+        return cls(throw_spec(truth, mode).data, (config.theta_lower, config.theta_upper))
+
+
+def _oracle_candidate(planning: Params, mode: str, judge: _OracleJudge) -> dict[str, Any]:
+    """A plan of ``mode`` with ``planning``'s parameters, judged by ``judge`` (the true
+    model's cost and the plant's stops)."""
     from pam_hybrid_control.throw.cold_start import plan_throw
     from pam_hybrid_control.throw.cost import COST_TERM_NAMES, cost_terms
-    from pam_hybrid_control.throw.problem import throw_spec
 
     plan = plan_throw(planning, mode)
     summary = plan.summary()
-    terms = cost_terms(plan.x, plan.u, throw_spec(truth, mode).data)
+    terms = cost_terms(plan.x, plan.u, judge.data)
     theta = plan.x[:, 0]
-    margin = truth.plant["stop_margin"]
-    stops = (truth.model["model.theta_lower"] - margin, truth.model["model.theta_upper"] + margin)
+    low, high = judge.stops
     return {"cost": float(sum(terms)),
             "cost_terms": {name: float(v) for name, v in zip(COST_TERM_NAMES, terms,
                                                              strict=True)},
@@ -451,8 +468,8 @@ def _oracle_candidate(planning: Params, truth: Params, mode: str) -> dict[str, A
                                        "solve_time_s", "sum_P_MPa", "sum_abs_tau_m_Nm")},
             "strategy": summary["strategy"]["chosen"],
             "theta_range": [float(theta.min()), float(theta.max())],
-            "stops": list(stops),
-            "inside_stops": bool(stops[0] <= theta.min() and theta.max() <= stops[1])}
+            "stops": [low, high],
+            "inside_stops": bool(low <= theta.min() and theta.max() <= high)}
 
 
 # ----------------------------------------------------------------------------- formatting
@@ -988,7 +1005,6 @@ def planner_params_of(config: ExperimentConfig) -> Params:
 def oracle_base(config: ExperimentConfig) -> Params:
     """The oracle's parameters before the truth goes in: the plant's model (the params
     file's) with the planner's task, cost and solver (the overlays' non-model keys)."""
-    from pam_hybrid_control.config.params import apply_overrides
     from pam_hybrid_control.identification.planner_file import read_planner_overlay
 
     params = load_params(config.params_file)
