@@ -684,14 +684,15 @@ class Lockstep:
         """The decision for the tick starting at plant time ``tick_ns``, given the newest
         command stamps received per channel (None: none) and the wall time ``wall_ns``."""
         window = self._window
-        if window is not None and (window.holds(tick_ns) or window.holds(tick_ns - self._delay_ns)):
+        own = window is not None and window.holds(tick_ns)
+        if own or (window is not None and window.holds(tick_ns - self._delay_ns)):
             if self._abandoned is not None and newest != self._abandoned:
                 self._abandoned = None  # commands resumed: lockstep again
             if self._abandoned is None:
                 # The commands stamped t_k, the sender's reply to the sample at t_k-1, even
                 # when the tick applies older ones (an extra delay): else the plant would run
                 # ahead of a feedback sender, and what it sent would depend on the race.
-                awaited = tick_ns if window.holds(tick_ns) else window.end_ns
+                awaited = tick_ns if own else window.end_ns
                 return self._in_window(tick_ns, awaited, newest, wall_ns)
         self._waiting = None
         return self._paced(tick_ns, wall_ns)
