@@ -33,6 +33,9 @@
       theta_natural: -0.6          # rad, angle at which alpha = 0 [assumed]: lower end of range
       theta_lower: -0.6            # rad, movable range (Fig. 4 caption)
       theta_upper: 1.6             # rad, movable range (Fig. 4 caption)
+      stop_margin: 0.05            # rad, the arm's hard stops lie this far outside the movable range [assumed]: the
+                                   #   cost's range term is soft (the paper's; the optimal throw dips 9.5 mrad below
+                                   #   -0.6 rad); a plan past the stops is planned again inside them (docs/model.md)
       p_ref_max_mpa: 0.8           # MPa, valve command limit [assumed]: rated maximum
       tau_motor_max: 2.0           # N m, |tau_m| limit [assumed]: a light motor, the premise of the hybrid design
       force_model: clamped         # clamped: F = max(0, F_lin) [corrected]; paper_affine: eq. (2) as printed
@@ -127,9 +130,6 @@ pam_plant:
     substeps: 4                    # RK4 substeps per control period (1 ms)
     command_timeout: 0.1           # s of plant time, no command this long during a throw -> safe state (lockstep: outside a plan's window)
     extra_delay_ticks: 0           # deliberate input delay for experiments, whole periods
-    stop_margin: 0.05              # rad, hard stops this far outside the movable range: the cost's
-                                   #   range term is soft (the paper's), and the optimal throw
-                                   #   dips 9.5 mrad below -0.6 rad
     seed: 0                        # seed of the pressure-sensor noise RNG, re-seeded at every reset (lockstep: and at each plan's start)
     clock:                         # who owns time (docs/interfaces.md, "Simulation time")
       mode: lockstep               # lockstep: the plant publishes /clock and waits for each tick's commands during a throw

@@ -64,6 +64,7 @@ from pam_hybrid_control.model.arm import (
     ArmModel,
     ForceLaw,
     arm_model_from_params,
+    hard_stops,
     pam_torque,
     plant_force_law,
 )
@@ -107,8 +108,8 @@ class PlantConfig:
     extra_delay_ticks: int  # deliberate input delay, whole periods
     p_ref_max: float  # MPa, valve command limit
     tau_max: float  # N m, |tau_m| limit
-    theta_lower: float  # rad, hard stop: the movable range less stop_margin
-    theta_upper: float  # rad, hard stop: the movable range plus stop_margin
+    theta_lower: float  # rad, hard stop: the movable range less model.stop_margin
+    theta_upper: float  # rad, hard stop: the movable range plus model.stop_margin
     pressure_noise_pa: float  # Pa, std of the measurement noise on P
     seed: int  # noise RNG seed
     start: tuple[float, float, float]  # x0 = (rad, rad/s, MPa)
@@ -131,6 +132,8 @@ class PlantConfig:
     @classmethod
     def from_sections(cls, shared: dict[str, Any], plant: dict[str, Any]) -> PlantConfig:
         """From the validated ``/**`` section (``model.*``, ``start.*``) and plant section."""
+        stops = hard_stops({k.removeprefix("model."): v for k, v in shared.items()
+                            if k.startswith("model.")})
         return cls(
             period=float(shared["model.control_period"]),
             substeps=int(plant["substeps"]),
@@ -138,8 +141,8 @@ class PlantConfig:
             extra_delay_ticks=int(plant["extra_delay_ticks"]),
             p_ref_max=float(shared["model.p_ref_max_mpa"]),
             tau_max=float(shared["model.tau_motor_max"]),
-            theta_lower=float(shared["model.theta_lower"]) - float(plant["stop_margin"]),
-            theta_upper=float(shared["model.theta_upper"]) + float(plant["stop_margin"]),
+            theta_lower=stops[0],
+            theta_upper=stops[1],
             pressure_noise_pa=Mismatch.from_section(plant).pressure_noise_pa,
             seed=int(plant["seed"]),
             start=(float(shared["start.theta"]), float(shared["start.theta_dot"]),

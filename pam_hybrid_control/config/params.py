@@ -138,6 +138,8 @@ MODEL_SCHEMA: dict[str, Spec] = {
     "model.theta_natural": _num("rad", "angle at which the PAM is at natural length"),
     "model.theta_lower": _num("rad", "lower end of the movable range"),
     "model.theta_upper": _num("rad", "upper end of the movable range"),
+    "model.stop_margin": Spec(float, "rad", "the hard joint stops lie this far outside the "
+                              "movable range", low=0.0, high=1.0),
     "model.p_ref_max_mpa": _pos("MPa", "valve command limit"),
     "model.tau_motor_max": _pos("N m", "motor torque limit |tau_m|"),
     "model.force_model": Spec(str, "", "force law", choices=("clamped", "paper_affine")),
@@ -241,8 +243,6 @@ PLANT_SCHEMA: dict[str, Spec] = {
     "substeps": Spec(int, "", "RK4 substeps per control period", low=1, high=1000),
     "command_timeout": _pos("s", "command silence that triggers the safe state"),
     "extra_delay_ticks": Spec(int, "ticks", "deliberate input delay", low=0, high=1000),
-    "stop_margin": Spec(float, "rad", "hard joint stops sit this far outside the movable range",
-                        low=0.0, high=1.0),
     "seed": Spec(int, "", "seed of the pressure-sensor noise (re-seeded at every reset)",
                  low=0, high=2**31 - 1),
     "clock.mode": Spec(str, "", "lockstep: the plant owns time (/clock) and waits for each "

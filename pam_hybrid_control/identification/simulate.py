@@ -16,14 +16,14 @@ import numpy as np
 from numba import njit
 
 from pam_hybrid_control.config.params import Params
-from pam_hybrid_control.model.arm import ArmModel, ForceLaw, plant_force_law
+from pam_hybrid_control.model.arm import ArmModel, ForceLaw, hard_stops, plant_force_law
 from pam_hybrid_sim.plant import plant_period
 
 
 @dataclass(frozen=True)
 class Integration:
     """How the plant integrates: ``substeps`` RK4 steps per ``period`` [s], hard stops
-    at ``lower``/``upper`` [rad] (the movable range widened by the plant's margin),
+    at ``lower``/``upper`` [rad] (the movable range widened by ``model.stop_margin``),
     command limits ``p_ref_max`` [MPa] and ``tau_max`` [N m]."""
 
     period: float
@@ -35,11 +35,9 @@ class Integration:
 
     @classmethod
     def from_params(cls, params: Params) -> Integration:
-        margin = params.plant["stop_margin"]
+        lower, upper = hard_stops(params.model_dict())
         return cls(period=params.model["model.control_period"],
-                   substeps=params.plant["substeps"],
-                   lower=params.model["model.theta_lower"] - margin,
-                   upper=params.model["model.theta_upper"] + margin,
+                   substeps=params.plant["substeps"], lower=lower, upper=upper,
                    p_ref_max=params.model["model.p_ref_max_mpa"],
                    tau_max=params.model["model.tau_motor_max"])
 

@@ -110,6 +110,14 @@ def arm_model_from_params(model: dict) -> ArmModel:
     )
 
 
+def hard_stops(model: dict) -> tuple[float, float]:
+    """The arm's hard joint stops (lower, upper) [rad] from validated ``model.*``
+    parameters (keys without the prefix): the movable range widened by ``stop_margin``.
+    The model has none (its range term is a soft cost); the plant has them."""
+    margin = float(model["stop_margin"])
+    return float(model["theta_lower"]) - margin, float(model["theta_upper"]) + margin
+
+
 def plant_force_law(arm: ArmModel) -> ForceLaw:
     """The exact law of the arm's force model (the plant's)."""
     return ForceLaw(arm.force_law, 1.0)

@@ -2,7 +2,8 @@
 
 Service ``~/plan_throw`` (std_srvs/Trigger): checks that the arm rests at the
 start state, plans with the current parameters (pure library:
-:func:`pam_hybrid_control.throw.cold_start.plan_throw`), publishes the plan, then
+:func:`pam_hybrid_control.throw.stops.plan_inside_stops`: the cold-start plan, again
+with a raised range weight if it passes the arm's hard stops), publishes the plan, then
 streams time-stamped P_ref and tau_m commands from the plan's start time and
 ends with the safe command. The answer's message is one JSON object. While it
 plans, progress events go out on ``plan/events`` (``execution.progress``).
@@ -53,7 +54,8 @@ from pam_hybrid_control.model.arm import P_REF, PRESSURE, TAU_MOTOR, THETA, THET
 from pam_hybrid_control.ros.parameters import declare_node_parameters
 from pam_hybrid_control.ros.queue import take_delivered
 from pam_hybrid_control.ros.runtime import run_node
-from pam_hybrid_control.throw.cold_start import Plan, plan_throw
+from pam_hybrid_control.throw.cold_start import Plan
+from pam_hybrid_control.throw.stops import plan_inside_stops, stops_message
 from pam_hybrid_msgs_py import (
     CANCEL,
     CANCELLED,
@@ -268,10 +270,12 @@ class PlannerNode(Node):
         else:
             progress = PlanningProgress(lambda e: self._pub_events.publish(event_msg(e)),
                                         self.get_logger().info)
-            plan = await self._in_worker(plan_throw, params, mode, progress,
-                                         cancel=self._activity.stop)
+            plan, passed = await self._in_worker(plan_inside_stops, params, mode, progress,
+                                                 cancel=self._activity.stop)
             for line in progress.family_lines(plan):
                 self.get_logger().info(line)
+            if passed is not None:
+                self.get_logger().warning(stops_message(passed, plan))
         summary = plan.summary()
         if stop := self._stop_reason():
             return False, refused_answer(f"{stop}: planning stopped ({summary['reason']})",

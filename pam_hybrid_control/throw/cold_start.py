@@ -149,6 +149,9 @@ class Plan:
     solve_time_s: float
     timings: dict[str, float] = field(default_factory=dict)
     rollouts: int = 0  # closed-loop rollouts of every solve (line-search trials included)
+    # cost.w_range it was planned with, when raised to keep it inside the arm's hard stops
+    # (:mod:`~pam_hybrid_control.throw.stops`); None: the configured one
+    range_weight: float | None = None
 
     @property
     def x(self) -> np.ndarray:
@@ -227,6 +230,7 @@ class Plan:
                 "candidates": [{"name": c.name, "cost": float(c.cost),
                                 "iterations": c.iterations} for c in self.candidates],
             },
+            "range_weight": self.range_weight,
             "horizon": n,
             "period_s": self.period,
             "timings_s": self.timings,

@@ -260,12 +260,16 @@ class ProgressPrinter:
 
 
 def _plan(params: Params, mode: str, quiet: bool):
-    from pam_hybrid_control.throw.cold_start import (
-        plan_throw,  # the compiled kernels load here, not for --help
+    from pam_hybrid_control.throw.stops import (  # the compiled kernels load here, not for --help
+        plan_inside_stops,
+        stops_message,
     )
 
     progress = None if quiet else ProgressPrinter(mode)
-    return plan_throw(params, mode, progress)
+    plan, passed = plan_inside_stops(params, mode, progress)
+    if passed is not None and not quiet:
+        print(f"[{mode}] {stops_message(passed, plan)}", file=sys.stderr, flush=True)
+    return plan
 
 
 def cmd_plan(args: argparse.Namespace) -> int:

@@ -368,10 +368,6 @@ def oracle_cache_dir(configured: str | None) -> Path:
     return Path(base) / "pam_hybrid" / "oracle"
 
 
-# The planner's range term is soft, the plant's stops are not: an oracle plan that passes
-# them is planned again with these range weights [1/(rad^2 s)], in turn, until one stays
-# inside (the first such: the least held back; hardware_like pressure mode: 3e6, -0.641 rad).
-STOPS_RANGE_WEIGHTS = (1.0e6, 3.0e6, 1.0e7, 1.0e8, 1.0e9)
 _ORACLE_FORMAT = 2  # of the cache entries (1: no in-stops re-plan)
 
 
@@ -383,10 +379,13 @@ def oracle_plan(params: Params, preset: str, mode: str, cache: Path | None,
 
     The planner plans with the true parameters; if that plan passes the plant's hard stops
     (which the model has not: it cannot be followed there), the yardstick is the best plan
-    inside them (``cost.w_range`` raised, :data:`STOPS_RANGE_WEIGHTS`), its J evaluated
-    with the planner's own cost, as J_exec is; the first plan is kept as ``unconstrained``.
+    inside them (as the planner plans: :func:`~pam_hybrid_control.throw.stops.
+    plan_inside_stops`), its J evaluated with the planner's own cost, as J_exec is; the
+    first plan is kept as ``unconstrained``.
     """
     import hashlib
+
+    from pam_hybrid_control.throw.stops import STOPS_RANGE_WEIGHTS, plan_inside_stops
 
     truth = oracle_params(params, preset)
     # How a plan is executed and when it is refused (the tolerances) do not change it.
@@ -404,22 +403,18 @@ def oracle_plan(params: Params, preset: str, mode: str, cache: Path | None,
             pass  # a damaged entry is planned again
     progress(f"oracle: planning {mode} mode with the true parameters of {preset} ...")
     judge = _OracleJudge.of(truth, mode)
+    plan, passed = plan_inside_stops(truth, mode)
     result = {"format": _ORACLE_FORMAT, "mode": mode, "preset": preset, "key": key,
               "model": {k: v for k, v in truth.model.items() if k.startswith("model.")},
-              **_oracle_candidate(truth, mode, judge), "range_weight": None}
-    if not result["inside_stops"]:
-        progress(f"oracle: {mode} mode on {preset}: J = {result['cost']:.4f}, but the plan "
-                 f"reaches {result['theta_range'][0]:+.3f} .. {result['theta_range'][1]:+.3f} "
-                 f"rad, past the plant's hard stops at {result['stops'][0]:+.3f} / "
-                 f"{result['stops'][1]:+.3f} rad; planning inside them ...")
-        unconstrained = {k: result[k] for k in ("cost", "via_error", "final_error",
-                                                "theta_range", "solve_time_s")}
-        for weight in STOPS_RANGE_WEIGHTS:
-            candidate = _oracle_candidate(
-                apply_overrides(truth, {"cost.w_range": weight}), mode, judge)
-            if candidate["inside_stops"]:
-                result.update(candidate, range_weight=weight, unconstrained=unconstrained)
-                break
+              **_oracle_candidate(plan, judge), "range_weight": plan.range_weight}
+    if passed is not None:
+        unconstrained = _oracle_candidate(passed, judge)
+        progress(f"oracle: {mode} mode on {preset}: J = {unconstrained['cost']:.4f}, but the "
+                 f"plan reaches {unconstrained['theta_range'][0]:+.3f} .. "
+                 f"{unconstrained['theta_range'][1]:+.3f} rad, past the plant's hard stops "
+                 f"at {result['stops'][0]:+.3f} / {result['stops'][1]:+.3f} rad")
+        result["unconstrained"] = {k: unconstrained[k] for k in (
+            "cost", "via_error", "final_error", "theta_range", "solve_time_s")}
     progress(f"oracle: {mode} mode on {preset}: J* = {result['cost']:.4f}, final e_theta "
              f"{result['final_error']['theta'] * 1e3:+.1f} mrad ({result['solve_time_s']:.0f} s)"
              + ("" if result["range_weight"] is None else
@@ -450,13 +445,11 @@ class _OracleJudge:
         return cls(throw_spec(truth, mode).data, (config.theta_lower, config.theta_upper))
 
 
-def _oracle_candidate(planning: Params, mode: str, judge: _OracleJudge) -> dict[str, Any]:
-    """A plan of ``mode`` with ``planning``'s parameters, judged by ``judge`` (the true
-    model's cost and the plant's stops)."""
-    from pam_hybrid_control.throw.cold_start import plan_throw
+def _oracle_candidate(plan: Any, judge: _OracleJudge) -> dict[str, Any]:
+    """An oracle ``plan`` (a :class:`~pam_hybrid_control.throw.cold_start.Plan`) judged
+    by ``judge`` (the true model's cost and the plant's stops)."""
     from pam_hybrid_control.throw.cost import COST_TERM_NAMES, cost_terms
 
-    plan = plan_throw(planning, mode)
     summary = plan.summary()
     terms = cost_terms(plan.x, plan.u, judge.data)
     theta = plan.x[:, 0]

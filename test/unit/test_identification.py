@@ -71,7 +71,7 @@ def test_simulation_of_the_applied_commands_is_the_plants_physics():
     states = simulate(strong, INTEGRATION, down, REST)
     assert states[-1, 0] == pytest.approx(INTEGRATION.lower)
     assert INTEGRATION.lower == pytest.approx(BASE.model["model.theta_lower"]
-                                              - BASE.plant["stop_margin"])
+                                              - BASE.model["model.stop_margin"])
 
 
 # -------------------------------------------------------------------------------- records

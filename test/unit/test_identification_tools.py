@@ -4,6 +4,7 @@ experiment's yardsticks (realized cost, oracle parameters and cache, refusals)."
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -155,8 +156,10 @@ def test_the_oracle_plans_with_the_plants_truth_and_is_cached(tmp_path, monkeypa
     states[100, 0] = -0.692  # past the plant's hard stop at -0.65 rad
 
     class FakePlan:  # planning takes minutes: the oracle's bookkeeping is tested here
-        def __init__(self, params, mode):
+        def __init__(self, params, mode, progress=None, cancel=None):
             planned.append((params.model["model.inertia"], mode, params.planner["cost.w_range"]))
+            self.solution = SimpleNamespace(status="converged")
+            self.range_weight = None
             self.x = states.copy()
             if params.planner["cost.w_range"] >= 3e6:  # the second raise stays inside
                 self.x[100, 0] = -0.62

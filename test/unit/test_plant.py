@@ -339,7 +339,7 @@ def _stream(plant: Plant, n: int, p_ref: float, tau: float, samples: list | None
 
 
 def test_hard_stops_hold(base: P.Params) -> None:
-    margin = base.plant["stop_margin"]
+    margin = base.model["model.stop_margin"]
     low = base.model["model.theta_lower"] - margin
     high = base.model["model.theta_upper"] + margin
     plant = make_plant(base)
