@@ -114,6 +114,7 @@ pam_planner:
         cold_after: 120            # steps: the first re-plan from here on with the estimate in use also solves the rest from a cold start, the cheaper kept (0: never; lockstep only; docs/experiment.md)
         cold_precharge_levels_mpa: [0.64]  # MPa, the cold re-plan's precharge starts (each ~0.5 s of solving)
         hold_limit: 4.0            # s of wall time a lockstep stream waits for a due re-plan (below the plant's clock.wait_timeout)
+        max_delay_ticks: 3         # periods: input delays 0 .. this the model does not know are estimated from the motion and compensated (0: none; docs/experiment.md)
       max_measurement_age: 0.02    # s, an older measurement: that feedback tick is feed-forward
       lead_time: 0.004             # s, commands are sent this far ahead of the time they apply at
       start_delay: 0.2             # s, first command applies this long after planning ends

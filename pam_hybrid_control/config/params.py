@@ -225,6 +225,9 @@ PLANNER_SCHEMA: dict[str, Spec] = {
                                                     "cold re-plan's precharge starts", low=0.0),
     "execution.mpc.hold_limit": _pos("s", "mpc, lockstep: wall time the stream waits for a "
                                      "due re-plan (keep below the plant's clock.wait_timeout)"),
+    "execution.mpc.max_delay_ticks": Spec(int, "periods", "mpc: the largest input delay "
+                                          "estimated online and compensated (0: none)",
+                                          low=0, high=25),
     "execution.start_delay": _nonneg("s", "from the end of planning to the first command's time"),
     "execution.measurement_timeout": _pos("s", "measurement silence that refuses or aborts "
                                           "a throw"),

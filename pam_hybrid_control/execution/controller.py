@@ -98,9 +98,14 @@ class Controller:
     period: float  # s
     config: ExecutionConfig
     stats: ExecutionStats = field(default_factory=ExecutionStats)
+    # Periods [ticks] by which the plant applies a command later than its stamp, beyond
+    # what the plan assumes (an input delay the model does not know; mpc estimates it):
+    # command k then carries the plan's step k + delay, so that the arm still follows
+    # the plan on time.
+    delay: int = 0
 
     def __post_init__(self) -> None:
-        self.sent = np.array(self.u_plan, float)  # commands as sent, for the prediction
+        self.sent = np.array(self.u_plan, float)  # commands as sent (by stamp), for the prediction
         self.released = 0  # commands 0 .. released - 1 have been computed (sent)
 
     @property
@@ -108,16 +113,21 @@ class Controller:
         return self.u_plan.shape[0]
 
     def command(self, k: int, measured: tuple[int, np.ndarray] | None) -> tuple[float, float]:
-        """Command k [MPa, N m]; ``measured`` = (step index j of the measurement, x_j)."""
+        """Command k [MPa, N m] (stamped for step k, applying at step k + delay);
+        ``measured`` = (step index j of the measurement, x_j)."""
         if k >= self.horizon:
             return SAFE_COMMAND
-        cfg = self.config
-        u = self.u_plan[k].copy()
-        if cfg.mode == "feedforward_scaled":
-            u *= (cfg.ff_gain_pressure, cfg.ff_gain_motor)
-        elif cfg.mode in FEEDBACK_MODES:
-            u += self._correction(k, measured)
-        clipped = np.minimum(np.maximum(u, self.u_min[k]), self.u_max[k])
+        a = k + self.delay  # the step it applies at
+        if a >= self.horizon:  # after the plan's end: the safe command, on time
+            u = clipped = np.array(SAFE_COMMAND)
+        else:
+            cfg = self.config
+            u = self.u_plan[a].copy()
+            if cfg.mode == "feedforward_scaled":
+                u *= (cfg.ff_gain_pressure, cfg.ff_gain_motor)
+            elif cfg.mode in FEEDBACK_MODES:
+                u += self._correction(k, a, measured)
+            clipped = np.minimum(np.maximum(u, self.u_min[a]), self.u_max[a])
         if np.any(np.abs(clipped - u) > 1e-9):
             self.stats.saturations += 1
         self.sent[k] = clipped
@@ -125,7 +135,9 @@ class Controller:
         self.stats.commands += 1
         return float(clipped[0]), float(clipped[1])
 
-    def _correction(self, k: int, measured: tuple[int, np.ndarray] | None) -> np.ndarray:
+    def _correction(self, k: int, a: int, measured: tuple[int, np.ndarray] | None
+                    ) -> np.ndarray:
+        """The feedback correction of command k, which applies at step a."""
         if measured is None or not np.all(np.isfinite(measured[1])):
             self.stats.stale_measurements += 1
             return np.zeros(2)
@@ -135,21 +147,30 @@ class Controller:
             self.stats.stale_measurements += 1
             return np.zeros(2)
         if self.config.predict:
-            error = self.predict(x, j, k) - self.x_plan[k]
+            error = self.predict(x, j, a) - self.x_plan[a]
         else:
             error = x - self.x_plan[j]
         self.stats.feedback += 1
-        correction = self.gains[k] @ error
+        correction = self.gains[a] @ error
         if not self.config.valve_feedback:
             correction[0] = 0.0
         return correction
 
+    def applied(self, i: int, delay: int | None = None) -> np.ndarray:
+        """The command (2,) the plant applies from step i on, if it applies each command
+        ``delay`` (default: :attr:`delay`) steps after its stamp: the one stamped
+        i - delay once sent, the plan's for step i before that, the rest (safe) command
+        before the stream's first."""
+        k = i - (self.delay if delay is None else delay)
+        if k < 0:
+            return np.array(SAFE_COMMAND)
+        return self.sent[k] if k < self.released else self.u_plan[i]
 
     def predict(self, x: np.ndarray, j: int, k: int) -> np.ndarray:
         """x_k (3,) predicted from the measured x_j with the model: over the commands
-        already sent, then over the plan's for those not sent yet."""
+        already applied, then over the plan's for those not sent yet."""
         for i in range(j, k):
-            x = self.step(x, self.sent[i] if i < self.released else self.u_plan[i])
+            x = self.step(x, self.applied(i))
         return x
 
 

@@ -96,6 +96,10 @@ RANGE_TOLERANCE = 0.02
 # refinement that the young estimate's error can undo (mild: 1.0-1.6x cheaper, and taking
 # those cost the mild throws more than they saved).
 COLD_GAIN = 2.0
+# An estimated input delay replaces the one in force only if its estimate's rms residual
+# is below this fraction of the other's (the right delay fits the motion almost exactly:
+# 1e-4 N m against 0.05 N m for a delay one period off, nominal arm).
+DELAY_MARGIN = 0.25
 
 
 @dataclass(frozen=True)
@@ -112,6 +116,7 @@ class MpcConfig:
     cold_after: int  # steps before the one cold re-plan (0: none); needs the estimate
     cold_precharge_levels_mpa: list[float]  # MPa, the cold re-plan's precharge starts
     hold_limit: float  # s of wall time a waiting stream waits for a due re-plan
+    max_delay_ticks: int  # the largest input delay [periods] estimated (0: none)
 
     @classmethod
     def from_values(cls, values: dict[str, Any]) -> MpcConfig:
@@ -139,6 +144,8 @@ class MpcStats:
     rejected: int = 0
     cold: int = 0  # cold re-plans run
     cold_taken: int = 0  # ... of which the cold plan was the one returned
+    delay_ticks: int = 0  # the input delay in force at the end [periods]
+    delay_changes: int = 0  # times the estimated delay changed
     solve_times: list[float] = field(default_factory=list)
     iterations: list[int] = field(default_factory=list)
 
@@ -147,7 +154,8 @@ class MpcStats:
         times, iters = np.array(self.solve_times), np.array(self.iterations)
         return {"replans": self.started, "accepted": self.accepted, "late": self.late,
                 "failed": self.failed, "rejected": self.rejected, "cold": self.cold,
-                "cold_taken": self.cold_taken,
+                "cold_taken": self.cold_taken, "delay_ticks": self.delay_ticks,
+                "delay_changes": self.delay_changes,
                 "solve_time_s": {"median": float(np.median(times)) if times.size else None,
                                  "max": float(times.max()) if times.size else None},
                 "iterations": {"median": float(np.median(iters)) if iters.size else None,
@@ -280,14 +288,22 @@ class ArmEstimate:
         """(inertia, force, friction) scales against the model's, bounded."""
         return np.clip(1.0 + np.linalg.solve(self._normal, self._rhs), *ESTIMATE_BOUNDS)
 
+    def _fit(self) -> tuple[np.ndarray, float]:
+        """The fitted deviations d (3,) and the residual's mean square [N^2 m^2]."""
+        d = np.linalg.solve(self._normal, self._rhs)
+        residual = self._target_squares - 2.0 * d @ self._rhs + d @ self._normal @ d
+        return d, max(residual, 0.0) / max(self.samples - 3, 1)
+
+    def residual_rms(self) -> float:
+        """How well the fitted arm explains the rows so far: the rms residual [N m]."""
+        return math.sqrt(self._fit()[1])
+
     def significant(self) -> np.ndarray:
         """:meth:`relative`, with each scale that lies within SIGNIFICANCE standard
         errors or DEADBAND of the model's (1) set to 1: a model that is right stays as
         it is."""
-        d = np.linalg.solve(self._normal, self._rhs)
-        dof = max(self.samples - 3, 1)
-        residual = self._target_squares - 2.0 * d @ self._rhs + d @ self._normal @ d
-        std = np.sqrt(max(residual, 0.0) / dof * np.diag(np.linalg.inv(self._normal)))
+        d, mean_square = self._fit()
+        std = np.sqrt(mean_square * np.diag(np.linalg.inv(self._normal)))
         keep = np.abs(d) > np.maximum(SIGNIFICANCE * std, DEADBAND)
         return np.where(keep, np.clip(1.0 + d, *ESTIMATE_BOUNDS), 1.0)
 
@@ -376,7 +392,10 @@ class RecedingHorizon:
         controller.gains = self.plan.gains
         self.stats = MpcStats()
         self.accepted_steps: list[int] = []
-        self.estimate = ArmEstimate(spec.data.arm, spec.data.dt)
+        # One estimate per candidate input delay (0 .. max_delay_ticks periods): the
+        # rows of each take the commands as that delay would apply them.
+        self.estimates = [ArmEstimate(spec.data.arm, spec.data.dt)
+                          for _ in range(config.max_delay_ticks + 1)]
         self.estimated_arm: ArmModel | None = None  # in use by the re-plans, once ready
         period = spec.data.dt
         self.every, self.lookahead = config.every(period), config.lookahead(period)
@@ -385,15 +404,25 @@ class RecedingHorizon:
     def horizon(self) -> int:
         return self.spec.horizon
 
-    def replan_step(self, next_index: int, last_step: int = -1) -> int | None:
+    @property
+    def estimate(self) -> ArmEstimate:
+        """The arm estimate under the input delay in force."""
+        return self.estimates[self.controller.delay]
+
+    def applies_at(self, next_index: int) -> int:
+        """The step the stream's next command ``next_index`` applies at (the input
+        delay in force added)."""
+        return next_index + self.controller.delay
+
+    def replan_step(self, next_step: int, last_step: int = -1) -> int | None:
         """The step a re-plan started now should apply from, when the stream's next
-        command is ``next_index`` and the latest re-plan was for ``last_step``: the first
-        multiple of ``every`` after both that is at most ``lookahead`` steps ahead (a
-        re-plan starts ``lookahead`` steps before its step); None if none is due now or
-        too few steps would remain."""
-        step = max(next_index + 1, last_step + 1)
+        command applies at ``next_step`` (:meth:`applies_at`) and the latest re-plan was
+        for ``last_step``: the first multiple of ``every`` after both that is at most
+        ``lookahead`` steps ahead (a re-plan starts ``lookahead`` steps before its step);
+        None if none is due now or too few steps would remain."""
+        step = max(next_step + 1, last_step + 1)
         step = -(-step // self.every) * self.every
-        if step - next_index > self.lookahead or self.horizon - step < self.config.min_steps:
+        if step - next_step > self.lookahead or self.horizon - step < self.config.min_steps:
             return None
         return step
 
@@ -439,16 +468,30 @@ class RecedingHorizon:
 
     def observe(self, step: int, x: np.ndarray, pressure_std: float = 0.0) -> None:
         """A measured state x (3,) at ``step`` (its pressure's standard error
-        ``pressure_std`` [MPa]), for the arm estimate (with the command sent for that
-        step). Call from the stream, in step order."""
-        if not self.config.estimate or not 0 <= step < self.horizon:
+        ``pressure_std`` [MPa]), for the arm estimates (with the command each candidate
+        delay applies from that step). Call from the stream, in step order."""
+        config = self.config
+        if not (config.estimate or config.max_delay_ticks) or not 0 <= step < self.horizon:
             return
-        self.estimate.add(step, x, self.controller.sent[step], pressure_std)
-        if self.estimate.samples >= self.config.estimate_after:
+        for delay, estimate in enumerate(self.estimates):
+            estimate.add(step, x, self.controller.applied(step, delay), pressure_std)
+        if self.estimate.samples < config.estimate_after:
+            return
+        self._choose_delay()
+        if config.estimate:
             arm = self.estimate.model()
             data = self.spec.data
             self.estimated_arm = arm
             self.controller.step = lambda x, u: rk4_step(x, u, data.dt, arm, data.force)
+
+    def _choose_delay(self) -> None:
+        """Put in force the candidate delay whose estimate explains the motion best,
+        if it does so DELAY_MARGIN times better than the one in force."""
+        rms = [estimate.residual_rms() for estimate in self.estimates]
+        best, current = int(np.argmin(rms)), self.controller.delay
+        if best != current and rms[best] < DELAY_MARGIN * rms[current]:
+            self.controller.delay = self.stats.delay_ticks = best
+            self.stats.delay_changes += 1
 
     def _model_spec(self) -> ThrowSpec:
         arm = self.estimated_arm
@@ -457,14 +500,16 @@ class RecedingHorizon:
         return self.spec._replace(data=self.spec.data._replace(arm=arm))
 
     def install(self, replan: Replan, next_index: int) -> str:
-        """Put ``replan`` in force if it may still apply (its step not yet released,
-        given the stream's ``next_index``); "" if installed, else why not (counted)."""
+        """Put ``replan`` in force if it may still apply (the command for its step not
+        yet released, given the stream's ``next_index``); "" if installed, else why not
+        (counted)."""
         stats = self.stats
         stats.solve_times.append(replan.solve_time)
         stats.iterations.append(replan.solution.iterations)
-        if next_index > replan.step:
+        if self.applies_at(next_index) > replan.step:
             stats.late += 1
-            return f"late: command {replan.step} was released before the re-plan finished"
+            return (f"late: the command for step {replan.step} was released before the "
+                    "re-plan finished")
         problem = replan.problem
         if problem:
             if problem.startswith("failed"):
@@ -517,7 +562,7 @@ class Replanner:
         if self._running is None:
             return
         step, future = self._running
-        if not future.done() and self.hold and step <= k:
+        if not future.done() and self.hold and step <= self.horizon.applies_at(k):
             try:
                 future.result(timeout=self.hold_limit)
             except Exception:  # noqa: BLE001 - judged below, from the future itself
@@ -548,7 +593,7 @@ class Replanner:
             rh.observe(*measured, pressure_std)
         if self._running is not None:
             return
-        step = rh.replan_step(next_index, self._last_step)
+        step = rh.replan_step(rh.applies_at(next_index), self._last_step)
         if step is None:
             return
         x_start = rh.start_state(step, measured)

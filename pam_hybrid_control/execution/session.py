@@ -135,8 +135,10 @@ class RunningThrow:
         if step is None:
             return None
         state = np.array(self.measured.state(), float)
-        sent = self.controller.sent
-        before = float(sent[step - 1][0]) if 1 <= step <= len(sent) else 0.0
+        controller = self.controller
+        # the valve command the plant applied from the step before (the input delay in force)
+        before = float(controller.applied(step - 1)[0]) if 1 <= step <= controller.horizon \
+            else 0.0
         state[PRESSURE] = self.observer.update(step, float(state[PRESSURE]), before)
         return step, state
 

@@ -76,6 +76,26 @@ def test_predicted_feedback_by_hand():
     assert ctl.stats.saturations == 1  # the correction hit the valve's lower limit
 
 
+def test_with_an_input_delay_command_k_carries_the_plans_step_k_plus_the_delay():
+    """A plant that applies each command one period after its stamp: command k is the
+    plan's step k + 1, the prediction runs over the commands as applied (the one stamped
+    a step earlier, the rest command before the first), and the commands that would
+    apply after the horizon are the safe command."""
+    ctl = controller(mode="feedback", predict=True, valve_feedback=True)
+    ctl.delay = 1
+    assert ctl.command(0, None) == tuple(U_PLAN[1])  # no measurement: feed-forward
+    assert tuple(ctl.applied(0)) == SAFE_COMMAND
+    assert tuple(ctl.applied(1)) == tuple(ctl.sent[0]) == tuple(U_PLAN[1])
+    assert tuple(ctl.applied(2)) == tuple(U_PLAN[2])  # stamped 1, not sent yet: the plan's
+    assert tuple(ctl.applied(1, delay=0)) == tuple(U_PLAN[1])  # another candidate delay
+    x_meas = X_PLAN[1] + np.array([0.01, -0.2, 0.0])
+    # command 1 applies at step 2: x_2 predicted over the command applied at step 1
+    error = x_meas + np.array([U_PLAN[1][1], U_PLAN[1][0], 0.0]) - X_PLAN[2]
+    expected = np.clip(U_PLAN[2] + GAINS[2] @ error, U_MIN[2], U_MAX[2])
+    assert ctl.command(1, (1, x_meas)) == pytest.approx(tuple(expected))
+    assert ctl.command(N - 1, (1, x_meas)) == SAFE_COMMAND  # would apply at the horizon
+
+
 def test_motor_only_feedback():
     ctl = controller(mode="feedback", predict=False, valve_feedback=False)
     p_ref, tau = ctl.command(2, (1, X_PLAN[1] + np.array([0.01, -0.2, 0.0])))

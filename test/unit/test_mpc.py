@@ -315,3 +315,48 @@ def test_on_hardware_like_with_the_identified_model_mpc_gets_within_a_quarter_of
                           plant_params=plant)
     assert mpc.cost < 1.25 * 987.05
     assert np.array_equal(mpc.running.replanner.horizon.estimate.significant(), np.ones(3))
+
+
+@pytest.mark.parametrize("mode", ["pressure", "torque"])
+def test_an_input_delay_the_model_does_not_know_is_estimated_and_compensated(
+        mode: str, default_plans) -> None:
+    """A nominal plant that applies every command one period late: the estimate under a
+    delay of one period explains the motion exactly, so mpc takes that delay (once) and
+    sends each command a period early; the throw then costs the plan's own J. Without
+    the estimate (max_delay_ticks 0) the late valve and motor cost it 40-1400 times J."""
+    plan = default_plans[mode]
+    plant = PARAMS.with_section("pam_plant", dict(PARAMS.plant, extra_delay_ticks=1))
+    mpc = run_closed_loop(PARAMS, plan, {"execution.mode": "mpc"}, "nominal",
+                          plant_params=plant)
+    stats = mpc.running.replanner.horizon.stats.as_dict()
+    assert stats["delay_ticks"] == 1 and stats["delay_changes"] == 1
+    assert mpc.cost == pytest.approx(plan.solution.cost, rel=0.01)
+    blind = run_closed_loop(PARAMS, plan, {"execution.mode": "mpc",
+                                           "execution.mpc.max_delay_ticks": 0}, "nominal",
+                            plant_params=plant)
+    assert blind.cost > 30 * plan.solution.cost
+    # No delay: the candidate of none fits best and nothing changes.
+    on_time = run_closed_loop(PARAMS, plan, {"execution.mode": "mpc"}, "nominal")
+    assert on_time.running.replanner.horizon.stats.delay_changes == 0
+    assert on_time.cost == pytest.approx(plan.solution.cost, rel=1e-3)
+
+
+def test_on_hardware_like_pressure_mode_the_identified_model_plans_inside_the_stops(
+        ) -> None:
+    """Pressure mode on hardware_like with the plant's true parameters as the model: the
+    best throw passes the lower stop (-0.692 rad) and is planned again inside it
+    (cost.w_range 3e6, -0.641 rad); mpc of that plan gets J* (1522.41, the oracle's
+    under the default cost) where the plan past the stops cost 3 J*."""
+    from pam_hybrid_control.throw.cost import cost_terms
+    from pam_hybrid_control.throw.problem import throw_spec
+    from pam_hybrid_control.throw.stops import plan_inside_stops
+    from pam_hybrid_control.tools.experiment import oracle_params
+
+    truth = oracle_params(PARAMS, "hardware_like")
+    plan, passed = plan_inside_stops(truth, "pressure")
+    assert plan.range_weight == 3e6 and passed.x[:, 0].min() < -0.65 <= plan.x[:, 0].min()
+    mpc = run_closed_loop(truth, plan, {"execution.mode": "mpc"}, "hardware_like",
+                          plant_params=PARAMS)
+    own_cost = float(np.sum(cost_terms(mpc.states, np.ascontiguousarray(mpc.commands),
+                                       throw_spec(truth, "pressure").data)))
+    assert own_cost < 1.05 * 1522.41
