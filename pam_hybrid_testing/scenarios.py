@@ -470,6 +470,11 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
         for name in ("execution.measurement_timeout", "execution.start_delay"):
             set_param(client, PLANNER_NODE, name, DEFAULTS.planner[name])
     raise_if_fault_came_late(event, stopped_ns)
+    if into is None and stopped_ns >= start * 1e9:
+        # A loaded client (beside CPU burners and more) took longer than
+        # PAUSE_START_DELAY from the planner's answer to its SIGSTOP.
+        raise NodePaused(f"the client stopped the planner {stopped_ns * 1e-9 - start:.3f} s "
+                         "after the throw's start, not before it: the client was late")
     assert event["event"] == "aborted", f"the planner did not abort: {event}"
     counters = plant_counters(client, cluster)
     no_clock_jump(before["clock_jumps"], counters)
@@ -480,7 +485,6 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
         raise NodePaused(f"the plant process paused {plant_lag_ms:.0f} ms during the trial, "
                          f"longer than its command timeout: {counters}")
     if into is None:
-        assert stopped_ns < start * 1e9, "the planner was stopped after the throw began"
         assert event["reason"].startswith("the planner fell"), event
         assert "at step 0 " in event["reason"], event
         assert int(counters["command_timeouts"]) == timeouts_before, counters

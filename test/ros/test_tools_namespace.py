@@ -15,6 +15,7 @@ import pytest
 import yaml
 from rclpy.qos import DurabilityPolicy
 
+from pam_hybrid_control.config.params import load_params
 from pam_hybrid_msgs_py import (
     LAST_SUMMARY,
     MONITOR_NODE,
@@ -26,6 +27,7 @@ from pam_hybrid_msgs_py import (
 from pam_hybrid_testing.ros_harness import NodeProcess, ros_env
 
 NAMESPACE = "/arm1"
+DEFAULTS_START_DELAY = load_params().planner["execution.start_delay"]
 # A cheap plan: the motor-only start alone (about a second), with target tolerances
 # it meets; the throw's names are under test here, not the planner.
 CHEAP_PLANNER = {"solver.starts.pressure": ["motor_only"], "task.tolerance_theta": 0.1,
@@ -118,6 +120,12 @@ def test_ctrl_c_mid_throw_exits_130_and_the_planner_cancels_the_throw(
     events = replace(PLAN_EVENTS, name=f"{NAMESPACE}/{PLAN_EVENTS.name}", qos=qos)
     ros_client.subscribe(events)
     ros_client.wait_for_publishers(events)
+    # The throw's first command 20 s of plant time (wall time, the plant idling at real
+    # time) after its start: the throw streams until the SIGINT however loaded the machine
+    # (beside CPU burners a lockstep throw, 3 s long, once finished before this client had
+    # heard that it started).
+    planner = f"{NAMESPACE.lstrip('/')}/{PLANNER_NODE}"
+    ros_client.set_parameters(planner, {"execution.start_delay": 20.0})
     throw = subprocess.Popen(
         [sys.executable, "-m", "pam_hybrid_control.tools.cli", "throw", "--namespace",
          NAMESPACE.lstrip("/"), "--timeout", "300"],
@@ -132,6 +140,7 @@ def test_ctrl_c_mid_throw_exits_130_and_the_planner_cancels_the_throw(
         if throw.poll() is None:
             throw.kill()
             throw.communicate()
+        ros_client.set_parameters(planner, {"execution.start_delay": DEFAULTS_START_DELAY})
     assert throw.returncode == 130, err[-3000:]
     lines = [line for line in err.splitlines() if not line.startswith("planning: ")]
     told = "the planner cancelled the throw (throw "
