@@ -25,6 +25,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -125,7 +126,22 @@ def configure_environment(transport: str | None = None) -> int:
         if key not in TRANSPORTS[_TRANSPORT]:
             os.environ.pop(key, None)
     os.environ.pop("ROS_STATIC_PEERS", None)
+    hear_interrupts()
     return _DOMAIN
+
+
+def hear_interrupts() -> None:
+    """Let this process, and every process it starts, hear SIGINT (Ctrl-C).
+
+    A shell without job control starts a background command with SIGINT ignored; that
+    survives exec, and a Python started so installs no KeyboardInterrupt handler. A test
+    run started that way (``make test &``, a CI runner) would hand it to every tool and node
+    it starts, and its Ctrl-C tests would find a tool that cannot be interrupted. A handler
+    of this process's own is reset to the default at exec: the children hear SIGINT again.
+    """
+    if (threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.SIG_IGN):
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def transport_env(transport: str) -> dict[str, str]:

@@ -294,7 +294,7 @@ PAUSE_REASONS = ("no joint state", "the plant fell behind its clock",
 
 
 def repeat_on_pause(client: RosTestClient, cluster: Cluster, trial: Callable[..., Any],
-                    *args: Any, attempts: int = 3) -> Any:
+                    *args: Any, attempts: int = 5) -> Any:
     """Run ``trial(client, cluster, *args)``; on NodePaused, or a wait for the cluster that
     timed out (a fresh clone's run once waited 30 s for the arm at rest after a reset), run
     it again (at most ``attempts`` times in all), each repeat reported as a warning."""

@@ -713,7 +713,7 @@ def json_rows(rows: Sequence[dict[str, Any]]) -> str:
 
 EXECUTION_STYLES = {"feedforward": ("tab:blue", "-"), "feedforward_scaled": ("tab:green", "--"),
                     "feedback": ("tab:purple", "-"), "feedback_plain": ("tab:orange", ":"),
-                    "mpc": ("tab:red", "-")}
+                    "mpc": ("tab:brown", "-")}  # red is the reference's, as in the paper
 
 
 def read_tracking_csv(path: str | os.PathLike[str]) -> dict[str, list[float]]:

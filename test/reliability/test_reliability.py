@@ -127,7 +127,7 @@ def test_planner_killed_mid_throw_leaves_the_plant_safe_within_its_timeout(
         nodes: Cluster, ros_client: RosTestClient, into: float) -> None:
     # A planner's death pauses the plant process for whole seconds in a few % of the kills
     # here (DDS, not our logic; the soak counts them as failures): then the trial is run
-    # again, at most twice, and the pause is reported.
+    # again, at most four times, and the pause is reported.
     repeat_on_pause(ros_client, nodes, planner_kill_trial, into)
 
 
@@ -156,7 +156,7 @@ def test_the_arm_leaving_the_plan_aborts_the_throw(
 def test_monitor_stopped_mid_throw_leaves_only_whole_records(
         nodes: Cluster, ros_client: RosTestClient, sig: int) -> None:
     # A node process that pauses before the signal (a few % of the trials here) spoils the
-    # throw: the trial is then run again, at most twice, and the pause reported.
+    # throw: the trial is then run again, at most four times, and the pause reported.
     repeat_on_pause(ros_client, nodes, monitor_stop_trial, sig)
 
 
