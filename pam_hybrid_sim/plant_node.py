@@ -405,6 +405,7 @@ class PlantNode(Node):
                   "throw_active": plant.throw_active,
                   "pending_commands": plant.pending, "held_p_ref_pa": pa_from_mpa(p_ref),
                   "held_tau_m_nm": tau_m, "plant_time_s": f"{plant.time:.6f}",
+                  "extra_delay_ticks": plant.config.extra_delay_ticks,
                   "commands_cover_until_ns": plant.commands_cover_until_ns,
                   "safe_since_ns": plant.safe_since_ns or 0,
                   "max_command_lateness_ns": plant.max_command_lateness_ns,

@@ -15,9 +15,10 @@ Applied motor torque: the plant holds, at each tick, the newest command whose
 stamp has come, saturated to its limit. The tracker does the same from the
 commands it saw: tau_m applied at step k = the newest motor command due at t_k
 by the plant's own rule (:func:`pam_hybrid_msgs_py.wire.command_due`), clipped to
-+-tau_motor_max, 0 before any command. It cannot see a deliberate plant delay
-or the plant's safe state; the plant counters (``command_timeouts``) in the
-summary tell when the latter happened. The measured PAM torque is then
++-tau_motor_max, 0 before any command; with a deliberate plant delay of d periods
+(``extra_delay_ticks`` in the plant's diagnostics) the command due at t_k - d periods,
+as the plant applies it. It cannot see the plant's safe state; the plant counters
+(``command_timeouts``) in the summary tell when that happened. The measured PAM torque is then
 ``tau_p = effort - tau_m_applied`` (the plant publishes effort = tau_m + tau_p).
 
 Timing: a throw may be complete and still not have run as planned in time. The
@@ -48,6 +49,8 @@ COUNTERS = ("saturations", "rejected_commands", "command_timeouts", "clock_jumps
 # Plant figures that are the worst since its last reset (not cumulative), with their type:
 # the worst lateness of a late command [ns], the worst lag of a wall-mode tick [ms].
 WORST_SINCE_RESET = {"max_command_lateness_ns": int, "max_tick_lag_ms": float}
+# Plant settings the tracker needs: the deliberate input delay [periods].
+PLANT_SETTINGS = {"extra_delay_ticks": int}
 # The counts that make a throw's timing degraded (plant counters, then the planner's).
 TIMING_COUNTERS = ("late_commands", "clock_jumps", "command_timeouts")
 TIMING_EXECUTION_STATS = ("stale_measurements",)
@@ -73,13 +76,14 @@ def same_step(t_a: float, t_b: float, period: float) -> bool:
 
 
 def counters_from_status(status: dict[str, str] | None) -> dict[str, float] | None:
-    """The :data:`COUNTERS` (integers) and :data:`WORST_SINCE_RESET` figures in the plant's
-    diagnostics key/values (those that parse), or None when the message held no plant
-    status."""
+    """The :data:`COUNTERS` (integers), :data:`WORST_SINCE_RESET` figures and
+    :data:`PLANT_SETTINGS` in the plant's diagnostics key/values (those that parse), or
+    None when the message held no plant status."""
     if status is None:
         return None
     counters: dict[str, float] = {}
-    for key, kind in {**dict.fromkeys(COUNTERS, int), **WORST_SINCE_RESET}.items():
+    for key, kind in {**dict.fromkeys(COUNTERS, int), **WORST_SINCE_RESET,
+                      **PLANT_SETTINGS}.items():
         try:
             counters[key] = kind(status[key])
         except (KeyError, ValueError):
@@ -356,18 +360,32 @@ class ThrowTracker:
         i = bisect.bisect_left(commands, True, key=lambda c: not command_due(c[0], tick_ns))
         return commands[i - 1][1] if i > 0 else math.nan
 
+    @property
+    def input_delay_ticks(self) -> int:
+        """The plant's deliberate input delay [periods] during the throw (its diagnostics'
+        ``extra_delay_ticks``; 0 if it never said)."""
+        for counters in (self._counters_end, self._counters_start):
+            if counters and "extra_delay_ticks" in counters:
+                return max(0, int(counters["extra_delay_ticks"]))
+        return 0
+
+    def _applied_at(self, k: int) -> float:
+        """The time [s] of the commands that the plant applies at step ``k``."""
+        return self.plan.step_time(k) - self.input_delay_ticks * self.plan.period
+
     def applied_motor_torque(self) -> np.ndarray:
         """tau_m applied at each step k = 0..N (N m), see the module docstring."""
         out = np.zeros(self.plan.horizon + 1)
         for k in range(self.plan.horizon + 1):
-            held = self._held(self._motor, self.plan.step_time(k))
+            held = self._held(self._motor, self._applied_at(k))
             if math.isfinite(held):
                 out[k] = min(max(held, -self.tau_motor_max), self.tau_motor_max)
         return out
 
     def held_pressure_command(self) -> np.ndarray:
-        """P_ref in force at each step (MPa), NaN before the first command seen."""
-        return np.array([self._held(self._valve, self.plan.step_time(k))
+        """P_ref in force at each step (MPa; applied, as tau_m is), NaN before the first
+        command seen."""
+        return np.array([self._held(self._valve, self._applied_at(k))
                          for k in range(self.plan.horizon + 1)])
 
     def _counter_increase(self, name: str) -> int | None:

@@ -169,6 +169,23 @@ def test_rows_hold_plan_measurement_and_applied_torques():
     assert rows[3]["P_planned_MPa"] == pytest.approx(0.3)
 
 
+def test_with_a_plant_input_delay_the_commands_apply_that_many_periods_late():
+    # The plant says extra_delay_ticks 1: at step k it applies the commands stamped k - 1,
+    # and the measured muscle torque is effort minus that torque, not the newest one.
+    tracker = ThrowTracker(make_plan(), tau_motor_max=2.0)
+    tracker.add_counters(counters_from_status({"extra_delay_ticks": "1", "resets": "0"}))
+    for k in range(N + 1):
+        tracker.add_motor_command(START + k * PERIOD, 0.1 * k)
+        tracker.add_pressure_command(START + k * PERIOD, 0.5 + 0.1 * k)
+    fill(tracker)
+    rows = tracker.rows()
+    assert tracker.input_delay_ticks == 1
+    assert rows[0]["tau_m_applied_Nm"] == 0.0 and rows[0]["P_ref_commanded_MPa"] is None
+    assert [r["tau_m_applied_Nm"] for r in rows[1:]] == pytest.approx([0.0, 0.1, 0.2, 0.3])
+    assert [r["P_ref_commanded_MPa"] for r in rows[1:]] == pytest.approx([0.5, 0.6, 0.7, 0.8])
+    assert rows[3]["tau_p_measured_Nm"] == pytest.approx(2.0 - 0.2)
+
+
 def test_alignment_tolerates_jitter_and_reports_missing_samples():
     tracker = ThrowTracker(make_plan())
     jitter = [0.0015, -0.0019, 0.001, -0.0005, 0.0019]  # < half a period
