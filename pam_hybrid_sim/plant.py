@@ -96,6 +96,9 @@ LOCKSTEP, WALL = CLOCK_MODES  # clock.mode: the plant owns time / follows the wa
 # Lockstep, idle: a plant this far (wall time) behind its real-time-factor pace resumes the
 # pace from now instead of catching up in a burst (nothing waits for idle ticks).
 PACE_CATCH_UP_NS = 100_000_000
+# The noise generator's second seed word is the sample's tick index from the noise origin
+# plus this (seed words are non-negative; samples before the origin have negative indices).
+NOISE_INDEX_OFFSET = 1 << 62
 
 
 @dataclass(frozen=True)
@@ -398,8 +401,6 @@ class Plant:
             self._anchor_ns = time_ns if now_ns is None else int(now_ns)
             self._ticks_since_anchor = 0
             self._period_ns = config.period_ns
-        if config.seed != old.seed:
-            self._rng = np.random.default_rng(config.seed)
         x = self._x
         x[THETA] = min(max(x[THETA], config.theta_lower), config.theta_upper)
 
@@ -434,10 +435,24 @@ class Plant:
         """The time [ns] of the next tick: the stamp an unstamped command gets."""
         return self.time_ns + self._period_ns
 
-    def reseed(self) -> None:
-        """Restart the measurement noise from ``seed`` (as a reset does), keeping the state:
-        a lockstep throw's noise then does not depend on how many idle ticks preceded it."""
-        self._rng = np.random.default_rng(self._config.seed)
+    def reseed(self, origin_ns: int | None = None) -> None:
+        """Count the measurement noise's ticks from ``origin_ns`` [ns] (default: now; a reset
+        does this), keeping the state. The noise of a sample is a function of ``seed`` and
+        its tick index from the origin only (:meth:`noise_pa`), so a lockstep throw's noise
+        does not depend on how many idle ticks preceded it, nor on how often a sample is
+        made."""
+        self._noise_origin_ns = self.time_ns if origin_ns is None else int(origin_ns)
+
+    def noise_pa(self, time_ns: int) -> float:
+        """The pressure sensor's noise [Pa] in the sample at ``time_ns``: normal with std
+        ``pressure_noise_pa``, drawn from a generator seeded by (``seed``, the tick index
+        from the noise origin)."""
+        std = self._config.pressure_noise_pa
+        if std <= 0:
+            return 0.0
+        index = round((time_ns - self._noise_origin_ns) / self._period_ns)
+        return float(np.random.default_rng([self._config.seed, index + NOISE_INDEX_OFFSET])
+                     .normal(0.0, std))
 
     def reject_plan(self, reason: str) -> None:
         """Count a plan (a lockstep window) that was refused, and why."""
@@ -580,8 +595,7 @@ class Plant:
         x = self._x
         if tau_p is None:
             tau_p = pam_torque(x[PRESSURE], x[THETA], self._arm, self._law)[0]
-        noise = self._config.pressure_noise_pa
-        measured = x[PRESSURE] + (mpa_from_pa(self._rng.normal(0.0, noise)) if noise > 0 else 0.0)
+        measured = x[PRESSURE] + mpa_from_pa(self.noise_pa(self.time_ns))
         p_ref, tau_m = self._held
         return Sample(self.time_ns, float(x[THETA]), float(x[THETA_DOT]), float(measured),
                       float(x[PRESSURE]), float(p_ref), float(tau_m), float(tau_p),
@@ -649,8 +663,9 @@ class Lockstep:
         TIME_OUT (the safe state), then the pace of (a) until the window ends or a newer
         command arrives. A stream that stops never stops the clock.
 
-    The measurement noise restarts from its seed at the window's first sample, so that a
-    throw's samples do not depend on the idle ticks before it either.
+    The measurement noise counts its ticks from the window's start once the plan is here
+    (:meth:`Plant.reseed`), so that a throw's samples, those before the window the sender
+    feeds back from included, do not depend on the idle ticks before it either.
 
     Pure: the wall time [ns, monotonic] and the newest stamps come in as arguments.
     """
@@ -658,6 +673,7 @@ class Lockstep:
     def __init__(self, config: PlantConfig) -> None:
         self._window: Window | None = None
         self._abandoned: tuple[int | None, int | None] | None = None  # stamps at a time-out
+        self._noise_window: Window | None = None  # the window the plant's noise counts from
         self._waiting: tuple[int, int] | None = None  # (t_k, wall ns the wait began)
         self._pace: tuple[int, int] | None = None  # (wall ns, plant ns) the pace runs from
         self.configure(config)
@@ -681,6 +697,7 @@ class Lockstep:
     def clear(self) -> None:
         """No throw expected any more (a reset)."""
         self._window, self._abandoned, self._waiting = None, None, None
+        self._noise_window = None
 
     def next_step(self, tick_ns: int, newest: tuple[int | None, int | None],
                   wall_ns: int) -> Step:
@@ -732,12 +749,6 @@ class Lockstep:
         ``newest`` (the plant's stamps after :meth:`Plant.time_out`) arrives."""
         self._abandoned = newest
 
-    def _enters_window(self, tick_ns: int) -> bool:
-        """The tick starting at ``tick_ns`` ends at the window's first command time."""
-        command_ns = tick_ns - self._delay_ns
-        return (self._window is not None and not self._window.holds(command_ns)
-                and self._window.holds(command_ns + self._period_ns))
-
     def _paced(self, tick_ns: int, wall_ns: int) -> Step:
         if self._factor <= 0.0:
             return Step(TICK)
@@ -773,11 +784,12 @@ class Lockstep:
                 plant.time_out(step.waited_ns)
                 self.abandon(plant.newest_stamps_ns)
                 continue
+            if self._window is not None and self._window is not self._noise_window:
+                plant.reseed(self._window.start_ns)  # before the sample made next
+                self._noise_window = self._window
             samples.append(plant.settle())
             if on_sample is not None:
                 on_sample(samples[-1])
-            if self._enters_window(plant.time_ns):
-                plant.reseed()  # the window's first sample (this tick's end) starts the noise
             plant.tick()
             if on_time is not None:
                 on_time(plant.time_ns)

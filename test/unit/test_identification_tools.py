@@ -134,7 +134,9 @@ def test_the_realized_cost_is_the_plans_cost_on_what_the_plant_did():
     assert realized["cost_terms"]["via"] == pytest.approx(terms[2])
     # Torque mode: the PAM effort is the plant's own torque, not the model's prediction.
     torque = throw_spec(BASE, "torque")
-    modelled = cost_terms(states, commands, torque.data)
+    # The model's PAM effort on the true states (the sensor's noise is not the physics').
+    true_states, _ = run_plant(BASE, {**VISCOUS, "mismatch.pressure_noise_pa": 0.0}, commands)
+    modelled = cost_terms(true_states, commands, torque.data)
     realized = realized_cost(record, torque.data)
     effort = torque.data.dt * torque.data.cost.w_pam * np.sum(tau_p ** 2)
     assert realized["cost_terms"]["effort_pam"] == pytest.approx(effort)

@@ -887,6 +887,28 @@ def test_a_lockstep_throw_has_the_same_noise_however_long_the_plant_idled_before
     assert len({s.pressure - s.pressure_true for s in throws[0]}) == len(throws[0])  # noisy
 
 
+def test_the_noise_of_a_sample_is_set_by_its_time_from_the_origin_before_it_too(
+        base: P.Params) -> None:
+    # The planner feeds its first command back from the sample before the window: that
+    # sample's noise, too, must not depend on the idle ticks before it.
+    noisy = {"mismatch.pressure_noise_pa": 2000.0}
+    noise = []
+    for idle in (10, 37):
+        plant = make_plant(base, **noisy)
+        for _ in range(idle):
+            plant.tick()
+        origin = plant.time_ns + 3 * dt_ns(plant)
+        plant.reseed(origin)
+        samples = [plant.tick() for _ in range(6)]  # origin - 2 .. origin + 3 periods
+        noise.append([(s.stamp_ns - origin, s.pressure - s.pressure_true) for s in samples])
+        assert plant.noise_pa(origin) == plant.noise_pa(origin)  # a function of the time
+    assert noise[0] == noise[1]
+    assert len({n for _, n in noise[0]}) == 6  # and noisy
+    other = make_plant(base, **noisy, seed=7)
+    other.reseed(T0)
+    assert other.noise_pa(T0) != make_plant(base, **noisy).noise_pa(T0)  # the seed counts
+
+
 def test_a_sender_without_lead_gets_the_same_throw(base: P.Params) -> None:
     # /clock t comes before the plant waits for the commands of t: a sender may send them
     # on /clock t itself (no lead), and the throw is the same.
