@@ -30,6 +30,7 @@ from pam_hybrid_msgs_py import (
     PLAN_REFERENCE,
     PLAN_THROW,
     PLANNER_NODE,
+    PLANT_NODE,
     PRESSURE_COMMAND,
     from_time,
     motor_command_msg,
@@ -123,15 +124,19 @@ def recorded_samples(summary: dict, start: float) -> dict[str, np.ndarray]:
             "pressure_step": pressure[:, 0], "pressure": pressure[:, 1]}
 
 
-@pytest.mark.parametrize("execution", ["feedforward", "feedback"])
+@pytest.mark.parametrize(("execution", "preset"), [
+    ("feedforward", "nominal"), ("feedback", "nominal"), ("feedback", "mild")])
 def test_lockstep_throw_is_the_same_beside_cpu_burners(nodes: Cluster,
                                                        ros_client: RosTestClient,
-                                                       execution: str) -> None:
+                                                       execution: str, preset: str) -> None:
     """Issue 11: on the (default) lockstep plant, the same plan (cached by the planner)
     and seed give bit-identical samples on a quiet machine and beside 3 CPU burners, in
-    feed-forward and in feedback (each feedback command from the sample of its tick)."""
+    feed-forward and in feedback (each feedback command from the sample of its tick), and
+    with a noisy pressure sensor (`mild`: the noise of the sample before the window, which
+    the first command feeds back from, does not depend on the idle ticks before it)."""
     assert plant_counters(ros_client, nodes)["clock_mode"] == "lockstep"
     set_param(ros_client, PLANNER_NODE, "execution.mode", execution)
+    set_param(ros_client, PLANT_NODE, "mismatch.preset", preset)
     try:
         runs = []
         for burners in (0, 3):
@@ -143,6 +148,7 @@ def test_lockstep_throw_is_the_same_beside_cpu_burners(nodes: Cluster,
         assert answer["cached"] is True  # the second throw ran the first one's plan
     finally:
         set_param(ros_client, PLANNER_NODE, "execution.mode", "feedforward")
+        set_param(ros_client, PLANT_NODE, "mismatch.preset", "nominal")
     quiet, loaded = runs
     assert len(quiet["theta"]) >= 750
     assert quiet["theta"].std() > 0.1  # the arm threw
