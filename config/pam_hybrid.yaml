@@ -131,7 +131,7 @@ pam_plant:
     substeps: 4                    # RK4 substeps per control period (1 ms)
     command_timeout: 0.1           # s of plant time, no command this long during a throw -> safe state (lockstep: outside a plan's window)
     extra_delay_ticks: 0           # deliberate input delay for experiments, whole periods
-    seed: 0                        # seed of the pressure-sensor noise RNG, re-seeded at every reset (lockstep: and at each plan's start)
+    seed: 0                        # seed of the pressure-sensor noise: a sample's noise is set by it and its tick from the reset (lockstep: from the plan's start)
     clock:                         # who owns time (docs/interfaces.md, "Simulation time")
       mode: lockstep               # lockstep: the plant publishes /clock and waits for each tick's commands during a throw
                                    #   (run planner and monitor with use_sim_time); wall: ticks on the wall clock (real-time rehearsal)
