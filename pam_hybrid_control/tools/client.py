@@ -24,6 +24,8 @@ from pam_hybrid_msgs_py.wire import PLANNER_NODE, PROGRESS_EVENT
 
 CLIENT_NODE = "pam_hybrid_client"
 START_ATTEMPTS = 3  # reset + plan_throw tries when the planner refuses the start state
+# Refusals that right after a reset are races, not verdicts (words of the planner's).
+RACE_REFUSALS = ("start state", "no fresh measurement")
 POLL_INTERVAL = 0.2  # s, between two looks at the monitor's summary while a throw runs
 CALL_TIMEOUT = 30.0  # s, for the quick services (reset, last_summary, parameters)
 CANCEL_TIMEOUT = 5.0  # s, to find the planner's cancel service and hear its answer
@@ -334,9 +336,12 @@ class ThrowClient:
                 ok, message = self.trigger(self.plan_throw, timeout)
             finally:
                 self._planning = False
-            # A start-state refusal right after a reset is a race with samples in
-            # flight, not a verdict on the arm: reset and ask again.
-            if ok or "start state" not in message or attempt == START_ATTEMPTS - 1:
+            # Right after a reset, a start-state refusal is a race with samples in flight,
+            # and "no fresh measurement" (this client has just heard the plant) the planner
+            # still discovering it, as after a start on a loaded machine: not verdicts on
+            # the arm. Reset and ask again.
+            if ok or not any(words in message for words in RACE_REFUSALS) \
+                    or attempt == START_ATTEMPTS - 1:
                 break
             self.node.get_logger().info(f"refused ({message}); resetting again")
         if not ok:
