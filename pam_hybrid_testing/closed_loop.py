@@ -18,6 +18,7 @@ from pam_hybrid_control.throw.cost import COST_TERM_NAMES, cost_terms
 from pam_hybrid_sim.plant import Plant
 
 NS = 1_000_000_000
+OFFLINE_HOLD_LIMIT = 3600.0  # s of wall time the offline stream waits for a due re-plan
 
 
 @dataclass
@@ -50,7 +51,10 @@ def run_closed_loop(params: Params, plan: Plan, execution: dict[str, Any],
     lead_time ahead, fed back from the sample of its release tick (lockstep).
     ``plant_params``: the plant's own parameters when the planner's model differs (a
     fitted model; default ``params``): the preset is relative to their model."""
-    values = dict(params.planner, **execution)
+    # Nothing times out offline: the stream waits for each re-plan however long it takes,
+    # so that a throw does not depend on the machine's load (beside CPU burners a cold
+    # re-plan took longer than the node's hold_limit and was late).
+    values = {**params.planner, "execution.mpc.hold_limit": OFFLINE_HOLD_LIMIT, **execution}
     base = plant_params or params
     plant = Plant.from_params(base.with_section(
         "pam_plant", dict(base.plant, **{"mismatch.preset": preset})))

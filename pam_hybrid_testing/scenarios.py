@@ -89,6 +89,10 @@ def real_time_cluster(log_dir: Path, record_dir: Path) -> Cluster:
 # --------------------------------------------------------------------------------------
 # Bad input: commands on the wire
 
+# ms: the worst tick lag of a wall-mode plant during the flood that still counts as keeping
+# up (beside 3 CPU burners: 24 ms; the flood stall of issue 11: 1400-1700 ms).
+FLOOD_MAX_TICK_LAG_MS = 250.0
+
 
 def _flood_messages(stamp_ns: int) -> list[tuple[str, Any, Any, str]]:
     """(kind, topic, message, expected effect) for one round of the flood."""
@@ -229,9 +233,14 @@ def command_flood(client: RosTestClient, cluster: Cluster, seconds: float,
     figures["plant_clock_jumps"] = int(after["clock_jumps"]) - int(before["clock_jumps"])
     if figures["plant_clock_jumps"]:
         raise NodePaused(f"the plant process paused for over 1 s during the flood: {figures}")
-    assert len(window) >= 200 * seconds, figures
-    assert set(steps) == {PERIOD_NS}, f"joint-state stamps skipped or repeated ticks: {figures}"
-    assert all(per_second[s] == round(1 / PERIOD) for s in full_seconds), figures
+    # Whether the plant's tick loop kept up is the plant's own figure: what this client
+    # received measures the client too (starved beside CPU burners it missed samples,
+    # stamps 8-36 ms apart, while the plant's worst tick lag was 24 ms). The flood stall
+    # this guards against lagged 1.4-1.7 s.
+    assert figures["plant_max_tick_lag_ms"] < FLOOD_MAX_TICK_LAG_MS, figures
+    assert len(window) >= 100 * seconds, figures  # the plant published throughout
+    assert all(step > 0 and step % PERIOD_NS == 0 for step in steps), \
+        f"joint-state stamps off the tick grid or repeated: {figures}"
     assert after["safe_state"] == "false", figures
     return figures
 

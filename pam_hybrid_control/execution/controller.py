@@ -212,6 +212,13 @@ class CommandStream:
     def stamp(self, index: int) -> float:
         return self.start + index * self.period
 
+    def abort_time(self, now: float) -> float:
+        """When a safe command sent at ``now`` [s] to abort the stream should apply: now,
+        or the stamp of the first command not yet released if later. The stream runs
+        ``lead`` ahead, so a safe command stamped now would be overtaken by the commands
+        already released, and one stamped before the plant's time would apply late."""
+        return now if self.done else max(now, self.stamp(self.next_index))
+
     def lag(self, now: float) -> float:
         """How far [s] ``now`` is past the time of the next unreleased command (negative:
         not due yet; -inf once every command is out)."""

@@ -490,6 +490,7 @@ class PlannerNode(Node):
         running.close()  # an mpc re-plan still running is dropped
         now = self._now()
         if event == "aborted":
+            now = running.stream.abort_time(now)  # the throw ends when the safe command holds
             self._send(now, *SAFE_COMMAND)
             self.get_logger().error(f"throw {running.throw_id} aborted: {reason}")
         else:

@@ -152,6 +152,19 @@ def test_stream_names_the_sample_each_command_is_fed_back_from():
     assert zero_lead.done and zero_lead.sample_needed(11.0) is None
 
 
+def test_an_abort_stamps_its_safe_command_after_every_command_released():
+    # Released a lead ahead, command 3 (t = 10.012) is out at 10.008: a safe command stamped
+    # 10.008 would be overtaken by it; it is stamped 10.016, the first stamp not released.
+    stream = CommandStream(N, start=10.0, period=0.004, lead=0.004, source=lambda k: (0.0, 0.0))
+    assert stream.abort_time(9.9) == pytest.approx(10.0)  # nothing out yet: the first stamp
+    stream.due(10.008)
+    assert stream.next_index == 4
+    assert stream.abort_time(10.008) == pytest.approx(10.016)
+    assert stream.abort_time(10.5) == 10.5  # a sender behind its stream: now
+    stream.due(20.0)
+    assert stream.done and stream.abort_time(20.0) == 20.0
+
+
 def test_stream_never_releases_a_non_finite_command():
     stream = CommandStream(2, 0.0, 0.004, 0.0, source=lambda k: (float("nan"), 1.0))
     assert all((c.p_ref, c.tau_m) == SAFE_COMMAND for c in stream.due(1.0))
