@@ -32,6 +32,10 @@ PA_PER_MPA = 1.0e6
 # throw stopped by the planner's ~/cancel (an "aborted" event's reason, the answer).
 PROGRESS_EVENT = "progress"
 CANCELLED = "cancelled"
+# How ~/plan_throw's refusals for an arm away from its start state, and for an arm not
+# heard lately, begin (clients tell a race right after a reset by them).
+START_STATE_REFUSAL = "arm is not at the start state"
+NO_MEASUREMENT_REFUSAL = "no fresh measurement of the arm"
 
 # A command stamped t applies at the first plant tick at or after t. Stamps travel as
 # float seconds in some places (plans, tests), so a stamp up to this much after a tick

@@ -40,6 +40,7 @@ from pam_hybrid_msgs_py import (
     parse_event,
     parse_plant_status,
 )
+from pam_hybrid_msgs_py.wire import NO_MEASUREMENT_REFUSAL
 from pam_hybrid_testing.ros_harness import (
     START_TIMEOUT,
     NodeProcess,
@@ -258,7 +259,7 @@ def request_throw(client: RosTestClient, cluster: Cluster, mode: str | None = No
             if retried:
                 cluster.settle_s.append(round(time.monotonic() - first, 2))
             return json.loads(response.message)
-        if not (response.message.startswith("no fresh measurement")
+        if not (response.message.startswith(NO_MEASUREMENT_REFUSAL)
                 and time.monotonic() < deadline):
             raise AssertionError(f"throw refused: {response.message}")
         retried = True

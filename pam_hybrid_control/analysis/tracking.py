@@ -369,15 +369,16 @@ class ThrowTracker:
                 return max(0, int(counters["extra_delay_ticks"]))
         return 0
 
-    def _applied_at(self, k: int) -> float:
-        """The time [s] of the commands that the plant applies at step ``k``."""
-        return self.plan.step_time(k) - self.input_delay_ticks * self.plan.period
+    def _applied_times(self) -> list[float]:
+        """The times [s] of the commands that the plant applies at steps k = 0..N."""
+        delay = self.input_delay_ticks * self.plan.period
+        return [self.plan.step_time(k) - delay for k in range(self.plan.horizon + 1)]
 
     def applied_motor_torque(self) -> np.ndarray:
         """tau_m applied at each step k = 0..N (N m), see the module docstring."""
         out = np.zeros(self.plan.horizon + 1)
-        for k in range(self.plan.horizon + 1):
-            held = self._held(self._motor, self._applied_at(k))
+        for k, t in enumerate(self._applied_times()):
+            held = self._held(self._motor, t)
             if math.isfinite(held):
                 out[k] = min(max(held, -self.tau_motor_max), self.tau_motor_max)
         return out
@@ -385,8 +386,7 @@ class ThrowTracker:
     def held_pressure_command(self) -> np.ndarray:
         """P_ref in force at each step (MPa; applied, as tau_m is), NaN before the first
         command seen."""
-        return np.array([self._held(self._valve, self._applied_at(k))
-                         for k in range(self.plan.horizon + 1)])
+        return np.array([self._held(self._valve, t) for t in self._applied_times()])
 
     def _counter_increase(self, name: str) -> int | None:
         start, end = self._counters_start, self._counters_end

@@ -20,6 +20,7 @@ from typing import Any
 from pam_hybrid_control.config.params import Params
 from pam_hybrid_control.execution.measurement import LatestMeasurement
 from pam_hybrid_control.throw.cold_start import Plan
+from pam_hybrid_msgs_py.wire import NO_MEASUREMENT_REFUSAL, START_STATE_REFUSAL
 
 # How long a first request waits for the first joint state: services can be discovered
 # before the planner's subscription has matched the plant's publisher.
@@ -34,9 +35,6 @@ REFUSED_STATUSES = {"failed": "solver failed", "stalled": "solver stalled",
 BRIEF_KEYS = ("mode", "status", "converged", "iterations", "solve_time_s", "cost", "sum_P_MPa",
               "sum_abs_tau_m_Nm", "max_tau_p_Nm", "via_error", "final_error")
 
-
-# How a refusal for an arm away from its start state begins.
-START_STATE_REFUSAL = "arm is not at the start state"
 
 
 @dataclass(frozen=True)
@@ -83,7 +81,7 @@ class RequestRules:
         measurement older than the timeout, or a part of the state off the start."""
         age = measured.age(now)
         if age > self.measurement_timeout:
-            return (f"no fresh measurement of the arm ({self.measured_topics}) for {age:.3g} s "
+            return (f"{NO_MEASUREMENT_REFUSAL} ({self.measured_topics}) for {age:.3g} s "
                     f"(allowed {self.measurement_timeout:g} s): is the plant running?")
         values = {"theta": measured.theta, "theta_dot": measured.theta_dot,
                   "pressure": measured.pressure}

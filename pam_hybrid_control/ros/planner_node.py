@@ -39,7 +39,6 @@ from pam_hybrid_control.execution.controller import FEEDBACK_MODES, SAFE_COMMAND
 from pam_hybrid_control.execution.measurement import LatestMeasurement
 from pam_hybrid_control.execution.progress import PlanningProgress
 from pam_hybrid_control.execution.request import (
-    START_STATE_REFUSAL,
     PlanCache,
     PlannerActivity,
     RequestRules,
@@ -86,6 +85,7 @@ from pam_hybrid_msgs_py import (
     pressure_msg,
     trajectory_msg,
 )
+from pam_hybrid_msgs_py.wire import START_STATE_REFUSAL
 
 # Bound on the measurements taken per topic before a stream tick judges them.
 MEASUREMENT_DEPTH = 1000

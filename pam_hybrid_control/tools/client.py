@@ -20,12 +20,17 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
-from pam_hybrid_msgs_py.wire import PLANNER_NODE, PROGRESS_EVENT
+from pam_hybrid_msgs_py.wire import (
+    NO_MEASUREMENT_REFUSAL,
+    PLANNER_NODE,
+    PROGRESS_EVENT,
+    START_STATE_REFUSAL,
+)
 
 CLIENT_NODE = "pam_hybrid_client"
 START_ATTEMPTS = 3  # reset + plan_throw tries when the planner refuses the start state
-# Refusals that right after a reset are races, not verdicts (words of the planner's).
-RACE_REFUSALS = ("start state", "no fresh measurement")
+# Refusals that right after a reset are races, not verdicts.
+RACE_REFUSALS = (START_STATE_REFUSAL, NO_MEASUREMENT_REFUSAL)
 POLL_INTERVAL = 0.2  # s, between two looks at the monitor's summary while a throw runs
 CALL_TIMEOUT = 30.0  # s, for the quick services (reset, last_summary, parameters)
 CANCEL_TIMEOUT = 5.0  # s, to find the planner's cancel service and hear its answer
