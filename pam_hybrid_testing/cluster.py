@@ -23,6 +23,7 @@ import yaml
 from rcl_interfaces.srv import GetParameters, SetParameters
 
 from pam_hybrid_control.config import params as P
+from pam_hybrid_control.ros.monitor_node import HEARING_PLANT
 from pam_hybrid_msgs_py import (
     DIAGNOSTICS,
     JOINT_STATES,
@@ -126,7 +127,11 @@ class Cluster:
         ``set_parameters`` within SET_PROBE_TIMEOUT is restarted, at most
         READY_RESTARTS times, with a warning: beside CPU burners a planner restarted after
         a SIGKILL twice answered the one and, for the 12 minutes the run went on, never
-        the other, and every later test failed on it."""
+        the other, and every later test failed on it.
+
+        The monitor is ready once it logs that it hears the plant (when one runs): DDS
+        matches each reader on its own, and a monitor restarted in the soak had its readers
+        discovered, the plant's diagnostics arriving, and no joint state for 6 s."""
         for name in names or tuple(MODULES):
             for restarts in range(READY_RESTARTS + 1):
                 if self._ready(client, name, timeout):
@@ -155,7 +160,16 @@ class Cluster:
             client.wait_for_messages(JOINT_STATES, 1, timeout, process=proc)
         if name == "monitor":  # subscribed (itself: a killed one's readers linger)
             client.wait_for_endpoints(proc, subscribes=MONITOR_INPUTS, timeout=timeout)
+            if "plant" in self.procs and self.procs["plant"].running:
+                self.wait_monitor_hears(client, HEARING_PLANT, timeout)
         return True
+
+    def wait_monitor_hears(self, client: RosTestClient, line: str,
+                           timeout: float = START_TIMEOUT) -> None:
+        """Wait until the running monitor has logged ``line`` (HEARING_PLANT: the plant's
+        measurements reach it; HEARING_PLANNER: the planner's events do)."""
+        proc = self.procs["monitor"]
+        client.wait_until(lambda: line in proc.log_text(), timeout, f"the monitor {line!r}", proc)
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> int:
         """Send ``sig`` and wait for the exit; the exit code."""

@@ -22,6 +22,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from pam_hybrid_control.ros.monitor_node import HEARING_PLANNER
 from pam_hybrid_msgs_py import (
     DIAGNOSTICS,
     JOINT_NAME,
@@ -669,6 +670,9 @@ def monitor_stop_trial(client: RosTestClient, cluster: Cluster, sig: int,
     wait_event(client, throw_id, ("finished", "aborted"), 60.0, cluster.procs["planner"])
     cluster.start("monitor")
     cluster.wait_ready(client, "monitor")
+    # The planner's events reach it too (they replay this throw's): the next trial's
+    # throw is then heard at its start.
+    cluster.wait_monitor_hears(client, HEARING_PLANNER)
     if sig == signal.SIGKILL:
         client.wait_until(lambda: not partial.exists(), 60.0, "the partial record salvaged")
         [record] = records_of(root, throw_id)

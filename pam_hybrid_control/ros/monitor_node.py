@@ -104,6 +104,11 @@ LOGGED_CLOCK_JUMP = 1.0  # s
 # Bound on the messages taken per topic before a timer check or at shutdown.
 DRAIN_LIMIT = 1000
 NO_SUMMARY = "no throw recorded yet"
+# Logged once each, when the first message of those inputs arrives: DDS matches each
+# reader on its own, and after a restart one may be matched seconds after the others.
+HEARING_PLANT = "hearing the plant: joint states and PAM pressure arrive"
+HEARING_PLANNER = "hearing the planner: its throw events arrive"
+_PLANT_INPUTS = frozenset({Role.JOINT_STATES, Role.PAM_PRESSURE})
 WRITER_JOIN_TIMEOUT = 60.0  # s of wall time: how long shutdown waits for the last records
 
 
@@ -174,6 +179,7 @@ class MonitorNode(Node):
         data_group = MutuallyExclusiveCallbackGroup()
         self._last_summary: dict[str, Any] | None = None
         self._record_error_logged = False
+        self._unheard = set(_PLANT_INPUTS | {Role.PLAN_EVENTS})  # each logged when first heard
         self._records_written = 0  # by the writer thread; read once it has ended
         self._jobs: queue.Queue[ClosedThrow | None] = queue.Queue()
         self._error_pub = TRACKING_ERROR.publisher(self)
@@ -247,7 +253,20 @@ class MonitorNode(Node):
         else:
             self.get_logger().debug(text)
 
+    def _note_heard(self, role: Role) -> None:
+        """Log the first message of the plant's measurements (both) or the planner's events."""
+        self._unheard.discard(role)
+        if role == Role.PLAN_EVENTS:
+            self.get_logger().info(HEARING_PLANNER)
+        elif not self._unheard & _PLANT_INPUTS:
+            self.get_logger().info(HEARING_PLANT)
+
     def _open_record(self, plan: ThrowPlan, started: dict[str, Any]) -> ThrowRecord:
+        if self._unheard & _PLANT_INPUTS:
+            self.get_logger().warning(
+                f"throw {started.get('throw_id')} opened before this monitor heard the plant "
+                "(no joint state or PAM pressure yet: no plant, or DDS still matching): its "
+                "record misses what came before")
         record = ThrowRecord(self._record_dir(), plan.mode, started=started,
                              log=self._log_record_error)
         for topic in TOPICS:
@@ -274,6 +293,8 @@ class MonitorNode(Node):
         item = Received(role, name, data, received, published,
                         functools.partial(_content, topic.type, parse, data))
         with self._lock:
+            if role in self._unheard:
+                self._note_heard(role)
             self._lifecycle.on_message(item, self._now())
 
     def _take_all_delivered(self) -> None:

@@ -17,6 +17,7 @@ from mcap_ros2.reader import read_ros2_messages
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 
+from pam_hybrid_control.ros.monitor_node import HEARING_PLANNER, HEARING_PLANT
 from pam_hybrid_msgs_py import (
     DIAGNOSTICS,
     JOINT_NAME,
@@ -323,10 +324,15 @@ def test_on_sim_time_the_monitor_runs_on_the_clock_it_is_given(sim_client, node_
     # and started event are out; the test also waits for the monitor to take them.
     client.wait_until(lambda: "throw throw-s (pressure" in monitor.log_text(), 60.0,
                           "throw-s opened", monitor)
+    # Opened before any joint state: said (a record then misses what came before).
+    assert "throw throw-s opened before this monitor heard the plant" in monitor.log_text()
+    assert HEARING_PLANT not in monitor.log_text()
     for k in range(N + 1):
         tick(start + k * PERIOD)
         play_plant(client, start, range(k, k + 1))
     wait_errors(client, start, N + 1, monitor)
+    assert monitor.log_text().count(HEARING_PLANT) == 1  # once: when both measurements came
+    assert monitor.log_text().count(HEARING_PLANNER) == 1
     client.publish(DIAGNOSTICS, diagnostics(start + (N + 1) * PERIOD, saturations=0,
                                                 late_commands=0))
     client.publish(PLAN_EVENTS, event_msg({"event": "finished", "throw_id": "throw-s",
@@ -361,6 +367,7 @@ def test_on_sim_time_the_monitor_runs_on_the_clock_it_is_given(sim_client, node_
         tick(start + k * PERIOD)
         play_plant(client, start, range(k, k + 1))
     wait_errors(client, start, 10, monitor)
+    assert "throw throw-dead opened before" not in monitor.log_text()
     summary = wait_summary(client, "throw-dead", monitor)
     assert summary["end_reason"] == "timeout" and summary["samples"] == 10, summary
     assert "clock stood still" in summary["incomplete_reason"]
