@@ -608,9 +608,14 @@ def deviation_trial(client: RosTestClient, cluster: Cluster,
             "aborted_after_s": round(event["end_time"] - answer["start_time"], 3)}
 
 
+BAG_FLUSH = 0.5  # s: how often the monitor flushes an open record's bag
+MIN_RECORDED = 0.6  # s of a throw a stopped monitor must have recorded (a flush and more)
+
+
 def monitor_stop_trial(client: RosTestClient, cluster: Cluster, sig: int,
                        into: float = 1.0) -> dict[str, Any]:
-    """Stop the monitor with ``sig`` ``into`` s into a throw.
+    """Stop the monitor with ``sig`` ``into`` s into a throw (less when the monitor heard
+    of it so late that the throw would end first; NodePaused when under MIN_RECORDED).
 
     SIGTERM/SIGINT: the monitor exits 0 and the throw's record is finished, complete:
     false (end: stopped), its bag readable. SIGKILL: every earlier record stays byte for
@@ -634,14 +639,16 @@ def monitor_stop_trial(client: RosTestClient, cluster: Cluster, sig: int,
         return check
 
     # A monitor restarted by the previous trial may hear of the throw late (discovery):
-    # the signal comes `into` s after it opened the record, or after the start if later.
+    # the signal comes `into` s after it opened the record, or after the start if later,
+    # and at least a bag flush (0.5 s) before the throw's end.
     partial = client.wait_until(unless_ended(lambda: next(iter(root.glob(".*.partial")), None)),
                                 30.0, "the open record's partial folder", cluster.procs["monitor"])
-    heard = now_ns(client) * 1e-9
-    if heard + into + 0.5 > start + DEFAULTS.planner["task.horizon"]:  # 0.5 s: a bag flush
+    heard = max(start, now_ns(client) * 1e-9)
+    into = min(into, start + DEFAULTS.planner["task.horizon"] - BAG_FLUSH - heard)
+    if into < MIN_RECORDED:
         raise NodePaused(f"the monitor heard of throw {throw_id} only {heard - start:.2f} s "
                          "after its start (DDS discovery): too late to stop it mid-throw")
-    wait_into_throw(client, cluster, max(start, heard), into)
+    wait_into_throw(client, cluster, heard, into)
     if sig == signal.SIGKILL:
         # Killed once part of the throw is on disk (the bag is flushed every 0.5 s), not in
         # the instant the folder appears (then only an empty, nameless record is salvaged).
@@ -651,7 +658,7 @@ def monitor_stop_trial(client: RosTestClient, cluster: Cluster, sig: int,
     ended_before_fault(client, throw_id)
     code = cluster.kill("monitor", sig)
     out: dict[str, Any] = {"signal": signal.Signals(sig).name, "throw_id": throw_id,
-                           "exit": code}
+                           "exit": code, "into_s": round(into, 3)}
     if sig == signal.SIGKILL:
         assert code == -signal.SIGKILL
         assert records_of(root, throw_id) == [], "a killed monitor left a finished record"
