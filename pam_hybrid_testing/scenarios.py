@@ -638,17 +638,19 @@ def monitor_stop_trial(client: RosTestClient, cluster: Cluster, sig: int,
             return value
         return check
 
-    # A monitor restarted by the previous trial may hear of the throw late (discovery):
-    # the signal comes `into` s after it opened the record, or after the start if later,
-    # and at least a bag flush (0.5 s) before the throw's end.
+    # A monitor restarted by the previous trial may hear of the throw late (discovery),
+    # a loaded client may see its record late (once 0.45 s after it opened): the signal
+    # comes `into` s after the record was seen open, or after the start if later, and at
+    # least a bag flush before the throw's end.
     partial = client.wait_until(unless_ended(lambda: next(iter(root.glob(".*.partial")), None)),
                                 30.0, "the open record's partial folder", cluster.procs["monitor"])
-    heard = max(start, now_ns(client) * 1e-9)
-    into = min(into, start + DEFAULTS.planner["task.horizon"] - BAG_FLUSH - heard)
+    seen = max(start, now_ns(client) * 1e-9)
+    into = min(into, start + DEFAULTS.planner["task.horizon"] - BAG_FLUSH - seen)
     if into < MIN_RECORDED:
-        raise NodePaused(f"the monitor heard of throw {throw_id} only {heard - start:.2f} s "
-                         "after its start (DDS discovery): too late to stop it mid-throw")
-    wait_into_throw(client, cluster, heard, into)
+        raise NodePaused(f"the record of throw {throw_id} was seen open only "
+                         f"{seen - start:.2f} s after its start (DDS discovery, or a slow "
+                         "client): too late to stop the monitor mid-throw")
+    wait_into_throw(client, cluster, seen, into)
     if sig == signal.SIGKILL:
         # Killed once part of the throw is on disk (the bag is flushed every 0.5 s), not in
         # the instant the folder appears (then only an empty, nameless record is salvaged).
