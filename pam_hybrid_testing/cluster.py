@@ -99,7 +99,8 @@ class Cluster:
             self.overlays[name].setdefault("use_sim_time", lockstep)
         self.procs: dict[str, NodeProcess] = {}
         self.starts = Counter()
-        self.started_at: dict[str, float] = {}  # monotonic time of each node's last start
+        # Monotonic time of each node's last start, or resume after a SIGSTOP.
+        self.started_at: dict[str, float] = {}
         self.settle_s: list[float] = []  # waits for the planner to hear a (re)started node
 
     def _process(self, name: str) -> NodeProcess:
@@ -254,7 +255,7 @@ def reset(client: RosTestClient, cluster: Cluster) -> None:
 def request_throw(client: RosTestClient, cluster: Cluster, mode: str | None = None) -> dict:
     """Reset the arm and request a throw; the planner's answer (it must succeed).
 
-    Within SETTLE s of a node's (re)start the planner may not hear the plant yet (DDS
+    Within SETTLE s of a node's (re)start or resume the planner may not hear the plant yet (DDS
     discovery: seconds on a loaded machine) or just missed 0.2 s of it (a new participant's
     shared-memory port check stalls the plant's publishing for 333 ms: a quick soak's
     trial 2 s after a monitor restart); it then refuses with "no fresh measurement" and

@@ -473,6 +473,10 @@ def planner_pause_trial(client: RosTestClient, cluster: Cluster, into: float | N
             client.spin_for(max(0.0, (wake_ns - now_ns(client)) * 1e-9))
         finally:
             planner.send_signal(signal.SIGCONT)
+            # Resumed, it may hear the plant only seconds later (on UDP its socket
+            # overflowed while it was stopped, and the reliable streams wait for a
+            # repair): the next request may retry a "no fresh measurement" refusal.
+            cluster.started_at["planner"] = time.monotonic()
         stopped_s = (now_ns(client) - stopped_ns) * 1e-9
         event = wait_event(client, throw_id, ("aborted", "finished"), 60.0,
                            cluster.procs["planner"])
