@@ -124,11 +124,11 @@ class Cluster:
         request matched only to them is never answered) and its main service is up; the
         plant has published, the monitor's own readers are discovered.
 
-        A node that answers ``get_parameters`` but not an empty (no-op)
-        ``set_parameters`` within SET_PROBE_TIMEOUT is restarted, at most
+        A running node that does not answer ``get_parameters`` within ``timeout``, or an
+        empty (no-op) ``set_parameters`` within SET_PROBE_TIMEOUT, is restarted, at most
         READY_RESTARTS times, with a warning: beside CPU burners a planner restarted after
         a SIGKILL twice answered the one and, for the 12 minutes the run went on, never
-        the other, and every later test failed on it.
+        the other, and once answered neither for 10 minutes; every later test failed.
 
         The monitor is ready once it logs that it hears the plant (when one runs): DDS
         matches each reader on its own, and a monitor restarted in the soak had its readers
@@ -138,18 +138,21 @@ class Cluster:
                 if self._ready(client, name, timeout):
                     break
                 if restarts == READY_RESTARTS:
-                    raise TimeoutError_(f"{name} never answered set_parameters after "
-                                        f"{READY_RESTARTS} restarts")
-                warnings.warn(f"{name} answered get_parameters but not set_parameters within "
-                              f"{SET_PROBE_TIMEOUT:g} s: restarted", stacklevel=2)
+                    raise TimeoutError_(f"{name} never answered its parameter services "
+                                        f"after {READY_RESTARTS} restarts")
+                warnings.warn(f"{name} did not answer its parameter services: restarted",
+                              stacklevel=2)
                 self.kill(name, signal.SIGTERM)
                 self.start(name)
 
     def _ready(self, client: RosTestClient, name: str, timeout: float) -> bool:
         proc, node = self.procs[name], NODE_NAMES[name]
-        client.call_resending((GetParameters, f"/{node}/get_parameters"),
-                              lambda: GetParameters.Request(names=["model.mass"]), timeout, proc)
         try:
+            # Beside CPU burners a planner restarted after a SIGKILL once answered neither
+            # for the 10 minutes the run went on: restarted like one that answers only this.
+            client.call_resending((GetParameters, f"/{node}/get_parameters"),
+                                  lambda: GetParameters.Request(names=["model.mass"]), timeout,
+                                  proc)
             client.call_resending((SetParameters, f"/{node}/set_parameters"),
                                   SetParameters.Request, SET_PROBE_TIMEOUT, proc)
         except TimeoutError_:
