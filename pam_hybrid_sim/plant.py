@@ -75,7 +75,7 @@ __all__ = ["UNSTAMPED", "DROP_REASONS", "MALFORMED", "NON_FINITE", "STAMPED_AHEA
            "UNSTAMPED_IN_WINDOW", "PlantConfig", "Mismatch", "Sample", "Counters", "Plant",
            "MAX_COMMAND_LEAD_NS", "CLOCK_JUMP_LAG_NS", "plant_arm", "check_start_state",
            "CLOCK_MODES", "LOCKSTEP", "WALL", "TICK", "WAIT", "TIME_OUT", "Step", "Window",
-           "Lockstep", "PACE_CATCH_UP_NS"]
+           "Lockstep", "PACE_CATCH_UP_NS", "PlantStatus"]
 
 NS_PER_S = 1_000_000_000
 # The stamp of a hand-published command (a zero header stamp): apply at the next tick.
@@ -243,6 +243,26 @@ class Counters:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
+class PlantStatus(NamedTuple):
+    """What the plant's diagnostics report: a snapshot of :class:`Plant` (picklable, so a
+    plant in another process reports it too)."""
+
+    counters: dict[str, Any]  # Counters.as_dict()
+    time_ns: int  # plant time [ns]
+    held: tuple[float, float]  # (P_ref MPa, tau_m N m) held
+    pending: int  # commands queued for later ticks
+    throw_active: bool  # commands are arriving
+    commands_cover_until_ns: int  # see Plant.commands_cover_until_ns
+    safe_since_ns: int | None  # see Plant.safe_since_ns
+    max_command_lateness_ns: int  # see Plant.max_command_lateness_ns
+    config: PlantConfig
+
+    @property
+    def time(self) -> float:
+        """Plant time [s]."""
+        return self.time_ns / NS_PER_S
+
+
 class Plant:
     """The one-DoF PE-hybrid arm as a plant that executes stamped commands.
 
@@ -336,6 +356,12 @@ class Plant:
     def safe_since_ns(self) -> int | None:
         """Plant time [ns] of the tick at which the current safe state began, or None."""
         return self._safe_since_ns if self.counters.safe_state else None
+
+    def status(self) -> PlantStatus:
+        """A snapshot of what the diagnostics report."""
+        return PlantStatus(self.counters.as_dict(), self.time_ns, self.held, self.pending,
+                           self._active, self._last_activity_ns, self.safe_since_ns,
+                           self._max_lateness_ns, self._config)
 
     def pop_events(self) -> list[str]:
         """Human-readable events since the last call (e.g. a command timeout), once each."""

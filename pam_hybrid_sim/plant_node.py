@@ -9,7 +9,10 @@ on a change (the safe state at once, other counters at most at 20 Hz), and serve
 ``clock.mode`` (fixed at start-up) says who owns time:
 
 * ``wall``: ticks at 1 / control_period with the plant clock locked to the wall clock,
-  catching up whole ticks when a callback runs late (real-time rehearsal).
+  catching up whole ticks when it runs late (real-time rehearsal). The tick loop runs in a
+  child process without DDS (:mod:`pam_hybrid_sim.physics_process`): a publish that blocks
+  this node's thread (Fast DDS's shared-memory health check of a dead reader) delays what
+  is published, never the physics, its stamps or its command timeout.
 * ``lockstep``: the plant is the clock. Its time starts at the wall time at start-up and
   advances exactly one period per tick; it publishes ``/clock`` as it reaches each time
   t, and the sample at t once the commands of the tick from t are in, just before that
@@ -25,7 +28,9 @@ clock: ``use_sim_time`` on the plant changes nothing.
 from __future__ import annotations
 
 import os
+import signal
 import time
+from collections import deque
 from dataclasses import asdict
 from typing import Any
 
@@ -61,6 +66,14 @@ from pam_hybrid_msgs_py import (
     recorder_qos,
     time_from_ns,
 )
+from pam_hybrid_sim.physics_process import (
+    NEXT_TICK,
+    PRESSURE_CHANNEL,
+    TORQUE_CHANNEL,
+    Batch,
+    PhysicsError,
+    PhysicsProcess,
+)
 from pam_hybrid_sim.plant import (
     LOCKSTEP,
     MALFORMED,
@@ -72,6 +85,7 @@ from pam_hybrid_sim.plant import (
     Mismatch,
     Plant,
     PlantConfig,
+    PlantStatus,
     Sample,
     Step,
     Window,
@@ -84,9 +98,8 @@ DIAGNOSTICS_PERIOD = 0.5  # s, 2 Hz
 # most this often: a flood of bad commands (1 kHz) would otherwise mean 1 kHz of
 # diagnostics, which starved the plant's own ticks (it fell seconds behind).
 DIAGNOSTICS_MIN_INTERVAL_NS = 50_000_000  # 20 Hz
-# Ticks per callback at most (so command callbacks, services and parameters get their
-# turn): a wall-mode catch-up, a lockstep batch at real_time_factor 0. Beyond the plant's
-# CLOCK_JUMP_LAG_NS a wall-mode plant skips time instead.
+# Lockstep ticks per callback at most (so command callbacks, services and parameters get
+# their turn) at real_time_factor 0.
 MAX_TICKS_PER_CALLBACK = 50
 STREAM_DEPTH = 1000  # bound on the messages taken per topic before one tick
 
@@ -114,8 +127,14 @@ class PlantNode(Node):
         self._clock_mode = self._store.get("clock.mode")
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._wall = Clock(clock_type=ClockType.SYSTEM_TIME)
-        self._plant = Plant.from_sections(self._store.shared, self._store.section,
-                                          now_ns=self._wall_ns())
+        plant = Plant.from_sections(self._store.shared, self._store.section,
+                                    now_ns=self._wall_ns())
+        # Lockstep: the plant lives here. Wall: in the physics process (started below, once
+        # the publishers exist); None here.
+        self._plant: Plant | None = plant
+        self._physics: PhysicsProcess | None = None
+        self._physics_news: deque[Batch] = deque()  # its events, for the executor's thread
+        self.exit_code = 0  # run_node's exit code (1: the physics process died)
         self._store.on_change(self._on_parameters)
         # A reliable KEEP_LAST writer overwrites what a slow reader has not acknowledged
         # once its history is full: a reader whose DDS threads stall (a starved recorder;
@@ -132,26 +151,27 @@ class PlantNode(Node):
         self.create_service(RESET.type, RESET.name, self._on_reset, qos_profile=SERVICE_QOS)
         self._lockstep: Lockstep | None = None
         self._running = False  # a lockstep run is in progress (callbacks must not nest one)
+        self._last_counters: dict[str, Any] = {}
+        self._last_diagnostics_ns = 0
+        # Which process this is: a planner tells a restarted plant from a live one by it.
+        self._instance = f"{os.getpid()}-{self._wall_ns()}"
+        self._clock_ns: int | None = None  # lockstep: the time last published on /clock
         if self._clock_mode == LOCKSTEP:
-            self._lockstep = Lockstep(self._plant.config)
+            self._lockstep = Lockstep(plant.config)
             self._pub_clock = CLOCK.publisher(self)
             self._plan_sub = PLAN_REFERENCE.subscription(self, self._on_plan)
             self._wake = self.create_guard_condition(self._run_lockstep)
-        self._timer = self._create_tick_timer()
-        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self._steady)
-        self._last_counters: dict[str, Any] = {}
-        self._last_diagnostics_ns = 0
-        self._anchored = False
-        # Which process this is: a planner tells a restarted plant from a live one by it.
-        self._instance = f"{os.getpid()}-{self._wall_ns()}"
-        self._max_lag_ns = 0  # wall mode: worst lateness of a tick since the last reset
-        self._clock_ns: int | None = None  # lockstep: the time last published on /clock
-        if self._lockstep is not None:
+            self._timer = self._create_lockstep_timer()
             # Time starts now, once built (loading the physics kernels takes seconds).
-            self._plant.reanchor(self._wall_ns(), jump=False)
-            self._publish_clock(self._plant.time_ns)
+            plant.reanchor(self._wall_ns(), jump=False)
+            self._publish_clock(plant.time_ns)
+        else:
+            self._physics_changed = self.create_guard_condition(self._after_change)
+            self._physics = PhysicsProcess(plant, self._on_physics_batch, self._on_physics_exit)
+            self._plant = None
+        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self._steady)
         self._publish_diagnostics()
-        cfg = self._plant.config
+        cfg = plant.config
         mismatch = asdict(Mismatch.from_section(self._store.section))
         pace = (f", real-time factor {cfg.real_time_factor:g}, wait timeout "
                 f"{cfg.wait_timeout:g} s" if self._clock_mode == LOCKSTEP else "")
@@ -161,14 +181,18 @@ class PlantNode(Node):
             f"{cfg.extra_delay_ticks} ticks, mismatch {self._store.get('mismatch.preset')}: "
             + ", ".join(f"{k} {v:g}" for k, v in mismatch.items()))
 
-    @property
-    def plant(self) -> Plant:
-        return self._plant
-
     def stop_summary(self) -> str:
         """What :func:`run_node` logs after "pam_plant stopped"."""
-        return (f"after {self._plant.counters.ticks} ticks (plant time "
-                f"{self._plant.time:.3f} s)")
+        status = self._status()
+        return f"after {status.counters['ticks']} ticks (plant time {status.time:.3f} s)"
+
+    def close(self) -> None:
+        """Stop the physics process (wall mode); :func:`run_node` calls this at shutdown."""
+        if self._physics is not None:
+            self._physics.close()
+
+    def _status(self) -> PlantStatus:
+        return self._physics.status if self._physics is not None else self._plant.status()
 
     def _wall_ns(self) -> int:
         return self._wall.now().nanoseconds
@@ -180,33 +204,31 @@ class PlantNode(Node):
             raise P.ParameterError(f"parameter 'clock.mode': fixed at start-up "
                                    f"({self._clock_mode}); restart the plant to change it")
 
-    def _create_tick_timer(self):
-        """Wall mode: the 1 / period tick on the system clock. Lockstep: the same rate on
-        the steady clock drives the idle pace, the wait's timeout and /clock repeats."""
-        if self._lockstep is None:
-            return self.create_timer(self._plant.config.period, self._on_tick, clock=self._wall)
+    def _create_lockstep_timer(self):
+        """Lockstep: the 1 / period rate on the steady clock drives the idle pace, the
+        wait's timeout and /clock repeats."""
         return self.create_timer(self._plant.config.period, self._on_lockstep_timer,
                                  clock=self._steady)
 
     # ------------------------------------------------------------- callbacks
 
-    def _on_tick(self) -> None:
-        now = self._wall_ns()
-        if not self._anchored:
-            # Anchor at the first tick, not at construction: the executor may start
-            # spinning a while after the node was built.
-            self._plant.reanchor(now, jump=False)
-            self._anchored = True
-            return
-        lag = now - self._plant.time_ns
-        self._max_lag_ns = max(self._max_lag_ns, lag - self._plant.config.period_ns)
-        if self._plant.skip_if_stalled(now):
-            self.get_logger().warning(f"plant fell {lag / NS_PER_S:.2f} s behind the clock; "
-                                      "re-anchoring its time")
-        for sample in self._plant.advance_to(now, MAX_TICKS_PER_CALLBACK,
-                                             before_tick=self._take_delivered_commands):
+    def _on_physics_batch(self, batch: Batch) -> None:
+        """Wall mode, in the physics receiver's thread: publish the samples; the executor
+        logs the events and publishes the diagnostics (woken when something changed)."""
+        for sample in batch.samples:
             self._publish_sample(sample)
-        self._after_change()
+        counters = dict(batch.status.counters)
+        counters.pop("ticks")
+        if batch.events or batch.rejections or batch.reset_answers:
+            self._physics_news.append(batch)
+        if self._physics_news or counters != self._last_counters:
+            self._physics_changed.trigger()
+
+    def _on_physics_exit(self, code: int | None) -> None:
+        """Wall mode: the physics process died (the plant cannot go on): stop the node."""
+        self.get_logger().error(f"the physics process exited (code {code}): stopping the plant")
+        self.exit_code = 1
+        os.kill(os.getpid(), signal.SIGTERM)
 
     def _on_lockstep_timer(self) -> None:
         step = self._run_lockstep()
@@ -246,45 +268,41 @@ class PlantNode(Node):
         self._take_delivered_commands()
         take_delivered(self._plan_sub, 1)
 
-    def _command_stamp_ns(self, msg) -> int | None:
-        """The stamp [ns] of a command message (a zero stamp: the next tick's time), or
-        None if the lockstep plant drops it as unstamped inside a throw's window
-        (counted). The rule is the wire's: the Plant itself takes any time, 0 included."""
-        stamp_ns = ns_from_time(msg.header.stamp)
-        if stamp_ns != UNSTAMPED:
-            return stamp_ns
-        if self._lockstep is not None:
-            problem = self._lockstep.unstamped_problem(self._plant)
-            if problem:
-                self._reject(f"a command with {problem}", UNSTAMPED_IN_WINDOW)
-                return None
-        return self._plant.next_tick_ns
-
     def _on_pressure_command(self, msg) -> None:
-        try:
-            _, p_ref = parse_pressure(msg)
-        except (MessageError, TypeError, ValueError) as err:
-            self._reject(f"malformed pressure command: {err}")
-            return
-        if (stamp_ns := self._command_stamp_ns(msg)) is None:
-            return
-        if not self._plant.command_pressure(None, p_ref, stamp_ns=stamp_ns):
-            self._warnings.warning("pressure", f"rejected a pressure command ({p_ref!r} MPa): "
-                                   f"{self._plant.last_rejection}")
-        self._after_command()
+        self._on_command(msg, PRESSURE_CHANNEL, parse_pressure)
 
     def _on_motor_command(self, msg) -> None:
+        self._on_command(msg, TORQUE_CHANNEL, parse_motor_command)
+
+    def _on_command(self, msg, channel: str, parse) -> None:
+        """A command message of ``channel``: parsed (Pa -> MPa), stamped (a zero stamp: the
+        next tick's time; a lockstep plant drops one inside a throw's window, counted: the
+        rule is the wire's, the Plant itself takes any time) and handed to the plant."""
         try:
-            _, tau_m = parse_motor_command(msg)
+            _, value = parse(msg)
         except (MessageError, TypeError, ValueError) as err:
-            self._reject(f"malformed motor command: {err}")
+            self._reject(f"malformed {_COMMAND_NAMES[channel]}: {err}")
             return
-        if (stamp_ns := self._command_stamp_ns(msg)) is None:
+        stamp_ns = ns_from_time(msg.header.stamp)
+        if stamp_ns == UNSTAMPED:
+            if self._lockstep is not None and (
+                    problem := self._lockstep.unstamped_problem(self._plant)):
+                self._reject(f"a command with {problem}", UNSTAMPED_IN_WINDOW)
+                return
+            stamp_ns = NEXT_TICK if self._physics is not None else self._plant.next_tick_ns
+        if self._physics is not None:
+            self._physics.command(channel, stamp_ns, value)  # rejections come back in a Batch
             return
-        if not self._plant.command_torque(None, tau_m, stamp_ns=stamp_ns):
-            self._warnings.warning("motor", f"rejected a motor command ({tau_m!r} N m): "
-                                   f"{self._plant.last_rejection}")
+        apply = (self._plant.command_pressure if channel == PRESSURE_CHANNEL
+                 else self._plant.command_torque)
+        if not apply(None, value, stamp_ns=stamp_ns):
+            self._warn_rejected(channel, value, self._plant.last_rejection)
         self._after_command()
+
+    def _warn_rejected(self, channel: str, value: float, why: str) -> None:
+        unit = "MPa" if channel == PRESSURE_CHANNEL else "N m"
+        self._warnings.warning(channel, f"rejected a {_COMMAND_NAMES[channel]} "
+                               f"({value!r} {unit}): {why}")
 
     def _after_command(self) -> None:
         # Lockstep: the commands a waiting tick needs may just have come.
@@ -314,39 +332,52 @@ class PlantNode(Node):
         self._run_lockstep()
 
     def _reject(self, why: str, kind: str = MALFORMED) -> None:
-        self._plant.reject(why, kind)
+        if self._physics is not None:
+            self._physics.reject(why, kind)
+        else:
+            self._plant.reject(why, kind)
         self._warnings.warning(kind, f"rejected {why}")
         self._after_change()
 
     def _on_reset(self, request, response):
         # The plant clock stays on its grid (wall mode: locked to the wall clock already):
         # stamps keep advancing by exactly dt across a reset.
-        self._plant.reset()  # published from the next tick on (never two samples per stamp)
-        if self._lockstep is not None:
-            self._lockstep.clear()  # a throw running is over
-        self._max_lag_ns = 0
-        theta, theta_dot, pressure = self._plant.config.start
+        try:
+            response.message = self._reset()
+        except PhysicsError as err:
+            response.success, response.message = False, str(err)
+            self.get_logger().error(f"reset failed: {err}")
+            return response
         response.success = True
-        response.message = (f"reset to theta={theta:g} rad, theta_dot={theta_dot:g} rad/s, "
-                            f"P={pressure:g} MPa at t={self._plant.time:.6f} s; "
-                            "pending commands cleared")
         self.get_logger().info(response.message)
         self._after_change(force=True)
         return response
 
+    def _reset(self) -> str:
+        """Reset the plant (published from the next tick on: never two samples per stamp)."""
+        if self._physics is not None:
+            return self._physics.reset()
+        plant = self._plant
+        plant.reset()
+        self._lockstep.clear()  # a throw running is over
+        theta, theta_dot, pressure = plant.config.start
+        return (f"reset to theta={theta:g} rad, theta_dot={theta_dot:g} rad/s, "
+                f"P={pressure:g} MPa at t={plant.time:.6f} s; pending commands cleared")
+
     def _on_parameters(self, changed: list[str]) -> None:
-        old_period = self._plant.config.period
         config = PlantConfig.from_sections(self._store.shared, self._store.section)
-        # Lockstep: the plant's time goes on from where it is (it is the clock).
-        now_ns = None if self._lockstep is not None else self._wall_ns()
-        self._plant.reconfigure(plant_arm(self._store.shared, self._store.section), config,
-                                now_ns=now_ns)
-        if self._lockstep is not None:
+        arm = plant_arm(self._store.shared, self._store.section)
+        if self._physics is not None:
+            self._physics.reconfigure(arm, config)  # a new period: re-anchored at its wall time
+        else:
+            old_period = self._plant.config.period
+            # Lockstep: the plant's time goes on from where it is (it is the clock).
+            self._plant.reconfigure(arm, config, now_ns=None)
             self._lockstep.configure(config)
-        if config.period != old_period:
-            self._timer.cancel()
-            self.destroy_timer(self._timer)
-            self._timer = self._create_tick_timer()
+            if config.period != old_period:
+                self._timer.cancel()
+                self.destroy_timer(self._timer)
+                self._timer = self._create_lockstep_timer()
         self.get_logger().info("plant model rebuilt after: " + ", ".join(changed))
 
     # ------------------------------------------------------------ publishing
@@ -369,9 +400,9 @@ class PlantNode(Node):
     def _after_change(self, force: bool = False) -> None:
         """Log the plant's events once and publish diagnostics if a counter changed (the
         safe state and timeouts at once, other counters at most every 50 ms)."""
-        for event in self._plant.pop_events():
+        for event in self._pop_events():
             self.get_logger().warning(event)
-        counters = self._plant.counters.as_dict()
+        counters = dict(self._status().counters)
         counters.pop("ticks")
         if not force and counters == self._last_counters:
             return
@@ -382,9 +413,21 @@ class PlantNode(Node):
                 DIAGNOSTICS_MIN_INTERVAL_NS:
             self._publish_diagnostics()
 
+    def _pop_events(self) -> list[str]:
+        """The plant's events since the last call (wall mode: rejections warned here)."""
+        if self._physics is None:
+            return self._plant.pop_events()
+        events = []
+        while self._physics_news:
+            batch = self._physics_news.popleft()
+            events += batch.events
+            for channel, value, why in batch.rejections:
+                self._warn_rejected(channel, value, why)
+        return events
+
     def _publish_diagnostics(self) -> None:
-        plant = self._plant
-        counters = plant.counters.as_dict()
+        plant = self._status()
+        counters = plant.counters
         without_ticks = dict(counters)
         without_ticks.pop("ticks")
         self._last_counters = without_ticks
@@ -400,6 +443,8 @@ class PlantNode(Node):
             status.level = DiagnosticStatus.OK
             status.message = "commands in force" if plant.throw_active else "idle"
         window = self._lockstep.window if self._lockstep is not None else None
+        physics = self._physics
+        max_lag_ns = physics.max_tick_lag_ns if physics is not None else 0
         values = {**counters, "instance": self._instance, "clock_mode": self._clock_mode,
                   "real_time_factor": plant.config.real_time_factor,
                   "throw_active": plant.throw_active,
@@ -409,7 +454,9 @@ class PlantNode(Node):
                   "commands_cover_until_ns": plant.commands_cover_until_ns,
                   "safe_since_ns": plant.safe_since_ns or 0,
                   "max_command_lateness_ns": plant.max_command_lateness_ns,
-                  "max_tick_lag_ms": round(self._max_lag_ns / 1e6, 3),
+                  "max_tick_lag_ms": round(max_lag_ns / 1e6, 3),
+                  "physics_pid": physics.pid if physics is not None else os.getpid(),
+                  "unsent_samples": physics.unsent_samples if physics is not None else 0,
                   "window_start_ns": window.start_ns if window else 0,
                   "window_end_ns": window.end_ns if window else 0}
         status.values = [KeyValue(key=k, value=_text(v)) for k, v in values.items()]
@@ -417,6 +464,9 @@ class PlantNode(Node):
         array.header.stamp = time_from_ns(plant.time_ns)
         array.status = [status]
         self._pub_diag.publish(array)
+
+
+_COMMAND_NAMES = {PRESSURE_CHANNEL: "pressure command", TORQUE_CHANNEL: "motor command"}
 
 
 def _text(value: Any) -> str:

@@ -44,7 +44,8 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
     ``NODE_NAME`` attribute or its name). A node may define ``close()``: it is
     called before the node is destroyed. Every node that was built logs one line
     when it stops, ``<node> stopped``, followed by its ``stop_summary()`` if it has one
-    (e.g. ``pam_plant stopped after 1250 ticks``).
+    (e.g. ``pam_plant stopped after 1250 ticks``). A node that stopped itself for a
+    failure (by a SIGTERM to its own process) sets ``exit_code`` to the code to exit with.
     """
     label = name or getattr(node_factory, "NODE_NAME", None) or getattr(
         node_factory, "__name__", "node")
@@ -91,6 +92,7 @@ def run_node(node_factory: Callable[[], Node], args: list[str] | None = None,
             executor.shutdown(timeout_sec=EXECUTOR_SHUTDOWN_TIMEOUT)
         if node is not None:
             node.get_logger().info(stop_line(node))
+            code = code or getattr(node, "exit_code", 0)
             node.destroy_node()
         rclpy.try_shutdown()
         for sig, handler in previous.items():

@@ -299,10 +299,89 @@ def test_the_plant_locks_its_memory_on_request_only(
     assert _locked_kb(plant) == 0
 
 
+def _physics_pid(plant: NodeProcess) -> int:
+    """Wall mode: the pid of the plant's physics process (its one child)."""
+    assert plant.proc is not None
+    [pid] = Path(f"/proc/{plant.proc.pid}/task/{plant.proc.pid}/children").read_text().split()
+    return int(pid)
+
+
+def _gone(pid: int) -> bool:
+    """The process ``pid`` has exited (a zombie not yet reaped counts as gone)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except FileNotFoundError:
+        return True
+
+
+STOP_S = 2.0  # s the node's process is stopped: longer than the plant's clock-jump lag (1 s)
+
+
+def test_a_stopped_plant_node_does_not_stop_its_physics(at_rest: NodeProcess,
+                                                        ros_client: RosTestClient) -> None:
+    """Wall mode: the physics runs in a process of its own. With the node's process stopped
+    (SIGSTOP, as a publish blocked inside DDS holds its thread) while a stream of commands
+    sent ahead runs out, the command timeout still comes exactly one timeout after what the
+    commands cover, no time is skipped, and once the node runs again it publishes every
+    sample of the stop, on the tick grid."""
+    before = fresh_diagnostics(ros_client, at_rest)
+    physics = _physics_pid(at_rest)
+    assert int(before["physics_pid"]) == physics
+    # 1.2-1.4 s ahead of the plant: the diagnostics that confirm them come within 0.5 s.
+    first = ns(ros_client.newest(JOINT_STATES, process=at_rest).header.stamp) + 300 * DT_NS
+    stamps = [first + k * DT_NS for k in range(50)]
+    for stamp_ns in stamps:
+        send(ros_client, stamp_ns, 0.3, 0.5)
+    mark = ros_client.subscribe(JOINT_STATES).total
+    [diag] = ros_client.wait_for_messages(
+        DIAGNOSTICS, 1, timeout=10, process=at_rest,
+        predicate=lambda m: int(diag_values(m)["commands_cover_until_ns"]) == stamps[-1])
+    if ns(diag.header.stamp) >= stamps[0]:
+        pytest.skip("this client was too slow: the stream had begun before the stop")
+    os.kill(at_rest.proc.pid, signal.SIGSTOP)
+    try:
+        time.sleep(STOP_S)  # the fault's length, not a wait for anything
+        assert not _gone(physics)
+    finally:
+        os.kill(at_rest.proc.pid, signal.SIGCONT)
+    [diag] = ros_client.wait_for_messages(
+        DIAGNOSTICS, 1, timeout=10, process=at_rest,
+        predicate=lambda m: diag_values(m)["safe_state"] == "true")
+    values = diag_values(diag)
+    assert values["clock_jumps"] == before["clock_jumps"], values
+    assert int(values["safe_since_ns"]) == stamps[-1] + TIMEOUT_NS, values
+    assert float(values["max_tick_lag_ms"]) < 1e3 * STOP_S / 2, values
+    after_stop = int(values["safe_since_ns"]) + 100 * DT_NS
+    ros_client.wait_for_messages(JOINT_STATES, 1, process=at_rest,
+                                 predicate=lambda m: ns(m.header.stamp) >= after_stop)
+    got = [ns(m.header.stamp) for m in ros_client.subscribe(JOINT_STATES).since(mark)]
+    got = [t for t in got if t <= after_stop]
+    assert got and got[-1] == after_stop
+    steps = {b - a for a, b in zip(got, got[1:], strict=False)}
+    assert steps == {DT_NS}, sorted(steps)[:5]
+    assert got[0] < stamps[0]  # the whole stream and the stop are in it
+
+
+def test_a_plant_whose_physics_dies_stops_and_says_so(ros_client: RosTestClient,
+                                                      node_log_dir: Path) -> None:
+    # Under a namespace of its own: its topics and service never meet the module's plant's.
+    with NodeProcess("pam_hybrid_sim.plant_node", node_log_dir, name="plant_physics_kill",
+                     params_file=None, params={"clock.mode": "wall"},
+                     ros_args=["-r", "__ns:=/physics_kill"]) as plant:
+        ros_client.wait_until(lambda: "plant up" in plant.log_text(), START_TIMEOUT,
+                              "the plant to start", plant)
+        os.kill(_physics_pid(plant), signal.SIGKILL)
+        assert plant.wait() == 1
+        assert re.search(r"the physics process exited \(code -9\): stopping the plant",
+                         plant.log_text()), plant.log_tail()
+
+
 def test_sigint_stops_the_node_cleanly_and_says_so(plant: NodeProcess) -> None:
     assert plant.proc is not None
+    physics = _physics_pid(plant)
     plant.proc.send_signal(signal.SIGINT)
     assert plant.wait() == 0
+    assert _gone(physics)
     log = plant.log_text()
     assert "Traceback" not in log and "never retrieved" not in log
     assert re.search(r"pam_plant stopped after [1-9]\d* ticks \(plant time \d+\.\d{3} s\)",
