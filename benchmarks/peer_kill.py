@@ -3,7 +3,8 @@
 
 Runs the plant, the planner (idle) and a streamer (what the planner does on the wire while it
 streams a throw: pam_hybrid_testing.wire_peer, zero commands at 250 Hz) and watches the main
-thread of each from outside (pam_hybrid_testing.stalls: every stretch > 30 ms in which the
+thread of each (and the plant's physics process, ``physics``: its wall-mode tick loop, which
+talks no DDS) from outside (pam_hybrid_testing.stalls: every stretch > 30 ms in which the
 thread never ran, and whether it slept, waited for a CPU or ran). Then, trial after trial, a
 peer joins the graph and leaves it:
 
@@ -54,7 +55,7 @@ from pam_hybrid_testing import ros_harness  # noqa: E402
 from pam_hybrid_testing.stalls import Stall, StallWatch  # noqa: E402
 
 SCENARIOS = ("kill", "monitor")
-SURVIVORS = ("plant", "planner", "streamer")
+SURVIVORS = ("plant", "physics", "planner", "streamer")  # physics: the plant's tick loop
 WINDOWS = ("join", "leave")
 # What the table counts as a stall: longer than the idle planner's own wait for work (its
 # spin times out after 100 ms when no sample arrives).
@@ -123,12 +124,13 @@ class Bench:
 
     def pids(self) -> dict[str, int]:
         assert self.plant.proc is not None and self.planner.proc is not None
-        return {"plant": self.plant.proc.pid, "planner": self.planner.proc.pid,
-                "streamer": self.streamer.pid}
+        return {"plant": self.plant.proc.pid, "physics": self.plant.child_pid(),
+                "planner": self.planner.proc.pid, "streamer": self.streamer.pid}
 
     def dead(self) -> list[str]:
         """The survivors that are no longer running (another session may end them)."""
         return [name for name, running in (("plant", self.plant.running),
+                                           ("physics", self.plant.running),
                                            ("planner", self.planner.running),
                                            ("streamer", self.streamer.poll() is None))
                 if not running]

@@ -11,8 +11,9 @@ throw requests, and 100 consecutive throws alternating the cost modes. Minutes, 
 (about 20 on a quiet 2-core machine). The plant runs in ``clock.mode: wall``, as in
 test/reliability/ (pam_hybrid_testing.scenarios.real_time_cluster): the scenarios measure
 real-time behaviour (timeouts, kills, pauses, a flood at wall pace). During the planner kills
-the plant's main thread is watched from outside (pam_hybrid_testing.stalls): a planner's death
-or restart that puts it to sleep for 100 ms or more fails the trial. ``--transport`` runs every
+the plant's physics process and its node's main thread are watched from outside
+(pam_hybrid_testing.stalls): a planner's death or restart that puts the physics to sleep for
+100 ms or more fails the trial (the node's stalls are reported). ``--transport`` runs every
 process on another Fast DDS transport (docs/reliability.md, "DDS transport").
 
 Prints the figures of each scenario, then a table (scenario, trials, failures, worst
@@ -48,8 +49,9 @@ from pam_hybrid_testing.params_files import bad_file_cases, params_file_errors  
 from pam_hybrid_testing.records import finished_records  # noqa: E402
 from pam_hybrid_testing.stalls import StallWatch  # noqa: E402
 
-# A planner's SIGKILL may not put the plant's main thread to sleep for this long (it ticks
-# every 4 ms; Fast DDS's shared-memory health check held it for 333 ms and 1 s).
+# A planner's SIGKILL may not put the plant's physics to sleep for this long (it ticks every
+# 4 ms; Fast DDS's shared-memory health check held the node's thread for 333 ms and 1-3 s,
+# which stopped the physics until it ran in a process of its own).
 PLANT_PAUSE_MS = 100.0
 
 
@@ -175,16 +177,23 @@ class Soak:
         planner's start may pause it. A stall in which it waited for a CPU is the machine's
         and only reported; one in which it slept (blocked inside the process) for 100 ms or
         more fails the trial."""
-        plant = self.cluster.procs["plant"].proc
-        assert plant is not None
-        with StallWatch({"plant": plant.pid}, self.work / f"plant_stalls_{k}.jsonl") as watch:
+        plant = self.cluster.procs["plant"]
+        assert plant.proc is not None
+        pids = {"physics": plant.child_pid(), "plant node": plant.proc.pid}
+        with StallWatch(pids, self.work / f"plant_stalls_{k}.jsonl") as watch:
             figures = scenarios.planner_kill_trial(self.client, self.cluster, into, mode)
             stalls = watch.stalls()
-        longest = max(stalls, key=lambda s: s.ms, default=None)
-        figures["plant_longest_stall"] = longest.describe() if longest else "none >= 30 ms"
-        paused = [s for s in stalls if s.kind == "blocked" and s.ms >= PLANT_PAUSE_MS]
-        assert not paused, "the planner's SIGKILL and restart paused the plant: " + "; ".join(
-            s.describe() for s in paused)
+        for name in pids:
+            longest = max((s for s in stalls if s.name == name), key=lambda s: s.ms,
+                          default=None)
+            figures[f"{name.replace(' ', '_')}_longest_stall"] = (
+                longest.describe() if longest else "none >= 30 ms")
+        # The node's thread may block inside DDS (it only delays what it publishes); the
+        # physics may not.
+        paused = [s for s in stalls if s.name == "physics" and s.kind == "blocked"
+                  and s.ms >= PLANT_PAUSE_MS]
+        assert not paused, "the planner's SIGKILL and restart paused the plant's physics: " + \
+            "; ".join(s.describe() for s in paused)
         return figures
 
     def plant_restarts(self, row: Row) -> None:

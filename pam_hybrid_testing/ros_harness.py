@@ -274,6 +274,13 @@ class NodeProcess:
         except OSError:
             return ""
 
+    def child_pid(self) -> int:
+        """The pid of this node's one child process (a wall-mode plant's physics process)."""
+        assert self.proc is not None, "not started"
+        pid = self.proc.pid
+        [child] = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+        return int(child)
+
     def log_tail(self, lines: int = 60) -> str:
         return "\n".join(self.log_text().splitlines()[-lines:])
 

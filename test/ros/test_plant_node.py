@@ -299,13 +299,6 @@ def test_the_plant_locks_its_memory_on_request_only(
     assert _locked_kb(plant) == 0
 
 
-def _physics_pid(plant: NodeProcess) -> int:
-    """Wall mode: the pid of the plant's physics process (its one child)."""
-    assert plant.proc is not None
-    [pid] = Path(f"/proc/{plant.proc.pid}/task/{plant.proc.pid}/children").read_text().split()
-    return int(pid)
-
-
 def _gone(pid: int) -> bool:
     """The process ``pid`` has exited (a zombie not yet reaped counts as gone)."""
     try:
@@ -325,7 +318,7 @@ def test_a_stopped_plant_node_does_not_stop_its_physics(at_rest: NodeProcess,
     commands cover, no time is skipped, and once the node runs again it publishes every
     sample of the stop, on the tick grid."""
     before = fresh_diagnostics(ros_client, at_rest)
-    physics = _physics_pid(at_rest)
+    physics = at_rest.child_pid()
     assert int(before["physics_pid"]) == physics
     # 1.2-1.4 s ahead of the plant: the diagnostics that confirm them come within 0.5 s.
     first = ns(ros_client.newest(JOINT_STATES, process=at_rest).header.stamp) + 300 * DT_NS
@@ -370,7 +363,7 @@ def test_a_plant_whose_physics_dies_stops_and_says_so(ros_client: RosTestClient,
                      ros_args=["-r", "__ns:=/physics_kill"]) as plant:
         ros_client.wait_until(lambda: "plant up" in plant.log_text(), START_TIMEOUT,
                               "the plant to start", plant)
-        os.kill(_physics_pid(plant), signal.SIGKILL)
+        os.kill(plant.child_pid(), signal.SIGKILL)
         assert plant.wait() == 1
         assert re.search(r"the physics process exited \(code -9\): stopping the plant",
                          plant.log_text()), plant.log_tail()
@@ -378,7 +371,7 @@ def test_a_plant_whose_physics_dies_stops_and_says_so(ros_client: RosTestClient,
 
 def test_sigint_stops_the_node_cleanly_and_says_so(plant: NodeProcess) -> None:
     assert plant.proc is not None
-    physics = _physics_pid(plant)
+    physics = plant.child_pid()
     plant.proc.send_signal(signal.SIGINT)
     assert plant.wait() == 0
     assert _gone(physics)
