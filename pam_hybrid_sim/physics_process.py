@@ -13,7 +13,8 @@ stalls, only what it publishes is late; the physics, its stamps and its timeouts
 
 Parent side: :class:`PhysicsProcess`. Child side: ``python -m pam_hybrid_sim.physics_process
 <fd_in> <fd_out>``, which takes a pickled :class:`Plant` first, then requests
-(:data:`COMMAND`, :data:`REJECT`, :data:`RESET`, :data:`RECONFIGURE`, :data:`STOP`), and
+(:data:`COMMAND`, :data:`REJECT`, :data:`RESET`, :data:`RECONFIGURE`, :data:`LOCK_MEMORY`,
+:data:`STOP`), and
 sends a :class:`Batch` after each tick (merged while the node does not read). It exits when
 told to, or when its input pipe closes (the node died).
 """
@@ -34,6 +35,7 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, Pipe
 from typing import Any
 
+from pam_hybrid_control import realtime
 from pam_hybrid_control.model.arm import ArmModel
 from pam_hybrid_sim.plant import NS_PER_S, Plant, PlantConfig, PlantStatus, Sample
 
@@ -41,8 +43,10 @@ __all__ = ["PhysicsProcess", "Batch", "PhysicsLoop", "PhysicsError", "NEXT_TICK"
            "MAX_BACKLOG_SAMPLES"]
 
 # Requests, parent -> child: (COMMAND, channel, stamp_ns | NEXT_TICK, value),
-# (REJECT, reason, kind), (RESET, token), (RECONFIGURE, arm, config), (STOP,).
-COMMAND, REJECT, RESET, RECONFIGURE, STOP = "command", "reject", "reset", "reconfigure", "stop"
+# (REJECT, reason, kind), (RESET, token), (RECONFIGURE, arm, config), (LOCK_MEMORY, bool),
+# (STOP,).
+COMMAND, REJECT, RESET, RECONFIGURE, LOCK_MEMORY, STOP = (
+    "command", "reject", "reset", "reconfigure", "lock_memory", "stop")
 PRESSURE_CHANNEL, TORQUE_CHANNEL = "pressure", "motor"
 NEXT_TICK = None  # a command's stamp: the next tick's time (an unstamped command on the wire)
 # Ticks per pass at most while catching up (requests are read between passes).
@@ -167,6 +171,11 @@ class PhysicsLoop:
         elif kind == RECONFIGURE:
             arm, config = args
             plant.reconfigure(arm, config, now_ns=self._now_ns())
+        elif kind == LOCK_MEMORY:
+            problem = realtime.lock_memory() if args[0] else realtime.unlock_memory()
+            if problem:
+                self._events.append(f"physics process: lock_memory: {problem}; page faults "
+                                    "may pause the physics")
         elif kind == STOP:
             self._stopped = True
         else:
@@ -298,6 +307,11 @@ class PhysicsProcess:
 
     def reconfigure(self, arm: ArmModel, config: PlantConfig) -> None:
         self._send((RECONFIGURE, arm, config))
+
+    def lock_memory(self, lock: bool) -> None:
+        """Lock the child's memory in RAM (mlockall), or unlock it; a refusal comes back
+        as an event."""
+        self._send((LOCK_MEMORY, bool(lock)))
 
     def reset(self) -> str:
         """Reset the plant (Plant.reset, max tick lag cleared); its answer. PhysicsError if

@@ -168,6 +168,7 @@ class PlantNode(Node):
         else:
             self._physics_changed = self.create_guard_condition(self._after_change)
             self._physics = PhysicsProcess(plant, self._on_physics_batch, self._on_physics_exit)
+            self._physics.lock_memory(self._store.get("lock_memory"))  # as the node's own
             self._plant = None
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self._steady)
         self._publish_diagnostics()
@@ -369,6 +370,8 @@ class PlantNode(Node):
         arm = plant_arm(self._store.shared, self._store.section)
         if self._physics is not None:
             self._physics.reconfigure(arm, config)  # a new period: re-anchored at its wall time
+            if "lock_memory" in changed:
+                self._physics.lock_memory(self._store.get("lock_memory"))
         else:
             old_period = self._plant.config.period
             # Lockstep: the plant's time goes on from where it is (it is the clock).

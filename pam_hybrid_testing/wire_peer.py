@@ -24,7 +24,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--lock-memory", action="store_true")
     args = parser.parse_args(argv)
     if args.lock_memory:
-        from pam_hybrid_control.ros.realtime import lock_memory
+        from pam_hybrid_control.realtime import lock_memory
 
         problem = lock_memory()
         if problem:

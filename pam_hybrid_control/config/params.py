@@ -112,7 +112,7 @@ def _mismatch() -> dict[str, Spec]:
     }
 
 
-# Every node's own: keep the process's pages resident (pam_hybrid_control.ros.realtime).
+# Every node's own: keep the process's pages resident (pam_hybrid_control.realtime).
 _LOCK_MEMORY = Spec(bool, "", "lock the process's memory in RAM (mlockall), so that no page "
                     "fault pauses it")
 

@@ -2,7 +2,7 @@
 
 :func:`run_node` is the ``main`` of the three nodes. :func:`follow_lock_memory`
 keeps the process's memory locked in RAM as a node's ``lock_memory`` parameter
-says (:mod:`pam_hybrid_control.ros.realtime`).
+says (:mod:`pam_hybrid_control.realtime`).
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
+from pam_hybrid_control import realtime
 from pam_hybrid_control.config import params as P
-from pam_hybrid_control.ros import realtime
 from pam_hybrid_control.ros.params_files import check_ros_arguments
 
 if TYPE_CHECKING:

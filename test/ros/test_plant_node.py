@@ -272,9 +272,10 @@ def test_bad_startup_parameter_exits_with_one_line(node_log_dir: Path) -> None:
     assert "Traceback" not in log
 
 
-def _locked_kb(proc: NodeProcess) -> int:
-    assert proc.proc is not None
-    status = Path(f"/proc/{proc.proc.pid}/status").read_text()
+def _locked_kb(proc: NodeProcess | int) -> int:
+    """VmLck of a node's process (or of the process ``proc``, a pid) [kB]."""
+    pid = proc if isinstance(proc, int) else proc.proc.pid
+    status = Path(f"/proc/{pid}/status").read_text()
     return int(next(line.split()[1] for line in status.splitlines()
                     if line.startswith("VmLck:")))
 
@@ -282,7 +283,8 @@ def _locked_kb(proc: NodeProcess) -> int:
 def test_the_plant_locks_its_memory_on_request_only(
         plant: NodeProcess, ros_client: RosTestClient) -> None:
     assert DEFAULTS.plant["lock_memory"] is False
-    assert _locked_kb(plant) == 0  # the default: nothing locked
+    physics = plant.child_pid()  # wall mode: its physics process follows the parameter
+    assert _locked_kb(plant) == 0 and _locked_kb(physics) == 0  # the default: nothing locked
     [result] = ros_client.set_parameters(PLANT_NODE, {"lock_memory": True})
     assert result.successful and plant.running
     soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
@@ -294,9 +296,13 @@ def test_the_plant_locks_its_memory_on_request_only(
     else:
         assert may_lock and _locked_kb(plant) > 50_000  # every page, libraries included
         assert "kB locked in RAM" in plant.log_text()
+        ros_client.wait_until(lambda: _locked_kb(physics) > 50_000, 10.0,
+                              "the physics process to lock its memory", plant)
     [result] = ros_client.set_parameters(PLANT_NODE, {"lock_memory": False})
     assert result.successful, result.reason
     assert _locked_kb(plant) == 0
+    ros_client.wait_until(lambda: _locked_kb(physics) == 0, 10.0,
+                          "the physics process to unlock its memory", plant)
 
 
 def _gone(pid: int) -> bool:
