@@ -40,7 +40,7 @@ from pam_hybrid_control.model.arm import ArmModel
 from pam_hybrid_sim.plant import NS_PER_S, Plant, PlantConfig, PlantStatus, Sample
 
 __all__ = ["PhysicsProcess", "Batch", "PhysicsLoop", "PhysicsError", "NEXT_TICK",
-           "MAX_BACKLOG_SAMPLES"]
+           "MAX_BACKLOG_SAMPLES", "GIL_SWITCH_INTERVAL"]
 
 # Requests, parent -> child: (COMMAND, channel, stamp_ns | NEXT_TICK, value),
 # (REJECT, reason, kind), (RESET, token), (RECONFIGURE, arm, config), (LOCK_MEMORY, bool),
@@ -58,6 +58,10 @@ READY_TIMEOUT = 60.0  # s for the child to import the model and start ticking
 ANSWER_TIMEOUT = 5.0  # s for the child to answer a reset
 STOP_TIMEOUT = 2.0  # s for the child to exit when told to
 PR_SET_PDEATHSIG = 1
+# s, how long a thread that wants the GIL waits for a busy one (Python's default is 5 ms,
+# more than a tick). The node sets it too: its executor and its receiving thread take
+# turns at every command and sample.
+GIL_SWITCH_INTERVAL = 0.0005
 
 
 class PhysicsError(RuntimeError):
@@ -246,6 +250,7 @@ def _die_with_parent() -> None:
 def child_main(argv: list[str]) -> None:
     """``python -m pam_hybrid_sim.physics_process <fd_in> <fd_out>``."""
     _die_with_parent()
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL)  # the sending thread hands back at once
     # A Ctrl-C, or a SIGTERM to the process group (timeout, a launcher), reaches this process
     # too: the node handles it and then stops this one, which runs until told to (or until
     # the node is gone: its pipe closes, or the kernel's death signal above).

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import time
 from collections import deque
 from dataclasses import asdict
@@ -67,6 +68,7 @@ from pam_hybrid_msgs_py import (
     time_from_ns,
 )
 from pam_hybrid_sim.physics_process import (
+    GIL_SWITCH_INTERVAL,
     NEXT_TICK,
     PRESSURE_CHANNEL,
     TORQUE_CHANNEL,
@@ -98,6 +100,7 @@ DIAGNOSTICS_PERIOD = 0.5  # s, 2 Hz
 # most this often: a flood of bad commands (1 kHz) would otherwise mean 1 kHz of
 # diagnostics, which starved the plant's own ticks (it fell seconds behind).
 DIAGNOSTICS_MIN_INTERVAL_NS = 50_000_000  # 20 Hz
+URGENT_COUNTERS = frozenset({"safe_state", "command_timeouts", "clock_jumps", "resets"})
 # Lockstep ticks per callback at most (so command callbacks, services and parameters get
 # their turn) at real_time_factor 0.
 MAX_TICKS_PER_CALLBACK = 50
@@ -151,6 +154,7 @@ class PlantNode(Node):
         self.create_service(RESET.type, RESET.name, self._on_reset, qos_profile=SERVICE_QOS)
         self._lockstep: Lockstep | None = None
         self._running = False  # a lockstep run is in progress (callbacks must not nest one)
+        self._forwarding = False  # wall mode: taking the delivered commands (no nesting)
         self._last_counters: dict[str, Any] = {}
         self._last_diagnostics_ns = 0
         # Which process this is: a planner tells a restarted plant from a live one by it.
@@ -218,11 +222,10 @@ class PlantNode(Node):
         logs the events and publishes the diagnostics (woken when something changed)."""
         for sample in batch.samples:
             self._publish_sample(sample)
-        counters = dict(batch.status.counters)
-        counters.pop("ticks")
         if batch.events or batch.rejections or batch.reset_answers:
             self._physics_news.append(batch)
-        if self._physics_news or counters != self._last_counters:
+        # Woken only when there is something to say: the executor also takes the commands.
+        if self._physics_news or self._diagnostics_due(batch.status):
             self._physics_changed.trigger()
 
     def _on_physics_exit(self, code: int | None) -> None:
@@ -258,9 +261,9 @@ class PlantNode(Node):
         return step
 
     def _take_delivered_commands(self) -> None:
-        """Take every command already delivered before a tick: catching up after a late
-        timer callback would otherwise apply commands stamped for the missed ticks too
-        late (see :mod:`pam_hybrid_control.ros.queue`)."""
+        """Take every command already delivered (before a lockstep decision; wall mode, as
+        one arrives): the executor would take them one per wait, later
+        (see :mod:`pam_hybrid_control.ros.queue`)."""
         for sub in self._command_subs:
             take_delivered(sub, STREAM_DEPTH)
 
@@ -293,12 +296,25 @@ class PlantNode(Node):
             stamp_ns = NEXT_TICK if self._physics is not None else self._plant.next_tick_ns
         if self._physics is not None:
             self._physics.command(channel, stamp_ns, value)  # rejections come back in a Batch
+            self._forward_delivered()
             return
         apply = (self._plant.command_pressure if channel == PRESSURE_CHANNEL
                  else self._plant.command_torque)
         if not apply(None, value, stamp_ns=stamp_ns):
             self._warn_rejected(channel, value, self._plant.last_rejection)
         self._after_command()
+
+    def _forward_delivered(self) -> None:
+        """Wall mode: forward every command already delivered now, not one per executor
+        wait (rclpy's executor takes one message per subscription per wait, and each wait
+        costs the node's thread more than a command's share of the 4 ms period)."""
+        if self._forwarding:
+            return  # called back from the take below
+        self._forwarding = True
+        try:
+            self._take_delivered_commands()
+        finally:
+            self._forwarding = False
 
     def _warn_rejected(self, channel: str, value: float, why: str) -> None:
         unit = "MPa" if channel == PRESSURE_CHANNEL else "N m"
@@ -405,16 +421,19 @@ class PlantNode(Node):
         safe state and timeouts at once, other counters at most every 50 ms)."""
         for event in self._pop_events():
             self.get_logger().warning(event)
-        counters = dict(self._status().counters)
-        counters.pop("ticks")
-        if not force and counters == self._last_counters:
-            return
-        urgent = force or any(counters[k] != self._last_counters.get(k)
-                              for k in ("safe_state", "command_timeouts", "clock_jumps",
-                                        "resets"))
-        if urgent or time.monotonic_ns() - self._last_diagnostics_ns >= \
-                DIAGNOSTICS_MIN_INTERVAL_NS:
+        if force or self._diagnostics_due(self._status()):
             self._publish_diagnostics()
+
+    def _diagnostics_due(self, status: PlantStatus) -> bool:
+        """A counter changed since the diagnostics last published: the safe state, timeouts,
+        clock jumps and resets at once, the others once 50 ms have passed. (Wall mode: also
+        asked from the physics receiver's thread; a stale answer costs one wake-up.)"""
+        last = self._last_counters
+        changed = [k for k, v in status.counters.items() if k != "ticks" and v != last.get(k)]
+        if not changed:
+            return False
+        return bool(URGENT_COUNTERS.intersection(changed)) or \
+            time.monotonic_ns() - self._last_diagnostics_ns >= DIAGNOSTICS_MIN_INTERVAL_NS
 
     def _pop_events(self) -> list[str]:
         """The plant's events since the last call (wall mode: rejections warned here)."""
@@ -482,6 +501,10 @@ def _text(value: Any) -> str:
 
 def main(args: list[str] | None = None) -> None:
     """Entry point of ``pam-plant`` / ``ros2 run pam_hybrid plant``."""
+    # Wall mode: the executor (commands in) and the physics receiver (samples out) take
+    # turns at the GIL hundreds of times a second; with Python's default 5 ms wait for a
+    # busy holder 3.1 % of six quiet wall-mode throws' commands came late, with 0.5 ms 1.2 %.
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL)
     run_node(PlantNode, args)
 
 
