@@ -189,7 +189,8 @@ class Soak:
             figures[f"{name.replace(' ', '_')}_longest_stall"] = (
                 longest.describe() if longest else "none >= 30 ms")
         # The node's thread may block inside DDS (it only delays what it publishes); the
-        # physics may not.
+        # physics may not. (With no command coming, the node's thread waits up to run_node's
+        # 0.1 s spin timeout at a time: its "stalls" of ~100 ms after a kill are that.)
         paused = [s for s in stalls if s.name == "physics" and s.kind == "blocked"
                   and s.ms >= PLANT_PAUSE_MS]
         assert not paused, "the planner's SIGKILL and restart paused the plant's physics: " + \
