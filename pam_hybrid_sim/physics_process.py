@@ -13,7 +13,7 @@ stalls, only what it publishes is late; the physics, its stamps and its timeouts
 
 Parent side: :class:`PhysicsProcess`. Child side: ``python -m pam_hybrid_sim.physics_process
 <fd_in> <fd_out>``, which takes a pickled :class:`Plant` first, then requests
-(:data:`COMMAND`, :data:`REJECT`, :data:`RESET`, :data:`RECONFIGURE`, :data:`LOCK_MEMORY`,
+(:data:`COMMANDS`, :data:`REJECT`, :data:`RESET`, :data:`RECONFIGURE`, :data:`LOCK_MEMORY`,
 :data:`STOP`), and
 sends a :class:`Batch` after each tick (merged while the node does not read). It exits when
 told to, or when its input pipe closes (the node died).
@@ -42,13 +42,19 @@ from pam_hybrid_sim.plant import NS_PER_S, Plant, PlantConfig, PlantStatus, Samp
 __all__ = ["PhysicsProcess", "Batch", "PhysicsLoop", "PhysicsError", "NEXT_TICK",
            "MAX_BACKLOG_SAMPLES", "GIL_SWITCH_INTERVAL"]
 
-# Requests, parent -> child: (COMMAND, channel, stamp_ns | NEXT_TICK, value),
+# Requests, parent -> child: (COMMANDS, [(channel, stamp_ns | NEXT_TICK, value), ...]),
 # (REJECT, reason, kind), (RESET, token), (RECONFIGURE, arm, config), (LOCK_MEMORY, bool),
 # (STOP,).
-COMMAND, REJECT, RESET, RECONFIGURE, LOCK_MEMORY, STOP = (
-    "command", "reject", "reset", "reconfigure", "lock_memory", "stop")
+COMMANDS, REJECT, RESET, RECONFIGURE, LOCK_MEMORY, STOP = (
+    "commands", "reject", "reset", "reconfigure", "lock_memory", "stop")
 PRESSURE_CHANNEL, TORQUE_CHANNEL = "pressure", "motor"
 NEXT_TICK = None  # a command's stamp: the next tick's time (an unstamped command on the wire)
+# The physics runs this far behind the wall clock [ns]: a tick is simulated once its end time
+# plus this has come, so that a command that reached the node by the tick's end has reached
+# the physics too (the node's executor and the pipe are the simulator's own hops, not the
+# sender's lateness; on this 2-core machine they took 0.5 ms median, 2.6 ms at the 99th
+# percentile, quiet). Samples are published that much later; their stamps do not change.
+INTAKE_MARGIN_NS = 4_000_000
 # Ticks per pass at most while catching up (requests are read between passes).
 MAX_TICKS_PER_PASS = 50
 # Samples kept for a node that does not read them (60 s at 250 Hz); older ones are dropped,
@@ -91,8 +97,13 @@ class Batch:
 
 
 def wall_ns() -> int:
-    """The wall clock [ns, system time]: a wall-mode plant's time is locked to it."""
+    """The wall clock [ns, system time]."""
     return time.time_ns()
+
+
+def physics_now_ns() -> int:
+    """The physics' clock [ns]: the wall clock less :data:`INTAKE_MARGIN_NS`."""
+    return time.time_ns() - INTAKE_MARGIN_NS
 
 
 # --------------------------------------------------------------------------- child
@@ -101,12 +112,13 @@ def wall_ns() -> int:
 class PhysicsLoop:
     """The wall-clock tick loop of one :class:`Plant` (the child's main thread).
 
-    Each tick is due once its end time has come on the wall clock; requests that arrive
-    before it are applied first. A loop that falls more than a second behind skips the
-    lost time (:meth:`Plant.skip_if_stalled`, a clock jump)."""
+    Each tick is due once its end time has come on ``now_ns`` (the wall clock less
+    :data:`INTAKE_MARGIN_NS`); the requests that came before it are applied first. A loop
+    that falls more than a second behind skips the lost time (:meth:`Plant.skip_if_stalled`,
+    a clock jump)."""
 
     def __init__(self, plant: Plant, inbox: Connection, send: Callable[[Batch], None],
-                 now_ns: Callable[[], int] = wall_ns) -> None:
+                 now_ns: Callable[[], int] = physics_now_ns) -> None:
         self.plant = plant
         self._inbox = inbox
         self._send = send
@@ -123,11 +135,12 @@ class PhysicsLoop:
         plant.reanchor(self._now_ns(), jump=False)
         self._report([])
         while not self._stopped:
+            # Requests wait in the pipe until the tick is due: a command applies at its stamp
+            # anyway, and one wake-up per tick costs a busy machine less than one per command.
             due_ns = plant.time_ns + plant.config.period_ns
             wait_s = (due_ns - self._now_ns()) / NS_PER_S
-            if wait_s > 0 and self._inbox.poll(wait_s):
-                self._take_requests()
-                continue
+            if wait_s > 0:
+                time.sleep(wait_s)
             self._take_requests()
             if not self._stopped:
                 self._tick_until(self._now_ns())
@@ -161,12 +174,13 @@ class PhysicsLoop:
         """Apply one request to the plant."""
         kind, *args = request
         plant = self.plant
-        if kind == COMMAND:
-            channel, stamp_ns, value = args
-            stamp_ns = plant.next_tick_ns if stamp_ns is NEXT_TICK else stamp_ns
-            apply = plant.command_pressure if channel == PRESSURE_CHANNEL else plant.command_torque
-            if not apply(None, value, stamp_ns=stamp_ns):
-                self._rejections.append((channel, value, plant.last_rejection))
+        if kind == COMMANDS:
+            for channel, stamp_ns, value in args[0]:
+                stamp_ns = plant.next_tick_ns if stamp_ns is NEXT_TICK else stamp_ns
+                apply = (plant.command_pressure if channel == PRESSURE_CHANNEL
+                         else plant.command_torque)
+                if not apply(None, value, stamp_ns=stamp_ns):
+                    self._rejections.append((channel, value, plant.last_rejection))
         elif kind == REJECT:
             plant.reject(*args)
         elif kind == RESET:
@@ -302,9 +316,10 @@ class PhysicsProcess:
     def pid(self) -> int:
         return self._proc.pid
 
-    def command(self, channel: str, stamp_ns: int | None, value: float) -> None:
-        """Queue a command [MPa or N m] for ``stamp_ns`` (NEXT_TICK: the next tick)."""
-        self._send((COMMAND, channel, stamp_ns, value))
+    def commands(self, commands: list[tuple[str, int | None, float]]) -> None:
+        """Queue commands ``(channel, stamp_ns, value)`` [MPa or N m] (stamp NEXT_TICK: the
+        next tick)."""
+        self._send((COMMANDS, commands))
 
     def reject(self, reason: str, kind: str) -> None:
         """Count a command the node dropped before it reached the plant."""
@@ -343,6 +358,7 @@ class PhysicsProcess:
         except subprocess.TimeoutExpired:
             self._proc.kill()
             code = self._proc.wait()
+        self._thread.join(STOP_TIMEOUT)  # no batch is handled once the node goes on
         self._requests.close()
         return code
 
@@ -375,7 +391,8 @@ class PhysicsProcess:
                 with self._answered:
                     self._answers.update(batch.reset_answers)
                     self._answered.notify_all()
-            self._on_batch(batch)
+            if not self._closing:  # the node may be tearing down its publishers
+                self._on_batch(batch)
         if not self._closing:
             self._on_exit(self._proc.wait())
 

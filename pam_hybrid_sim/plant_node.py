@@ -155,6 +155,7 @@ class PlantNode(Node):
         self._lockstep: Lockstep | None = None
         self._running = False  # a lockstep run is in progress (callbacks must not nest one)
         self._forwarding = False  # wall mode: taking the delivered commands (no nesting)
+        self._outgoing: list[tuple[str, int | None, float]] = []  # wall mode: to forward
         self._last_counters: dict[str, Any] = {}
         self._last_diagnostics_ns = 0
         # Which process this is: a planner tells a restarted plant from a live one by it.
@@ -295,8 +296,7 @@ class PlantNode(Node):
                 return
             stamp_ns = NEXT_TICK if self._physics is not None else self._plant.next_tick_ns
         if self._physics is not None:
-            self._physics.command(channel, stamp_ns, value)  # rejections come back in a Batch
-            self._forward_delivered()
+            self._forward(channel, stamp_ns, value)  # rejections come back in a Batch
             return
         apply = (self._plant.command_pressure if channel == PRESSURE_CHANNEL
                  else self._plant.command_torque)
@@ -304,10 +304,12 @@ class PlantNode(Node):
             self._warn_rejected(channel, value, self._plant.last_rejection)
         self._after_command()
 
-    def _forward_delivered(self) -> None:
-        """Wall mode: forward every command already delivered now, not one per executor
-        wait (rclpy's executor takes one message per subscription per wait, and each wait
-        costs the node's thread more than a command's share of the 4 ms period)."""
+    def _forward(self, channel: str, stamp_ns: int | None, value: float) -> None:
+        """Wall mode: forward this command and every other one already delivered, in one
+        message, rather than one per executor wait (rclpy's executor takes one message per
+        subscription per wait, and each wait costs the node's thread more than a command's
+        share of the 4 ms period)."""
+        self._outgoing.append((channel, stamp_ns, value))
         if self._forwarding:
             return  # called back from the take below
         self._forwarding = True
@@ -315,6 +317,8 @@ class PlantNode(Node):
             self._take_delivered_commands()
         finally:
             self._forwarding = False
+        outgoing, self._outgoing = self._outgoing, []
+        self._physics.commands(outgoing)
 
     def _warn_rejected(self, channel: str, value: float, why: str) -> None:
         unit = "MPa" if channel == PRESSURE_CHANNEL else "N m"

@@ -95,6 +95,7 @@ class Cluster:
         # /clock (the default), the wall clock beside a wall-mode plant (no /clock).
         lockstep = self.overlays["plant"].get("clock.mode",
                                               DEFAULTS.plant["clock.mode"]) == "lockstep"
+        self.wall_clock = not lockstep  # the plant's time is the system clock
         for name in ("planner", "monitor"):
             self.overlays[name].setdefault("use_sim_time", lockstep)
         self.procs: dict[str, NodeProcess] = {}
@@ -286,10 +287,20 @@ def request_throw(client: RosTestClient, cluster: Cluster, mode: str | None = No
 
 def wait_into_throw(client: RosTestClient, cluster: Cluster, start: float,
                     seconds: float) -> None:
-    """Until the plant's time is ``seconds`` past the throw's start."""
+    """Until the plant's time is ``seconds`` past the throw's start. A wall-mode plant's time
+    is the system clock, read here: the samples that tell it may come late, in a burst,
+    after the plant node's thread was held inside DDS (its physics runs on meanwhile), and a
+    trial that waited for them came to its fault after the throw had ended. In lockstep: the
+    newest joint state's stamp."""
     target = int(round((start + seconds) * 1e9))
-    client.wait_until(lambda: ns_from_time(client.newest(JOINT_STATES).header.stamp) >= target,
-                      30.0 + seconds, f"the throw {seconds:g} s in", cluster.procs["plant"])
+    if cluster.wall_clock:
+        def there() -> bool:
+            return time.time_ns() >= target
+    else:
+        def there() -> bool:
+            return ns_from_time(client.newest(JOINT_STATES).header.stamp) >= target
+    client.wait_until(there, 30.0 + seconds, f"the throw {seconds:g} s in",
+                      cluster.procs["plant"])
 
 
 def wait_summary(client: RosTestClient, cluster: Cluster, throw_id: str,

@@ -70,8 +70,7 @@ def test_it_ticks_on_the_wall_clock_and_applies_stamped_commands(physics) -> Non
     proc, received = physics
     period_ns = proc.status.config.period_ns
     at_ns = proc.status.time_ns + 25 * period_ns  # 0.1 s ahead
-    proc.command(PRESSURE_CHANNEL, at_ns, 0.3)
-    proc.command(TORQUE_CHANNEL, at_ns, 0.5)
+    proc.commands([(PRESSURE_CHANNEL, at_ns, 0.3), (TORQUE_CHANNEL, at_ns, 0.5)])
     received.wait_for(lambda: any(s.stamp_ns > at_ns for s in received.samples()),
                       "the samples after the commands' tick")
     samples = received.samples()
@@ -84,7 +83,7 @@ def test_it_ticks_on_the_wall_clock_and_applies_stamped_commands(physics) -> Non
 
 def test_rejections_resets_and_reconfiguration_come_back(physics) -> None:
     proc, received = physics
-    proc.command(PRESSURE_CHANNEL, NEXT_TICK, math.nan)
+    proc.commands([(PRESSURE_CHANNEL, NEXT_TICK, math.nan)])
     proc.reject("a malformed message", MALFORMED)
     received.wait_for(lambda: any(b.rejections for b in received.batches)
                       and received.batches[-1].status.counters["dropped_malformed"] == 1,
@@ -96,7 +95,7 @@ def test_rejections_resets_and_reconfiguration_come_back(physics) -> None:
     answer = proc.reset()
     assert answer.startswith("reset to theta=") and proc.status.counters["resets"] == 1
     # An unstamped command applies at the next tick.
-    proc.command(TORQUE_CHANNEL, NEXT_TICK, 0.25)
+    proc.commands([(TORQUE_CHANNEL, NEXT_TICK, 0.25)])
     received.wait_for(lambda: any(s.tau_m == 0.25 for s in received.samples()),
                       "the unstamped command applied")
     # A new period takes effect at once: the stamps step by it from then on.
