@@ -136,7 +136,7 @@ class PlantNode(Node):
         # the publishers exist); None here.
         self._plant: Plant | None = plant
         self._physics: PhysicsProcess | None = None
-        self._physics_news: deque[Batch] = deque()  # its events, for the executor's thread
+        self._physics_batches: deque[Batch] = deque()  # received, for the executor's thread
         self.exit_code = 0  # run_node's exit code (1: the physics process died)
         self._store.on_change(self._on_parameters)
         # A reliable KEEP_LAST writer overwrites what a slow reader has not acknowledged
@@ -171,7 +171,7 @@ class PlantNode(Node):
             plant.reanchor(self._wall_ns(), jump=False)
             self._publish_clock(plant.time_ns)
         else:
-            self._physics_changed = self.create_guard_condition(self._after_change)
+            self._physics_arrived = self.create_guard_condition(self._on_physics_batches)
             self._physics = PhysicsProcess(plant, self._on_physics_batch, self._on_physics_exit)
             self._physics.lock_memory(self._store.get("lock_memory"))  # as the node's own
             self._plant = None
@@ -219,15 +219,16 @@ class PlantNode(Node):
     # ------------------------------------------------------------- callbacks
 
     def _on_physics_batch(self, batch: Batch) -> None:
-        """Wall mode, in the physics receiver's thread: publish the samples; the executor
-        logs the events and publishes the diagnostics (woken when something changed)."""
-        for sample in batch.samples:
-            self._publish_sample(sample)
-        if batch.events or batch.rejections or batch.reset_answers:
-            self._physics_news.append(batch)
-        # Woken only when there is something to say: the executor also takes the commands.
-        if self._physics_news or self._diagnostics_due(batch.status):
-            self._physics_changed.trigger()
+        """Wall mode, in the physics receiver's thread: hand the batch to the executor. Its
+        thread publishes: with two threads of Python at work in this process, each waiting
+        for the GIL held by the other (descheduled on a busy machine), commands beside 3 CPU
+        burners came late 2-3 times as often."""
+        self._physics_batches.append(batch)
+        self._physics_arrived.trigger()
+
+    def _on_physics_batches(self) -> None:
+        """Wall mode: publish the samples received, log the events, warn the rejections."""
+        self._after_change()
 
     def _on_physics_exit(self, code: int | None) -> None:
         """Wall mode: the physics process died (the plant cannot go on): stop the node."""
@@ -440,12 +441,15 @@ class PlantNode(Node):
             time.monotonic_ns() - self._last_diagnostics_ns >= DIAGNOSTICS_MIN_INTERVAL_NS
 
     def _pop_events(self) -> list[str]:
-        """The plant's events since the last call (wall mode: rejections warned here)."""
+        """The plant's events since the last call (wall mode: the batches received are
+        published here and their rejections warned)."""
         if self._physics is None:
             return self._plant.pop_events()
         events = []
-        while self._physics_news:
-            batch = self._physics_news.popleft()
+        while self._physics_batches:
+            batch = self._physics_batches.popleft()
+            for sample in batch.samples:
+                self._publish_sample(sample)
             events += batch.events
             for channel, value, why in batch.rejections:
                 self._warn_rejected(channel, value, why)
