@@ -63,7 +63,7 @@ from pam_hybrid_msgs_py.wire import PAM_CHANNELS, PROGRESS_EVENT, mpa_from_pa
 
 __all__ = ["Role", "Received", "MalformedMessage", "UndecodableMessage", "ClosedThrow",
            "ThrowLifecycle", "PLAN_WAIT", "FLUSH_PERIOD", "WARNING_INTERVAL",
-           "CLOCK_STALL_LIMIT"]
+           "CLOCK_STALL_LIMIT", "LATE_SAMPLES_LIMIT"]
 
 # A started event whose plan has not arrived after this long is tracked without the
 # pressure side of the plan (if the reference is there) or dropped.
@@ -79,6 +79,11 @@ WARNING_INTERVAL = 5.0  # s
 # for command_timeout only, then goes on at its pace). Long enough that a plant process
 # starved by a busy machine is not taken for a dead one.
 CLOCK_STALL_LIMIT = 5.0  # s of wall time
+# A throw without a 'finished' event whose samples (or the plant's diagnostics) have not
+# reached its horizon end_margin after it waits up to this much longer for them: a wall-mode
+# plant whose node was held inside DDS (Fast DDS's shared-memory health check of a killed
+# planner: 1-3 s) publishes what its physics ran meanwhile late, in a burst.
+LATE_SAMPLES_LIMIT = 5.0  # s
 # Throw ids remembered as done, so that their replayed started events are ignored.
 DONE_MEMORY = 100
 
@@ -564,9 +569,17 @@ class ThrowLifecycle:
                 throw.closable_at = now
             if throw.closable_at is not None and now >= throw.closable_at + close_delay:
                 self._close(END_FINISHED)
-        elif late:
+        elif late and not self._plant_behind(throw, now):
             self._close(END_TIMEOUT, f"no 'finished' event within "
                         f"{self._setting('end_margin'):g} s after the horizon")
+
+    def _plant_behind(self, throw: _OpenThrow, now: float) -> bool:
+        """The plant's samples, or its diagnostics if it reports them, have not reached the
+        horizon yet, and the wait for them is within LATE_SAMPLES_LIMIT."""
+        end = throw.tracker.plan.end_time
+        behind = throw.newest_joint_stamp < end or (
+            self._latest_status is not None and throw.newest_status_stamp < end)
+        return behind and now <= end + self._setting("end_margin") + LATE_SAMPLES_LIMIT
 
     def _close(self, reason: str, detail: str = "") -> None:
         """Close the open throw (as the planner's abort if one came: that reason wins) and

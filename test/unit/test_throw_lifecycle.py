@@ -12,6 +12,7 @@ import pytest
 from pam_hybrid_control.analysis.throw_lifecycle import (
     CLOCK_STALL_LIMIT,
     FLUSH_PERIOD,
+    LATE_SAMPLES_LIMIT,
     PLAN_WAIT,
     MalformedMessage,
     Received,
@@ -350,6 +351,34 @@ def test_without_a_finished_event_the_throw_times_out_end_margin_after_the_horiz
     summary, = monitor.summaries()
     assert summary["end_reason"] == "timeout" and "0.5 s after the horizon" in \
         summary["incomplete_reason"]
+
+
+def test_a_throw_whose_samples_come_late_waits_for_them_up_to_a_limit():
+    """No 'finished' event (the planner was killed) and the plant's samples behind the horizon
+    end_margin after it (its node was held inside DDS): the record waits for the burst that
+    follows, at most LATE_SAMPLES_LIMIT longer."""
+    monitor = Monitor(end_margin=0.5)
+    monitor.plan(START - 0.2)
+    monitor.event("started", START - 0.1)
+    monitor.joint(0, START)
+    monitor.joint(1, START + PERIOD)  # then nothing until after the margin
+    monitor.lifecycle.on_timer(END + 0.5 + 0.01)
+    assert not monitor.closed
+    for k in range(2, N + 1):
+        monitor.joint(k, END + 2.0)
+    monitor.lifecycle.on_timer(END + 2.01)
+    summary, = monitor.summaries()
+    assert summary["end_reason"] == "timeout" and summary["missing_samples"] == 0
+    # A plant that never catches up: closed once the limit has passed.
+    monitor = Monitor(end_margin=0.5)
+    monitor.plan(START - 0.2)
+    monitor.event("started", START - 0.1)
+    monitor.joint(0, START)
+    monitor.lifecycle.on_timer(END + 0.5 + LATE_SAMPLES_LIMIT)
+    assert not monitor.closed
+    monitor.lifecycle.on_timer(END + 0.5 + LATE_SAMPLES_LIMIT + 0.01)
+    summary, = monitor.summaries()
+    assert summary["end_reason"] == "timeout" and summary["missing_samples"] == N
 
 
 def test_shutdown_stops_the_open_throw_and_a_pending_abort_keeps_its_reason():
