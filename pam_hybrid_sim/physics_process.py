@@ -205,9 +205,7 @@ class PhysicsLoop:
         plant = self.plant
         plant.reset()
         self._max_lag_ns = 0
-        theta, theta_dot, pressure = plant.config.start
-        return (f"reset to theta={theta:g} rad, theta_dot={theta_dot:g} rad/s, "
-                f"P={pressure:g} MPa at t={plant.time:.6f} s; pending commands cleared")
+        return plant.reset_summary()
 
 
 class BatchSender:

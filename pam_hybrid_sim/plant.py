@@ -398,6 +398,12 @@ class Plant:
         self._sample = self._make_sample()
         return self._sample
 
+    def reset_summary(self) -> str:
+        """What a reset says: the start state and the plant time it happened at."""
+        theta, theta_dot, pressure = self._config.start
+        return (f"reset to theta={theta:g} rad, theta_dot={theta_dot:g} rad/s, "
+                f"P={pressure:g} MPa at t={self.time:.6f} s; pending commands cleared")
+
     def reanchor(self, now_ns: int, jump: bool = True) -> None:
         """Move the plant clock to ``now_ns`` keeping the state; ``jump``: time is skipped
         (after a long stall, counted in ``clock_jumps``), not the first anchoring."""

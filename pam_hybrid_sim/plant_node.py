@@ -382,9 +382,7 @@ class PlantNode(Node):
         plant = self._plant
         plant.reset()
         self._lockstep.clear()  # a throw running is over
-        theta, theta_dot, pressure = plant.config.start
-        return (f"reset to theta={theta:g} rad, theta_dot={theta_dot:g} rad/s, "
-                f"P={pressure:g} MPa at t={plant.time:.6f} s; pending commands cleared")
+        return plant.reset_summary()
 
     def _on_parameters(self, changed: list[str]) -> None:
         config = PlantConfig.from_sections(self._store.shared, self._store.section)
