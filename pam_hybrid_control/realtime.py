@@ -26,6 +26,17 @@ def _libc() -> ctypes.CDLL | None:
     return ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
 
 
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(sig: int) -> None:
+    """Ask the kernel to send ``sig`` to this process when its parent dies (Linux; elsewhere
+    nothing)."""
+    libc = _libc()
+    if libc is not None:
+        libc.prctl(PR_SET_PDEATHSIG, sig)
+
+
 def lock_memory() -> str:
     """Lock every page of this process, now and in future, into RAM; "" on success, else
     why not (the process goes on unlocked)."""

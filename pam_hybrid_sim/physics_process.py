@@ -21,8 +21,6 @@ told to, or when its input pipe closes (the node died).
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import os
 import signal
 import subprocess
@@ -63,7 +61,6 @@ MAX_BACKLOG_SAMPLES = 15_000
 READY_TIMEOUT = 60.0  # s for the child to import the model and start ticking
 ANSWER_TIMEOUT = 5.0  # s for the child to answer a reset
 STOP_TIMEOUT = 2.0  # s for the child to exit when told to
-PR_SET_PDEATHSIG = 1
 # s, how long a thread that wants the GIL waits for a busy one (Python's default is 5 ms,
 # more than a tick). The node sets it too: its executor and its receiving thread take
 # turns at every command and sample.
@@ -252,16 +249,9 @@ class BatchSender:
                 return  # the node is gone; the loop sees its pipe close and stops
 
 
-def _die_with_parent() -> None:
-    """Ask the kernel to SIGKILL this process when the node's process dies (Linux)."""
-    if sys.platform.startswith("linux"):
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-
-
 def child_main(argv: list[str]) -> None:
     """``python -m pam_hybrid_sim.physics_process <fd_in> <fd_out>``."""
-    _die_with_parent()
+    realtime.die_with_parent(signal.SIGKILL)  # the node's process died: so does this one
     sys.setswitchinterval(GIL_SWITCH_INTERVAL)  # the sending thread hands back at once
     # A Ctrl-C, or a SIGTERM to the process group (timeout, a launcher), reaches this process
     # too: the node handles it and then stops this one, which runs until told to (or until
