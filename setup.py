@@ -46,7 +46,8 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", ["config/pam_hybrid.yaml"]),
+        (f"share/{PACKAGE}/config", ["config/pam_hybrid.yaml",
+                                           "config/fastdds_udp_localhost.xml"]),
         (f"share/{PACKAGE}/launch", ["launch/pam_hybrid.launch.py"]),
         (f"lib/{PACKAGE}", [f"scripts/{exe}" for exe in EXECUTABLES]),
     ],

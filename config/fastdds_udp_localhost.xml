@@ -1,42 +1,37 @@
 <?xml version="1.0" encoding="UTF-8" ?>
 <!--
-  Fast DDS participant profile of pam_hybrid: UDPv4 on 127.0.0.1 only, no shared memory.
+  Fast DDS participant profile of pam_hybrid: data and discovery over UDPv4 on 127.0.0.1,
+  none over Fast DDS's shared memory.
 
-  Fast DDS's shared-memory transport stalls a process's publishing thread when it opens a
-  reader's port (333 ms, a third of its health-check timeout) and, after a peer was killed,
-  for the full 1 s timeout per dead port; docs/reliability.md ("DDS transport") has the
-  figures. UDP on the loopback interface has no such wait.
+  Fast DDS's shared-memory transport stalls a process's threads when it opens a peer's port
+  (333 ms, a third of its health-check timeout) and, after a peer was killed, for the full
+  1 s timeout per dead port; docs/reliability.md ("DDS transport") has the figures. UDP on
+  the loopback interface has no such wait.
 
-  Use it with the discovery range that lets the profile decide (ROS_AUTOMATIC_DISCOVERY_RANGE
-  =LOCALHOST makes rmw_fastrtps add its own shared-memory transport back):
+  Use it together with the discovery range the project runs everything with:
 
-    export ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT
+    export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
     export FASTRTPS_DEFAULT_PROFILES_FILE=<this file>
 
-  Discovery stays on this machine: participants announce themselves by unicast to
-  127.0.0.1 (participant ids 0-31 of the domain), no multicast.
+  Under LOCALHOST, rmw_fastrtps sets the transports itself (shared memory and UDPv4) and
+  sends discovery to 127.0.0.1. This profile only chooses the locators the participant
+  announces: UDPv4 on 127.0.0.1. Its shared-memory transport stays idle: nobody is told a
+  shared-memory port to write to, so no port is opened or health-checked. A participant
+  without the profile still talks to one with it (it announces both kinds; they write to
+  it by UDP, it writes to them by shared memory).
 -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
-    <transport_descriptors>
-      <transport_descriptor>
-        <transport_id>pam_hybrid_udp_localhost</transport_id>
-        <type>UDPv4</type>
-        <interfaceWhiteList>
-          <address>127.0.0.1</address>
-        </interfaceWhiteList>
-        <!-- as many participants per domain as rmw_fastrtps allows with LOCALHOST -->
-        <maxInitialPeersRange>32</maxInitialPeersRange>
-      </transport_descriptor>
-    </transport_descriptors>
     <participant profile_name="pam_hybrid_udp_localhost" is_default_profile="true">
       <rtps>
-        <useBuiltinTransports>false</useBuiltinTransports>
-        <userTransports>
-          <transport_id>pam_hybrid_udp_localhost</transport_id>
-        </userTransports>
+        <defaultUnicastLocatorList>
+          <locator>
+            <udpv4>
+              <address>127.0.0.1</address>
+            </udpv4>
+          </locator>
+        </defaultUnicastLocatorList>
         <builtin>
-          <!-- a unicast locator of its own also keeps Fast DDS from adding multicast -->
           <metatrafficUnicastLocatorList>
             <locator>
               <udpv4>
@@ -44,13 +39,6 @@
               </udpv4>
             </locator>
           </metatrafficUnicastLocatorList>
-          <initialPeersList>
-            <locator>
-              <udpv4>
-                <address>127.0.0.1</address>
-              </udpv4>
-            </locator>
-          </initialPeersList>
         </builtin>
       </rtps>
     </participant>

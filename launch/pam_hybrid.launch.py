@@ -14,6 +14,9 @@ The plant never runs on sim time: it publishes ``/clock``. Then
 in front when one is given).
 """
 
+import os
+from collections.abc import Mapping
+
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
@@ -52,6 +55,18 @@ def sim_time_of(choice: str, params_file: str, namespace: str) -> bool:
     return plant_runs_lockstep(params_file, namespace) if explicit is None else explicit
 
 
+def dds_environment(environ: "Mapping[str, str]") -> dict[str, str]:
+    """The DDS variables the nodes get on top of ``environ``: under
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` without a Fast DDS profile of the user's, the
+    package's (UDP on 127.0.0.1, no shared memory; docs/reliability.md, "DDS transport").
+    Any other range is left alone: that profile would hide the nodes' data from other hosts."""
+    from pam_hybrid_control.config import dds
+
+    if environ.get(dds.DISCOVERY_RANGE_VARIABLE) != dds.DISCOVERY_RANGE:
+        return {}
+    return dds.local_dds_environment(environ)
+
+
 def _nodes(context) -> list[Node]:
     """The three nodes, with the launch arguments resolved (``context``: the LaunchContext)."""
     params_file = LaunchConfiguration("params_file").perform(context)
@@ -60,9 +75,11 @@ def _nodes(context) -> list[Node]:
                            params_file, namespace)
     record_dir = LaunchConfiguration("record_dir").perform(context)
 
+    dds_env = dds_environment(os.environ)
+
     def node(executable: str, name: str, extra: dict | None = None) -> Node:
         return Node(package=PACKAGE, executable=executable, name=name, namespace=namespace,
-                    output="screen", emulate_tty=True,
+                    output="screen", emulate_tty=True, additional_env=dds_env,
                     parameters=[params_file, extra or {}])
 
     return [

@@ -32,6 +32,8 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import IO, Any
 
+from pam_hybrid_control.config.dds import local_dds_environment
+
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_PARAMS_FILE = REPO / "config" / "pam_hybrid.yaml"
 # Generous: CI is slow and a first start may compile numba kernels (~30 s).
@@ -39,22 +41,19 @@ START_TIMEOUT = 120.0
 STOP_TIMEOUT = 30.0
 DEFAULT_TIMEOUT = 20.0
 
-FASTDDS_UDP_PROFILE = REPO / "config" / "fastdds_udp_localhost.xml"
 # The Fast DDS transports a run can use: the environment of every participant of the run,
-# all on this machine only. "shm+udp" is rmw_fastrtps's LOCALHOST range (it adds shared memory
-# and UDPv4 itself, whatever FASTDDS_BUILTIN_TRANSPORTS says); the others need the range that
-# leaves the transports to Fast DDS. docs/reliability.md ("DDS transport") compares them.
+# all on this machine only. "udp", the default, is the project's own (pam_hybrid_control.config
+# .dds: the LOCALHOST range with a profile that announces UDPv4 on 127.0.0.1 only, so that
+# shared memory stays idle); "shm+udp" is rmw_fastrtps's plain LOCALHOST range (shared memory
+# and UDPv4, whatever FASTDDS_BUILTIN_TRANSPORTS says); "shm" is shared memory only.
+# docs/reliability.md ("DDS transport") compares them.
 TRANSPORTS: dict[str, dict[str, str]] = {
+    "udp": local_dds_environment(),
     "shm+udp": {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"},
-    "udp": {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT",
-            "FASTRTPS_DEFAULT_PROFILES_FILE": str(FASTDDS_UDP_PROFILE)},
     "shm": {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT",
             "FASTDDS_BUILTIN_TRANSPORTS": "SHM"},
 }
-# The project's rule is ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST for everything that starts
-# nodes, so that is the default; "udp" (the measured better choice, docs/reliability.md) is
-# opt-in with PAM_HYBRID_DDS_TRANSPORT=udp until the rule allows the profile's range.
-DEFAULT_TRANSPORT = "shm+udp"
+DEFAULT_TRANSPORT = "udp"
 TRANSPORT_VARIABLE = "PAM_HYBRID_DDS_TRANSPORT"  # another of TRANSPORTS for a whole run
 _TRANSPORT_KEYS = sorted({key for env in TRANSPORTS.values() for key in env})
 

@@ -283,18 +283,22 @@ SCHEMA: dict[str, dict[str, Spec]] = {
 
 
 def default_params_path() -> Path:
-    """The default ``pam_hybrid.yaml``.
+    """The default ``pam_hybrid.yaml`` (:func:`package_file`)."""
+    return package_file(Path("config") / "pam_hybrid.yaml")
+
+
+def package_file(relative: Path) -> Path:
+    """A data file of the package, ``relative`` to the repository root (``config/...``).
 
     In a source checkout (running from the tree, an editable pip install or
-    colcon --symlink-install) the repository's ``config/pam_hybrid.yaml``, so
-    that edits there take effect; otherwise the installed copy in
-    ``share/pam_hybrid/config`` of the package's ament prefix, of the prefix
-    the package is installed in, or of ``sys.prefix``. If none exists, the
-    repository path (reading it then fails with an error that names it).
+    colcon --symlink-install) the repository's file, so that edits there take
+    effect; otherwise the installed copy in ``share/pam_hybrid`` of the package's
+    ament prefix, of the prefix the package is installed in, or of ``sys.prefix``.
+    If none exists, the repository path (reading it then fails with an error
+    that names it).
     """
     import sys
 
-    relative = Path("config") / "pam_hybrid.yaml"
     source_root = Path(str(resources.files("pam_hybrid_control"))).resolve().parent
     in_checkout = source_root / relative
     if in_checkout.is_file() and (source_root / "package.xml").is_file():

@@ -18,6 +18,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from pam_hybrid_control.config.dds import DDS_VARIABLES, local_dds_environment
 from pam_hybrid_control.tools.client import ThrowClient, ThrowResult, init_ros
 
 PROCESS_MODULES = {"plant": "pam_hybrid_sim.plant_node",
@@ -26,9 +27,10 @@ PROCESS_MODULES = {"plant": "pam_hybrid_sim.plant_node",
 
 
 def ros_environment(domain: int | None = None) -> dict[str, str]:
-    """This process's environment with DDS kept on the machine, and a domain id."""
+    """This process's environment with DDS kept on the machine and off shared memory
+    (:func:`~pam_hybrid_control.config.dds.local_dds_environment`), and a domain id."""
     env = dict(os.environ)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.update(local_dds_environment(env))
     if domain is not None:
         env["ROS_DOMAIN_ID"] = str(domain)
     env.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
@@ -244,7 +246,7 @@ def share_ros_environment() -> dict[str, str]:
     """:func:`ros_environment` for the node processes, also in force for this process's
     client; call before :func:`~pam_hybrid_control.tools.client.init_ros`."""
     env = ros_environment()
-    os.environ.update({k: env[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")})
+    os.environ.update({k: env[k] for k in (*DDS_VARIABLES, "ROS_DOMAIN_ID")})
     return env
 
 

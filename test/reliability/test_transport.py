@@ -1,13 +1,14 @@
 """The DDS transport the suite (and the soak) runs on, and the tool that watches for stalls.
 
 docs/reliability.md ("DDS transport"): Fast DDS's shared-memory transport put the plant's
-main thread to sleep for 333 ms when a participant matched and for 1 s after one was killed;
-a run can use UDPv4 on 127.0.0.1 only instead (``PAM_HYBRID_DDS_TRANSPORT=udp``,
-config/fastdds_udp_localhost.xml; :data:`pam_hybrid_testing.ros_harness.DEFAULT_TRANSPORT` is
-rmw_fastrtps's LOCALHOST range, shared memory and UDP, the range the project's rules require).
-These tests check that the setting really takes shared memory out (rmw_fastrtps adds it back
-under ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, whatever ``FASTDDS_BUILTIN_TRANSPORTS``
-says), and that the stall sampler the soak relies on sees a blocked main thread.
+main thread to sleep for 333 ms when a participant matched and for 1 s after one was killed.
+The default, ``udp`` (:data:`pam_hybrid_testing.ros_harness.DEFAULT_TRANSPORT`), keeps the
+LOCALHOST discovery range the project's rules require and adds the profile
+config/fastdds_udp_localhost.xml (pam_hybrid_control.config.dds), so that every participant
+announces UDPv4 on 127.0.0.1 only and no shared-memory port is ever opened. These tests
+check that (and that plain LOCALHOST does open shared-memory ports, whatever
+``FASTDDS_BUILTIN_TRANSPORTS`` says), that nodes with and without the profile still talk,
+and that the stall sampler the soak relies on sees a blocked main thread.
 """
 
 from __future__ import annotations
@@ -18,16 +19,18 @@ import sys
 import textwrap
 from pathlib import Path
 
+from pam_hybrid_control.config.dds import local_dds_environment
 from pam_hybrid_msgs_py import JOINT_STATES
 from pam_hybrid_testing import ros_harness
 from pam_hybrid_testing.ros_harness import NodeProcess, RosTestClient
 from pam_hybrid_testing.stalls import StallWatch
 
 
-def fastdds_shared_memory(pid: int) -> list[str]:
-    """The Fast DDS shared-memory segments process ``pid`` has mapped."""
+def fastdds_shared_memory_ports(pid: int) -> list[str]:
+    """The Fast DDS shared-memory ports process ``pid`` has mapped (its own and its peers'
+    listening ports; opening one is what runs the health check that stalls)."""
     maps = Path(f"/proc/{pid}/maps").read_text().splitlines()
-    return sorted({line.split()[-1] for line in maps if "/dev/shm/fastrtps_" in line})
+    return sorted({line.split()[-1] for line in maps if "/dev/shm/fastrtps_port" in line})
 
 
 def udp_addresses(pid: int) -> set[str]:
@@ -49,42 +52,66 @@ def udp_addresses(pid: int) -> set[str]:
     return addresses
 
 
-# Per transport of pam_hybrid_testing.ros_harness.TRANSPORTS: shared memory mapped, and the
-# local addresses of the UDP sockets (None: any).
-EXPECTED = {"udp": (False, {"127.0.0.1"}), "shm": (True, set()), "shm+udp": (True, None)}
+# Per transport of pam_hybrid_testing.ros_harness.TRANSPORTS: shared-memory ports mapped, and
+# the local addresses of the UDP sockets (None: not checked; rmw_fastrtps binds its UDP
+# transport to every interface under LOCALHOST, and announces and sends on 127.0.0.1).
+EXPECTED = {"udp": (False, None), "shm": (True, set()), "shm+udp": (True, None)}
+
+PROBE = textwrap.dedent("""
+    import os, rclpy
+    from pam_hybrid_msgs_py import JOINT_STATES
+    rclpy.init()
+    node = rclpy.create_node("pam_transport_probe")
+    heard = []
+    JOINT_STATES.subscription(node, heard.append)
+    while not heard:
+        rclpy.spin_once(node, timeout_sec=0.1)
+    maps = open(f"/proc/{os.getpid()}/maps").read()
+    print(int("/dev/shm/fastrtps_port" in maps))
+""")
 
 
 def test_processes_of_a_run_use_its_transport(ros_client: RosTestClient,
                                               node_log_dir: Path) -> None:
     """The in-process client and a node subprocess use the run's transport and still talk
-    (the plant's joint states arrive); with ``udp``: no shared-memory segment of Fast DDS,
-    UDP sockets on 127.0.0.1 only; with the default ``shm+udp``: shared memory mapped."""
+    (the plant's joint states arrive); with the default ``udp``: no shared-memory port;
+    with ``shm+udp`` and ``shm``: shared-memory ports mapped."""
     shared_memory, addresses = EXPECTED[ros_harness.current_transport()]
     with NodeProcess("pam_hybrid_sim.plant_node", node_log_dir, name="plant") as plant:
         ros_client.wait_for_messages(JOINT_STATES, 5, ros_harness.START_TIMEOUT, process=plant)
         assert plant.proc is not None
         for name, pid in (("client", os.getpid()), ("plant", plant.proc.pid)):
-            assert bool(fastdds_shared_memory(pid)) == shared_memory, name
+            assert bool(fastdds_shared_memory_ports(pid)) == shared_memory, name
             if addresses is not None:
                 assert udp_addresses(pid) == addresses, name
 
 
-def test_localhost_range_brings_shared_memory_back(node_log_dir: Path) -> None:
-    """Why the default transport needs its own discovery range: under LOCALHOST, rmw_fastrtps
-    adds shared memory even when Fast DDS is told to use UDPv4 only."""
-    script = textwrap.dedent("""
-        import os, rclpy
-        rclpy.init()
-        node = rclpy.create_node("pam_transport_probe")
-        maps = open(f"/proc/{os.getpid()}/maps").read()
-        print(int("/dev/shm/fastrtps_" in maps))
-    """)
-    env = ros_harness.ros_env({"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-                               "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4"})
-    env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
-    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
-                         text=True, timeout=120, check=True).stdout.split()
-    assert out[-1] == "1"
+def probe_opens_shared_memory(env: dict[str, str]) -> bool:
+    """Whether a participant started with ``env`` maps a shared-memory port once it hears
+    the plant's joint states."""
+    out = subprocess.run([sys.executable, "-c", PROBE], env=env,
+                         capture_output=True, text=True, timeout=120, check=True).stdout.split()
+    return out[-1] == "1"
+
+
+def test_plain_localhost_range_opens_shared_memory_and_the_profile_does_not(
+        node_log_dir: Path) -> None:
+    """Why the default transport needs the profile: beside a plant with the package's
+    profile, a participant under LOCALHOST alone maps shared-memory ports (rmw_fastrtps adds
+    shared memory even when Fast DDS is told to use UDPv4 only), one with the profile maps
+    none; both hear the plant. They run in a domain of their own: a participant of the
+    run's transport (this test process's, on ``shm+udp``) would tell the probe a
+    shared-memory port of its own to write to."""
+    domain, lock = ros_harness.reserve_domain()
+    with lock:
+        own = {**local_dds_environment(), "ROS_DOMAIN_ID": str(domain)}
+        plain = ros_harness.ros_env({"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+                                     "FASTDDS_BUILTIN_TRANSPORTS": "UDPv4",
+                                     "ROS_DOMAIN_ID": str(domain)})
+        plain.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+        with NodeProcess("pam_hybrid_sim.plant_node", node_log_dir, name="plant", env=own):
+            assert probe_opens_shared_memory(plain)
+            assert not probe_opens_shared_memory(ros_harness.ros_env(own))
 
 
 def test_stall_watch_sees_a_blocked_main_thread(tmp_path: Path) -> None:

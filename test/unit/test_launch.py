@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from pam_hybrid_control.config.dds import fastdds_profile_path
 from pam_hybrid_control.config.params import default_params_path
 from pam_hybrid_msgs_py.wire import MONITOR_NODE, PACKAGE, PLANNER_NODE, PLANT_NODE
 
@@ -146,9 +147,28 @@ def test_an_unknown_choice_is_refused_with_the_choices(sim_time_of) -> None:
         sim_time_of("yes", str(default_params_path()), "")
 
 
+def test_under_the_localhost_range_the_nodes_get_the_udp_profile(tree: ast.Module) -> None:
+    (factory,) = [f for f in ast.walk(tree) if isinstance(f, ast.FunctionDef) and f.name == "node"]
+    (launched,) = _calls(factory, "Node")
+    keywords = {k.arg: k.value for k in launched.keywords}
+    assert getattr(keywords["additional_env"], "id", None) == "dds_env"
+    dds_environment = _launch_free(tree, "dds_environment")["dds_environment"]
+    profile = dds_environment({"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"})
+    assert profile["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    assert Path(profile["FASTRTPS_DEFAULT_PROFILES_FILE"]) == fastdds_profile_path()
+    assert fastdds_profile_path().is_file()
+    own = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+           "FASTRTPS_DEFAULT_PROFILES_FILE": "/my.xml"}
+    assert dds_environment(own)["FASTRTPS_DEFAULT_PROFILES_FILE"] == "/my.xml"  # the user's wins
+    # Another range is left alone: the profile announces 127.0.0.1 only.
+    assert dds_environment({"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}) == {}
+    assert dds_environment({}) == {}
+
+
 def test_setup_installs_it_to_share_launch() -> None:
     setup = (REPO / "setup.py").read_text()
     assert '(f"share/{PACKAGE}/launch", ["launch/pam_hybrid.launch.py"])' in setup
+    assert '"config/fastdds_udp_localhost.xml"' in setup  # the profile the launch file uses
 
 
 @pytest.mark.skipif(importlib.util.find_spec("launch_ros") is None,
