@@ -21,6 +21,7 @@ told to, or when its input pipe closes (the node died).
 
 from __future__ import annotations
 
+import copy
 import os
 import signal
 import subprocess
@@ -106,6 +107,15 @@ def physics_now_ns() -> int:
 # --------------------------------------------------------------------------- child
 
 
+def warm_up(plant: Plant) -> None:
+    """Tick a copy of ``plant`` once, so that its kernels are loaded before its clock starts.
+
+    A fresh process loads the numba kernels of a tick on its first call: 0.3-0.45 s on a
+    quiet machine, over a second beside CPU burners, which the loop would otherwise count
+    as a stall of its first tick (a clock jump)."""
+    copy.deepcopy(plant).tick()
+
+
 class PhysicsLoop:
     """The wall-clock tick loop of one :class:`Plant` (the child's main thread).
 
@@ -129,6 +139,7 @@ class PhysicsLoop:
     def run(self) -> None:
         """Tick until told to stop or the input pipe closes."""
         plant = self.plant
+        warm_up(plant)
         plant.reanchor(self._now_ns(), jump=False)
         self._report([])
         while not self._stopped:

@@ -127,6 +127,45 @@ def test_a_node_that_does_not_read_does_not_stop_the_physics(physics) -> None:
     assert proc.max_tick_lag_ns < 1e9  # never as far behind as a clock jump
 
 
+def test_the_first_tick_loads_its_kernels_before_the_clock_starts(monkeypatch) -> None:
+    """A fresh child loads a tick's numba kernels on its first call (over 1 s beside CPU
+    burners): that happens on a copy, before the loop's clock starts, so the first ticks
+    are on time instead of a clock jump."""
+    real_tick = Plant.tick
+    first_call = threading.Event()
+
+    def tick_slow_the_first_time(self: Plant) -> Sample:
+        if not first_call.is_set():
+            first_call.set()
+            time.sleep(1.2)  # the length of a kernel load on a busy machine
+        return real_tick(self)
+
+    monkeypatch.setattr(Plant, "tick", tick_slow_the_first_time)
+    plant = Plant.from_params(P.load_params(), now_ns=wall_ns())
+    inbox, requests = Pipe(duplex=False)
+    batches: list[Batch] = []
+    changed = threading.Condition()
+
+    def send(batch: Batch) -> None:
+        with changed:
+            batches.append(batch)
+            changed.notify_all()
+
+    loop = physics_process.PhysicsLoop(plant, inbox, send)
+    thread = threading.Thread(target=loop.run, daemon=True)
+    thread.start()
+    try:
+        with changed:
+            assert changed.wait_for(lambda: sum(len(b.samples) for b in batches) >= 10, WAIT)
+    finally:
+        requests.close()  # EOF: the loop stops
+        thread.join(WAIT)
+    stamps = [s.stamp_ns for b in batches for s in b.samples]
+    assert first_call.is_set()
+    assert batches[-1].status.counters["clock_jumps"] == 0
+    assert {b - a for a, b in zip(stamps, stamps[1:], strict=False)} == {plant.config.period_ns}
+
+
 def test_the_sender_merges_what_waits_and_drops_only_the_oldest_samples(monkeypatch) -> None:
     monkeypatch.setattr(physics_process, "MAX_BACKLOG_SAMPLES", 10)
     plant = Plant.from_params(P.load_params())
