@@ -230,9 +230,20 @@ def now_ns(client: RosTestClient) -> int:
     return client.node.get_clock().now().nanoseconds
 
 
+def plant_time_ns(client: RosTestClient, cluster: Cluster) -> int:
+    """The plant's time now [ns]: a wall-mode plant's is the system clock, read here (its
+    samples may come late, in a burst, after the node's thread was held inside DDS); a
+    lockstep plant's is its own, which falls behind the system clock whenever it waits
+    (the newest joint state's stamp)."""
+    if cluster.wall_clock:
+        return time.time_ns()
+    return ns_from_time(client.newest(JOINT_STATES, process=cluster.procs["plant"]).header.stamp)
+
+
 def plant_counters(client: RosTestClient, cluster: Cluster) -> dict[str, str]:
-    """Plant diagnostics published after this call (2 Hz, and on every change)."""
-    since = now_ns(client)
+    """Plant diagnostics published after this call (2 Hz, and on every change), judged by
+    their stamps in the plant's time (:func:`plant_time_ns`)."""
+    since = plant_time_ns(client, cluster)
     [msg] = client.wait_for_messages(
         DIAGNOSTICS, 1, 30.0, process=cluster.procs["plant"],
         predicate=lambda m: (ns_from_time(m.header.stamp) >= since
@@ -293,13 +304,8 @@ def wait_into_throw(client: RosTestClient, cluster: Cluster, start: float,
     trial that waited for them came to its fault after the throw had ended. In lockstep: the
     newest joint state's stamp."""
     target = int(round((start + seconds) * 1e9))
-    if cluster.wall_clock:
-        def there() -> bool:
-            return time.time_ns() >= target
-    else:
-        def there() -> bool:
-            return ns_from_time(client.newest(JOINT_STATES).header.stamp) >= target
-    client.wait_until(there, 30.0 + seconds, f"the throw {seconds:g} s in",
+    client.wait_until(lambda: plant_time_ns(client, cluster) >= target, 30.0 + seconds,
+                      f"the throw {seconds:g} s in",
                       cluster.procs["plant"])
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 import tempfile
 import time
@@ -129,6 +130,37 @@ class ThrowResult:
 
 def _no_check() -> None:
     pass
+
+
+class DeferredInterrupt:
+    """Ctrl-C taken where the client can stop cleanly: meanwhile SIGINT only marks it, and
+    :meth:`check` (a :class:`ThrowClient`'s ``alive``, called at each step of its waits)
+    raises KeyboardInterrupt there, once per Ctrl-C.
+
+    Python raises KeyboardInterrupt wherever the signal lands, and on a busy machine that
+    can be inside rclpy's C++ bindings, which turn it into an unrelated error ("Unable to
+    convert call argument '0' to Python object"). Use as a context manager in the main
+    thread; the previous handler comes back on exit."""
+
+    def __init__(self) -> None:
+        self.pending = False
+        self._previous: Any = None
+
+    def __enter__(self) -> DeferredInterrupt:
+        self._previous = signal.signal(signal.SIGINT, self._on_sigint)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        signal.signal(signal.SIGINT, self._previous)
+
+    def _on_sigint(self, signum: int, frame: Any) -> None:
+        self.pending = True
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt if Ctrl-C came since the last check."""
+        if self.pending:
+            self.pending = False
+            raise KeyboardInterrupt
 
 
 class ThrowClient:

@@ -19,7 +19,12 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from pam_hybrid_control.config.dds import DDS_VARIABLES, local_dds_environment
-from pam_hybrid_control.tools.client import ThrowClient, ThrowResult, init_ros
+from pam_hybrid_control.tools.client import (
+    DeferredInterrupt,
+    ThrowClient,
+    ThrowResult,
+    init_ros,
+)
 
 PROCESS_MODULES = {"plant": "pam_hybrid_sim.plant_node",
                    "planner": "pam_hybrid_control.ros.planner_node",
@@ -43,14 +48,15 @@ EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a command stopped by 
 def request_throw(mode: str | None, timeout: float, ros_args: Sequence[str] = ()) -> int:
     """``pam-hybrid throw``: one throw through the running nodes; prints the summary.
     ``ros_args`` (after ``--ros-args``) say where the nodes are (``-r __ns:=/arm1``)."""
-    # Ctrl-C is ours (a KeyboardInterrupt), not rclpy's: its handler would shut the
-    # context down before the planner could be told to cancel.
+    # Ctrl-C is ours (a KeyboardInterrupt at one of the client's steps), not rclpy's: its
+    # handler would shut the context down before the planner could be told to cancel.
     init_ros(ros_args, signal_handlers=False)
-    client = ThrowClient()
-    try:
-        return run_throw(client, mode, timeout)
-    finally:
-        client.close()
+    with DeferredInterrupt() as interrupt:
+        client = ThrowClient(alive=interrupt.check)
+        try:
+            return run_throw(client, mode, timeout)
+        finally:
+            client.close()
 
 
 def run_throw(client: Any, mode: str | None, timeout: float, progress: TextIO | None = None

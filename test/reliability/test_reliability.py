@@ -26,7 +26,7 @@ import pytest
 from rcl_interfaces.msg import ParameterValue
 
 from pam_hybrid_msgs_py import JOINT_STATES, ns_from_time
-from pam_hybrid_testing.cluster import DEFAULTS, NODE_NAMES, PERIOD_NS, Cluster
+from pam_hybrid_testing.cluster import DEFAULTS, NODE_NAMES, PERIOD_NS, Cluster, plant_time_ns
 from pam_hybrid_testing.parameter_fuzz import explicit_changes, fuzz_parameters, send_change
 from pam_hybrid_testing.params_files import bad_file_cases, params_file_errors
 from pam_hybrid_testing.ros_harness import RosTestClient
@@ -76,7 +76,12 @@ def test_random_parameter_changes_are_accepted_valid_or_refused_by_name(
     assert result["accepted"] >= FUZZ_EXAMPLES // 10, result
     assert result["rejected"] >= FUZZ_EXAMPLES // 5, result
     if name == "plant":  # it kept ticking through all of that, on its grid
-        joints = ros_client.wait_for_messages(JOINT_STATES, 25, process=nodes.procs["plant"])
+        # Samples simulated after the baseline's restore (of model.control_period too): on a
+        # busy machine samples of an earlier period can still be on their way.
+        restored_ns = plant_time_ns(ros_client, nodes)
+        joints = ros_client.wait_for_messages(
+            JOINT_STATES, 25, process=nodes.procs["plant"],
+            predicate=lambda m: ns_from_time(m.header.stamp) >= restored_ns)
         stamps = [ns_from_time(m.header.stamp) for m in joints]
         assert {b - a for a, b in zip(stamps, stamps[1:], strict=False)} == {PERIOD_NS}
 
