@@ -9,10 +9,9 @@ INSTALLED := $(VENV)/.installed
 WARMED := $(VENV)/.warmed
 KERNEL_SOURCES := $(wildcard pam_hybrid_control/*/*.py pam_hybrid_sim/*.py)
 
-# DDS stays on this machine, on UDP (no shared memory: docs/reliability.md, "DDS transport");
-# tests choose their own ROS_DOMAIN_ID. pam_hybrid_control/config/dds.py sets the same.
+# DDS stays on this machine; tests choose their own ROS_DOMAIN_ID. What starts nodes (demo,
+# experiment, tests, soak) adds the Fast DDS profile itself: pam_hybrid_control/config/dds.py.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
-export FASTRTPS_DEFAULT_PROFILES_FILE ?= $(CURDIR)/config/fastdds_udp_localhost.xml
 
 .PHONY: setup test lint demo bench compare experiment clean
 

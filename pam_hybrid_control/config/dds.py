@@ -4,8 +4,8 @@ Discovery stays on the machine (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) and
 Fast DDS profile ``config/fastdds_udp_localhost.xml``, data and discovery go over UDP on
 127.0.0.1: Fast DDS's shared-memory transport, which rmw_fastrtps adds under LOCALHOST,
 stays idle (docs/reliability.md, "DDS transport": its port health check put surviving
-nodes to sleep for up to 1 s after a peer was killed). The demo, the test harness, the
-Makefile and the launch file all take their settings from here.
+nodes to sleep for up to 1 s after a peer was killed). The demo, the experiment, the test
+harness and the launch file all take their settings from here.
 """
 
 from __future__ import annotations
